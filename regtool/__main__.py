@@ -1,0 +1,5 @@
+import sys
+
+from regtool.cli import main
+
+sys.exit(main())

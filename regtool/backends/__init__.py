@@ -1,0 +1,12 @@
+"""Registration backends: one file per backend, looked up by name through the registry."""
+from regtool.backends.registry import (
+    Backend,
+    BackendFailure,
+    BackendOutput,
+    available_backends,
+    get_backend,
+    register_backend,
+)
+
+__all__ = ["Backend", "BackendFailure", "BackendOutput", "available_backends", "get_backend",
+           "register_backend"]

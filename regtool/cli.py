@@ -1,0 +1,55 @@
+"""The ``regtool`` command (also ``python -m regtool``).
+
+Subcommands live next to the code they drive; each module exposes
+``add_arguments(parser)`` and ``run(args) -> int``.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+SUBCOMMANDS = {
+    "register": ("regtool.cli_register", "register a query view to a reference view"),
+    "methods": ("regtool.cli_register", "list the registration methods"),
+    "demo": ("regtool.demo", "register the bundled sample pairs and write overlays"),
+    "render": ("regtool.data.cli", "render synthetic RGB-D pairs in BOP format"),
+    "bench": ("regtool.eval.cli", "benchmark methods on pairs and write a report"),
+    "train": ("regtool.train.cli", "train the learned cvsi model"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="regtool", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, (module_name, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text)
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name != module_name:
+                raise
+            p.set_defaults(_missing=module_name)
+            continue
+        adder = getattr(module, f"add_{name}_arguments", None) or module.add_arguments
+        adder(p)
+        p.set_defaults(_run=getattr(module, f"run_{name}", None) or module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from regtool.errors import InputError
+
+    args = build_parser().parse_args(argv)
+    if getattr(args, "_missing", None):
+        print(f"regtool {args.command}: not available ({args._missing} is missing)", file=sys.stderr)
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except InputError as exc:
+        print(f"regtool {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,284 @@
+"""CPU renderer on Open3D's RaycastingScene (no OpenGL).
+
+Camera convention: OpenCV pinhole, x right, y down, z forward; pixel (u, v) integer coordinates
+are pixel centres, so the ray of pixel (u, v) is K^-1 [u, v, 1] and, with that un-normalised
+direction (z = 1), the ray parameter of a hit IS its depth z in metres.
+Only the rays inside the image box of the objects are cast; the table plane is analytic.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from regtool._o3d import o3d
+from regtool.data.asset import MeshAsset
+from regtool.data.textures import sample_texture
+
+LABEL_NONE = -2
+LABEL_PLANE = -1
+
+
+# ----------------------------------------------------------------------------- rays
+def pixel_grid(roi: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """roi (x0, y0, x1, y1), x1/y1 exclusive -> (v (N,), u (N,)) int pixel indices, row-major."""
+    x0, y0, x1, y1 = roi
+    v, u = np.mgrid[y0:y1, x0:x1]
+    return v.ravel(), u.ravel()
+
+
+def ray_directions(K: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(N,) pixel coords -> (N, 3) float64 camera-frame directions K^-1 [u, v, 1] (z = 1)."""
+    d = np.empty((len(u), 3))
+    d[:, 0] = (u - K[0, 2]) / K[0, 0]
+    d[:, 1] = (v - K[1, 2]) / K[1, 1]
+    d[:, 2] = 1.0
+    return d
+
+
+def projected_roi(points_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+                  pad: int = 2) -> tuple[int, int, int, int] | None:
+    """Image box (x0, y0, x1, y1) covering (N, 3) camera-frame points; the full image when a point
+    is behind the camera, None when the box misses the image."""
+    if np.any(points_cam[:, 2] <= 1e-3):
+        return 0, 0, width, height
+    uv = points_cam[:, :2] / points_cam[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    x0 = max(0, int(np.floor(uv[:, 0].min())) - pad)
+    y0 = max(0, int(np.floor(uv[:, 1].min())) - pad)
+    x1 = min(width, int(np.ceil(uv[:, 0].max())) + pad + 1)
+    y1 = min(height, int(np.ceil(uv[:, 1].max())) + pad + 1)
+    if x0 >= x1 or y0 >= y1:
+        return None
+    return x0, y0, x1, y1
+
+
+def _box_corners(vertices: np.ndarray) -> np.ndarray:
+    lo, hi = vertices.min(0), vertices.max(0)
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+def _cast(mesh_vertices: list[np.ndarray], mesh_triangles: list[np.ndarray], directions: np.ndarray) -> dict:
+    """Cast rays from the camera origin. Returns numpy t_hit (N,), geometry_ids, primitive_ids, primitive_uvs."""
+    scene = o3d.t.geometry.RaycastingScene()
+    for verts, tris in zip(mesh_vertices, mesh_triangles):
+        scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(verts, np.float32)),
+                            o3d.core.Tensor(np.ascontiguousarray(tris, np.uint32)))
+    rays = np.zeros((len(directions), 6), np.float32)
+    rays[:, 3:] = directions
+    ans = scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)
+    return {k: ans[k].numpy() for k in ("t_hit", "geometry_ids", "primitive_ids", "primitive_uvs")}
+
+
+def _check_K(K, width, height):
+    from regtool.errors import InputError
+
+    K = np.asarray(K, np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(f"K: expected a finite (3, 3) intrinsics matrix with positive focal lengths, got {K.tolist()}")
+    if int(width) <= 0 or int(height) <= 0:
+        raise InputError(f"width/height: expected positive image size, got {width}x{height}")
+    return K
+
+
+def render_depth(mesh, T_model_to_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Depth image of a mesh. mesh: o3d.geometry.TriangleMesh (or MeshAsset), metres, model frame;
+    T_model_to_cam (4, 4) metres; K (3, 3) pixels -> (height, width) float32 metres, 0 where no hit."""
+    from regtool.geometry import check_transform
+
+    K = _check_K(K, width, height)
+    T = check_transform(T_model_to_cam, "T_model_to_cam")
+    if isinstance(mesh, MeshAsset):
+        verts, tris = mesh.vertices, mesh.triangles
+    else:
+        verts, tris = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    depth = np.zeros((height, width), np.float32)
+    if len(tris) == 0:
+        return depth
+    verts_cam = verts @ T[:3, :3].T + T[:3, 3]
+    roi = projected_roi(_box_corners(verts_cam), K, width, height)
+    if roi is None:
+        return depth
+    v, u = pixel_grid(roi)
+    hit = _cast([verts_cam], [tris], ray_directions(K, u, v))
+    t = hit["t_hit"]
+    ok = np.isfinite(t)
+    depth[v[ok], u[ok]] = t[ok]
+    return depth
+
+
+# ---------------------------------------------------------------------------- scenes
+@dataclass
+class Lighting:
+    """Directional lights in the camera frame. directions (L, 3): direction the light travels."""
+
+    ambient: float = 0.45
+    directions: np.ndarray = field(default_factory=lambda: np.array([[0.3, 0.5, 1.0]]))
+    intensities: np.ndarray = field(default_factory=lambda: np.array([0.7]))
+    color: np.ndarray = field(default_factory=lambda: np.ones(3))
+    specular: float = 0.15
+    shininess: float = 20.0
+
+
+@dataclass
+class Plane:
+    """Table plane {p : normal . p = offset} in the camera frame (normal unit, pointing to the
+    camera side), textured with ``texture`` repeated every ``tile_m`` metres."""
+
+    normal: np.ndarray
+    offset: float
+    texture: np.ndarray | None = None
+    tile_m: float = 0.3
+    color: np.ndarray = field(default_factory=lambda: np.array([0.5, 0.45, 0.4]))
+    max_depth: float = 4.0
+
+
+@dataclass
+class SceneObject:
+    asset: MeshAsset
+    T_m2c: np.ndarray  # (4, 4) metres, model -> camera
+
+
+@dataclass
+class RenderedView:
+    """Noise-free render. depth_m (H, W) float32 metres (0 = no surface); rgb (H, W, 3) uint8;
+    mask_visib / mask_amodal (H, W) bool of the target; labels (H, W) int16 (object index,
+    LABEL_PLANE, LABEL_NONE); visib_fract = visible / amodal target pixels; K (3, 3);
+    T_m2c (4, 4) target pose, metres."""
+
+    depth_m: np.ndarray
+    rgb: np.ndarray
+    mask_visib: np.ndarray
+    mask_amodal: np.ndarray
+    labels: np.ndarray
+    visib_fract: float
+    K: np.ndarray
+    T_m2c: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+
+def _shade(albedo, normals, view_dirs, lighting: Lighting):
+    """Lambert + Blinn-Phong. albedo (N, 3), normals (N, 3) unit facing the camera, view_dirs (N, 3)
+    unit from the camera to the point -> (N, 3) float32 linear colour."""
+    light = np.full((len(albedo), 1), lighting.ambient, np.float32)
+    spec = np.zeros((len(albedo), 1), np.float32)
+    for d, inten in zip(np.atleast_2d(lighting.directions), np.atleast_1d(lighting.intensities)):
+        d = np.asarray(d, np.float64) / np.linalg.norm(d)
+        lam = np.clip(-(normals @ d), 0, None)[:, None]
+        light += (inten * lam).astype(np.float32)
+        if lighting.specular > 0:
+            half = -(d + view_dirs)
+            half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-9)
+            spec += (lighting.specular * inten * np.clip((normals * half).sum(1), 0, None)[:, None]
+                     ** lighting.shininess * (lam > 0)).astype(np.float32)
+    return albedo * light * np.asarray(lighting.color, np.float32) + spec
+
+
+def _plane_basis(n):
+    a = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
+    e1 = np.cross(n, a)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(n, e1)
+
+
+def render_scene(objects: list[SceneObject], K: np.ndarray, width: int, height: int,
+                 plane: Plane | None = None, lighting: Lighting | None = None,
+                 background: np.ndarray | None = None, target: int = 0) -> RenderedView:
+    """Render objects (camera frame poses) over an optional analytic table plane.
+
+    background: (H, W, 3) float32 [0, 1] image behind everything (None: mid grey).
+    target: index into ``objects`` of the object whose visible/amodal masks are returned.
+    """
+    K = _check_K(K, width, height)
+    lighting = lighting or Lighting()
+    H, W = height, width
+    depth = np.zeros((H, W), np.float32)
+    labels = np.full((H, W), LABEL_NONE, np.int16)
+    if background is None:
+        rgb_lin = np.full((H, W, 3), 0.5, np.float32)
+    else:
+        rgb_lin = np.array(background, np.float32, copy=True)
+
+    if plane is not None:
+        v_all, u_all = pixel_grid((0, 0, W, H))
+        d_all = ray_directions(K, u_all, v_all)
+        n = np.asarray(plane.normal, np.float64)
+        denom = d_all @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = plane.offset / denom
+        ok = np.isfinite(z) & (z > 0) & (z < plane.max_depth)
+        z_ok = z[ok]
+        pts = d_all[ok] * z_ok[:, None]
+        e1, e2 = _plane_basis(n)
+        if plane.texture is not None:
+            uv = np.stack([pts @ e1, pts @ e2], axis=1) / plane.tile_m
+            alb = sample_texture(plane.texture, uv, wrap=True)
+        else:
+            alb = np.broadcast_to(np.asarray(plane.color, np.float32), (len(z_ok), 3))
+        normals = np.broadcast_to(n if n[2] < 0 else -n, pts.shape)
+        view = d_all[ok] / np.linalg.norm(d_all[ok], axis=1, keepdims=True)
+        flat_d = depth.reshape(-1)
+        flat_d[np.flatnonzero(ok)] = z_ok
+        rgb_lin.reshape(-1, 3)[np.flatnonzero(ok)] = _shade(alb, normals, view, lighting)
+        labels.reshape(-1)[np.flatnonzero(ok)] = LABEL_PLANE
+
+    verts_cam = [o.asset.transformed_vertices(o.T_m2c) for o in objects]
+    amodal = np.zeros((H, W), bool)
+    visib = np.zeros((H, W), bool)
+    if objects:
+        corners = np.concatenate([_box_corners(vc) for vc in verts_cam])
+        roi = projected_roi(corners, K, W, H)
+    else:
+        roi = None
+    if roi is not None:
+        v, u = pixel_grid(roi)
+        dirs = ray_directions(K, u, v)
+        hit = _cast(verts_cam, [o.asset.triangles for o in objects], dirs)
+        t = hit["t_hit"]
+        flat = v * W + u
+        current = depth.reshape(-1)[flat]
+        obj_hit = np.isfinite(t) & ((current <= 0) | (t < current))
+        idx = np.flatnonzero(obj_hit)
+        gid = hit["geometry_ids"][idx].astype(np.int64)
+        pid = hit["primitive_ids"][idx].astype(np.int64)
+        bary = hit["primitive_uvs"][idx].astype(np.float64)
+        th = t[idx].astype(np.float64)
+        pix = flat[idx]
+        depth.reshape(-1)[pix] = th
+        labels.reshape(-1)[pix] = gid
+        colors = np.zeros((len(idx), 3), np.float32)
+        for g in np.unique(gid):
+            sel = np.flatnonzero(gid == g)
+            obj = objects[g]
+            R = obj.T_m2c[:3, :3]
+            f = obj.asset.triangles[pid[sel]]
+            a, b = bary[sel, 0:1], bary[sel, 1:2]
+            w = (1 - a - b, a, b)
+            nm = sum(wk * obj.asset.vertex_normals[f[:, k]] for k, wk in enumerate(w))
+            pm = sum(wk * obj.asset.vertices[f[:, k]] for k, wk in enumerate(w))
+            alb = obj.asset.albedo(pid[sel], bary[sel], pm, nm)
+            nc = nm @ R.T
+            nc /= np.maximum(np.linalg.norm(nc, axis=1, keepdims=True), 1e-12)
+            view = dirs[idx[sel]] / np.linalg.norm(dirs[idx[sel]], axis=1, keepdims=True)
+            flip = (nc * view).sum(1) > 0
+            nc[flip] *= -1
+            colors[sel] = _shade(alb, nc, view, lighting)
+        rgb_lin.reshape(-1, 3)[pix] = colors
+        visib.reshape(-1)[pix[gid == target]] = True
+        # Amodal mask: target-only rays where another object (or nothing in front) hid it.
+        if 0 <= target < len(objects):
+            amodal |= visib
+            tgt_roi = projected_roi(_box_corners(verts_cam[target]), K, W, H)
+            if tgt_roi is not None:
+                tv, tu = pixel_grid(tgt_roi)
+                lab = labels[tv, tu]
+                need = (lab != target) & (lab >= 0)
+                if need.any():
+                    th2 = _cast([verts_cam[target]], [objects[target].asset.triangles],
+                                ray_directions(K, tu[need], tv[need]))["t_hit"]
+                    amodal[tv[need][np.isfinite(th2)], tu[need][np.isfinite(th2)]] = True
+    n_amodal = int(amodal.sum())
+    visib_fract = float(visib.sum()) / n_amodal if n_amodal else 0.0
+    rgb = (np.clip(rgb_lin, 0, 1) * 255 + 0.5).astype(np.uint8)
+    T_t = objects[target].T_m2c.copy() if objects else np.eye(4)
+    return RenderedView(depth_m=depth, rgb=rgb, mask_visib=visib, mask_amodal=amodal, labels=labels,
+                        visib_fract=visib_fract, K=K.copy(), T_m2c=T_t)

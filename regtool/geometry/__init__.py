@@ -1,0 +1,18 @@
+"""Pure geometry functions: SE(3), weighted SVD, sampling, normals, reference frames."""
+from regtool.geometry.kabsch import weighted_kabsch, weighted_svd_torch
+from regtool.geometry.se3 import (
+    check_transform,
+    invert_transform,
+    make_transform,
+    random_rotation,
+    rotation_angle_deg,
+    rotation_error_deg,
+    transform_points,
+    translation_error,
+)
+
+__all__ = [
+    "check_transform", "invert_transform", "make_transform", "random_rotation",
+    "rotation_angle_deg", "rotation_error_deg", "transform_points", "translation_error",
+    "weighted_kabsch", "weighted_svd_torch",
+]

@@ -1,0 +1,64 @@
+"""Point sampling: farthest point sampling (Open3D's), voxel grid and seeded random sampling.
+
+FPS and random sampling take points (N, 3) float64 metres in any frame and return INDICES into
+them, so colours, normals and pixels of the same points can be carried along; the voxel grid
+averages an Open3D PointCloud.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from regtool.errors import InputError
+
+
+def _as_points(points, name: str = "points") -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"{name}: expected an (N, 3) array, got shape {points.shape}")
+    if not np.all(np.isfinite(points)):
+        raise InputError(f"{name}: contains NaN or inf")
+    return points
+
+
+def random_indices(n_points: int, n_samples: int, seed: int = 0) -> np.ndarray:
+    """(min(n_samples, n_points),) int64 sorted indices drawn without replacement, seeded."""
+    if n_samples >= n_points:
+        return np.arange(n_points, dtype=np.int64)
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(n_points, size=n_samples, replace=False)).astype(np.int64)
+
+
+def farthest_point_indices(points, n_samples: int, seed: int = 0) -> np.ndarray:
+    """(min(n_samples, N),) int64 indices of a farthest point sampling of points (N, 3).
+
+    Open3D's ``farthest_point_down_sample`` does the work; the start point is drawn from ``seed``
+    (deterministic). Indices are recovered exactly, as Open3D copies the chosen points.
+    """
+    from scipy.spatial import cKDTree
+
+    from regtool._o3d import o3d
+
+    points = _as_points(points)
+    n = len(points)
+    if n_samples >= n:
+        return np.arange(n, dtype=np.int64)
+    if n_samples <= 0:
+        raise InputError(f"n_samples: expected a positive count, got {n_samples}")
+    start = int(np.random.default_rng(seed).integers(n))
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    sampled = np.asarray(pcd.farthest_point_down_sample(int(n_samples), start_index=start).points)
+    _, idx = cKDTree(points).query(sampled)
+    return np.asarray(idx, dtype=np.int64)
+
+
+def voxel_downsample(pcd, voxel: float):
+    """Open3D PointCloud (metres) -> its voxel-grid average with cell size ``voxel`` metres
+    (colours and normals averaged too; normals renormalised). Open3D's ``voxel_down_sample``."""
+    if not (np.isfinite(voxel) and voxel > 0):
+        raise InputError(f"voxel: expected a positive size in metres, got {voxel}")
+    if len(pcd.points) == 0:
+        raise InputError("points: empty cloud, nothing to downsample")
+    down = pcd.voxel_down_sample(float(voxel))
+    if down.has_normals():
+        down.normalize_normals()
+    return down

@@ -1,0 +1,79 @@
+"""SE(3) helpers on (4, 4) float64 homogeneous matrices.
+
+Convention everywhere in regtool: points are (N, 3) row vectors and a transform T = [R | t]
+acts as ``P_out = P_in @ R.T + t`` (one point: ``p_out = R @ p_in + t``).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from regtool.errors import InputError
+
+
+def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation and (3,) translation -> (4, 4) float64 transform."""
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(R, dtype=np.float64)
+    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def invert_transform(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid (4, 4) transform, computed as [R^T | -R^T t]."""
+    T = np.asarray(T, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    return make_transform(R.T, -R.T @ t)
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply (4, 4) T to (N, 3) points: ``points @ R.T + t``."""
+    T = np.asarray(T, dtype=np.float64)
+    return np.asarray(points, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Geodesic angle of a (3, 3) rotation, degrees in [0, 180]."""
+    cos = (np.trace(np.asarray(R)[:3, :3]) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
+    """Geodesic distance between two (3, 3) rotations (or (4, 4) transforms), degrees."""
+    R_est = np.asarray(R_est)[:3, :3]
+    R_gt = np.asarray(R_gt)[:3, :3]
+    return rotation_angle_deg(R_est @ R_gt.T)
+
+
+def translation_error(T_est: np.ndarray, T_gt: np.ndarray) -> float:
+    """Euclidean distance between the translations of two (4, 4) transforms (their units)."""
+    return float(np.linalg.norm(np.asarray(T_est)[:3, 3] - np.asarray(T_gt)[:3, 3]))
+
+
+def random_rotation(rng: np.random.Generator, max_angle_deg: float | None = None,
+                    min_angle_deg: float = 0.0) -> np.ndarray:
+    """(3, 3) rotation: uniform on SO(3), or a uniform axis with angle uniform in [min, max] deg."""
+    if max_angle_deg is None:
+        return Rotation.random(random_state=rng.integers(2**31)).as_matrix()
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    angle = np.radians(rng.uniform(min_angle_deg, max_angle_deg))
+    return Rotation.from_rotvec(axis * angle).as_matrix()
+
+
+def check_transform(T, name: str = "transformation") -> np.ndarray:
+    """Validate a user-given rigid transform; return it as (4, 4) float64 or raise InputError."""
+    try:
+        T = np.asarray(T, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name}: expected a (4, 4) numeric array, got {type(T).__name__}") from exc
+    if T.shape != (4, 4):
+        raise InputError(f"{name}: expected shape (4, 4), got {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise InputError(f"{name}: contains NaN or inf")
+    R = T[:3, :3]
+    if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
+        raise InputError(f"{name}: the upper-left 3x3 block is not a rotation matrix")
+    if np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9:
+        raise InputError(f"{name}: the last row must be [0, 0, 0, 1]")
+    return T

@@ -1,0 +1,207 @@
+"""The one point preprocessing shared by every backend and by training.
+
+Observation -> PreparedView: valid depth inside the mask, optional mask erosion, depth-edge and
+flying-pixel rejection, a median-depth gate and, for the query, an optional gate to the
+reference's extent around the query's robust centre. Scales derive from the REFERENCE.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from regtool.errors import InputError
+
+MIN_POINTS = 30
+
+
+@dataclass
+class PreprocessOptions:
+    """Point preprocessing options (pixels, metres, fractions)."""
+
+    erosion_px: int = 1                 # erode the mask by this many pixels (0: off)
+    edge_threshold_rel: float = 0.03    # reject pixels whose depth jumps by > this x depth to a neighbour
+    median_gate_rel: float = 1.5        # keep |z - median z| < this x reference extent
+    gate_query_to_ref: bool = True      # keep query points within gate_radius_rel x ref extent of its centre
+    gate_radius_rel: float = 1.0
+
+    @classmethod
+    def from_any(cls, value) -> "PreprocessOptions":
+        if value is None:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        if isinstance(value, dict):
+            names = {f.name for f in fields(cls)}
+            unknown = set(value) - names
+            if unknown:
+                raise InputError(f"preprocess: unknown option(s) {sorted(unknown)}; valid: {sorted(names)}")
+            return cls(**value)
+        raise InputError(f"preprocess: expected a dict or PreprocessOptions, got {type(value).__name__}")
+
+
+@dataclass
+class PreparedView:
+    """Points of one view after preprocessing.
+
+    points (N, 3) float64 metres, camera frame; pixels (N, 2) float64 (u = column, v = row) or
+    None for point-cloud input; colors (N, 3) float64 in [0, 1] or None; normals (N, 3) or None;
+    mask (H, W) bool final mask (None for point-cloud input); rgb (H, W, 3) uint8 or None;
+    K (3, 3) or None; extent: robust diameter of the points (m); centre (3,) robust centre (m).
+    """
+
+    points: np.ndarray
+    pixels: np.ndarray | None = None
+    colors: np.ndarray | None = None
+    normals: np.ndarray | None = None
+    mask: np.ndarray | None = None
+    rgb: np.ndarray | None = None
+    K: np.ndarray | None = None
+    depth_m: np.ndarray | None = None
+    extent: float = 0.0
+    centre: np.ndarray | None = None
+
+    def point_cloud(self, indices: np.ndarray | None = None):
+        """Open3D PointCloud of (a subset of) the points, with colours and normals when present."""
+        from regtool._o3d import o3d
+
+        sel = slice(None) if indices is None else indices
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points[sel]))
+        if self.colors is not None:
+            pcd.colors = o3d.utility.Vector3dVector(self.colors[sel])
+        if self.normals is not None:
+            pcd.normals = o3d.utility.Vector3dVector(self.normals[sel])
+        return pcd
+
+
+def backproject(depth_m: np.ndarray, K: np.ndarray, select: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Back-project selected pixels. depth_m (H, W) metres, K (3, 3), select (H, W) bool ->
+    (points (N, 3) metres camera frame, pixels (N, 2) (u, v) of pixel centres' integer coords)."""
+    v, u = np.nonzero(select)
+    z = depth_m[v, u]
+    x = (u - K[0, 2]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    return np.stack([x, y, z], axis=1), np.stack([u, v], axis=1).astype(np.float64)
+
+
+def robust_extent(points: np.ndarray) -> tuple[float, np.ndarray]:
+    """points (N, 3) -> (diagonal of the 2-98 percentile box in metres, (3,) median centre)."""
+    lo, hi = np.percentile(points, [2, 98], axis=0)
+    return float(np.linalg.norm(hi - lo)), np.median(points, axis=0)
+
+
+def depth_edge_mask(depth_m: np.ndarray, threshold_rel: float) -> np.ndarray:
+    """(H, W) bool: pixels whose depth differs from a 4-neighbour (valid or missing) by more than
+    threshold_rel x their depth. These are object boundaries' flying pixels."""
+    d = depth_m
+    edge = np.zeros(d.shape, dtype=bool)
+    for axis in (0, 1):
+        diff = np.abs(np.diff(d, axis=axis))
+        ref = np.minimum(np.take(d, range(d.shape[axis] - 1), axis=axis),
+                         np.take(d, range(1, d.shape[axis]), axis=axis))
+        jump = (diff > threshold_rel * np.maximum(ref, 1e-6)) | (ref <= 0)
+        if axis == 0:
+            edge[:-1] |= jump
+            edge[1:] |= jump
+        else:
+            edge[:, :-1] |= jump
+            edge[:, 1:] |= jump
+    return edge
+
+
+def _select(obs, options: PreprocessOptions) -> np.ndarray:
+    import cv2
+
+    mask = obs.mask & obs.valid_depth()
+    if options.erosion_px > 0:
+        k = 2 * options.erosion_px + 1
+        eroded = cv2.erode(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        if eroded.sum() >= MIN_POINTS:
+            mask = eroded
+    if options.edge_threshold_rel > 0:
+        kept = mask & ~depth_edge_mask(obs.depth_m, options.edge_threshold_rel)
+        if kept.sum() >= MIN_POINTS:
+            mask = kept
+    return mask
+
+
+def _view_from_selection(obs, select: np.ndarray) -> PreparedView:
+    depth_m = obs.depth_m
+    points, pixels = backproject(depth_m, obs.K, select)
+    colors = None
+    if obs.rgb is not None:
+        colors = obs.rgb[pixels[:, 1].astype(int), pixels[:, 0].astype(int)].astype(np.float64) / 255.0
+    extent, centre = robust_extent(points)
+    return PreparedView(points=points, pixels=pixels, colors=colors, mask=select, rgb=obs.rgb,
+                        K=obs.K, depth_m=depth_m, extent=extent, centre=centre)
+
+
+def _gate(view: PreparedView, keep: np.ndarray) -> PreparedView:
+    if keep.sum() < MIN_POINTS or keep.all():
+        return view
+    mask = np.zeros_like(view.mask)
+    px = view.pixels[keep].astype(int)
+    mask[px[:, 1], px[:, 0]] = True
+    pts = view.points[keep]
+    extent, centre = robust_extent(pts)
+    return PreparedView(points=pts, pixels=view.pixels[keep],
+                        colors=None if view.colors is None else view.colors[keep],
+                        mask=mask, rgb=view.rgb, K=view.K, depth_m=view.depth_m,
+                        extent=extent, centre=centre)
+
+
+def _mask_core(view: PreparedView) -> np.ndarray:
+    """(N,) bool: the points whose pixels lie deeper inside the mask than the median pixel.
+    A dilated mask's outer ring holds the background; its core holds the object."""
+    import cv2
+
+    dist = cv2.distanceTransform(np.pad(view.mask, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    d = dist[view.pixels[:, 1].astype(int), view.pixels[:, 0].astype(int)]
+    return d >= np.median(d)
+
+
+def prepare_view(obs, options: PreprocessOptions | None = None, ref_extent: float | None = None,
+                 name: str = "query") -> PreparedView:
+    """Observation -> PreparedView. ``ref_extent`` (metres) sets the gates' scale; None (for the
+    reference itself) uses this view's own robust extent."""
+    options = options or PreprocessOptions()
+    view = _view_from_selection(obs, _select(obs, options))
+    scale = view.extent if ref_extent is None else ref_extent
+    core = _mask_core(view)
+    if options.median_gate_rel > 0 and scale > 0:
+        z = view.points[:, 2]
+        view = _gate(view, np.abs(z - np.median(z[core])) < options.median_gate_rel * scale)
+        core = _mask_core(view)
+    if ref_extent is not None and options.gate_query_to_ref and options.gate_radius_rel > 0:
+        dist = np.linalg.norm(view.points - np.median(view.points[core], axis=0), axis=1)
+        view = _gate(view, dist < options.gate_radius_rel * ref_extent)
+    if len(view.points) < MIN_POINTS:
+        raise InputError(f"{name}: only {len(view.points)} points left after preprocessing (need {MIN_POINTS})")
+    if view.extent <= 0:
+        raise InputError(f"{name}: the object's points are degenerate (zero extent)")
+    return view
+
+
+def prepare_pair(query, ref, options: PreprocessOptions | None = None) -> tuple[PreparedView, PreparedView]:
+    """Preprocess the reference first, then the query with the reference's scale."""
+    ref_view = prepare_view(ref, options, name="ref")
+    query_view = prepare_view(query, options, ref_extent=ref_view.extent, name="query")
+    return query_view, ref_view
+
+
+def view_from_point_cloud(pcd, name: str) -> PreparedView:
+    """An ``open3d.geometry.PointCloud`` (metres) -> PreparedView without image data."""
+    points = np.asarray(pcd.points, dtype=np.float64)
+    if points.ndim != 2 or len(points) < MIN_POINTS:
+        raise InputError(f"{name}: point cloud has {len(points)} points; need at least {MIN_POINTS}")
+    finite = np.all(np.isfinite(points), axis=1)
+    if not finite.all():
+        raise InputError(f"{name}: point cloud contains NaN or inf coordinates")
+    extent, centre = robust_extent(points)
+    if extent <= 0:
+        raise InputError(f"{name}: point cloud is degenerate (zero extent)")
+    if extent > 1000.0 or extent < 1e-4:
+        raise InputError(f"{name}: point cloud extent {extent:.3g} m; expected metres (an object 1e-4 to 1000 m wide)")
+    colors = np.asarray(pcd.colors, dtype=np.float64) if pcd.has_colors() else None
+    normals = np.asarray(pcd.normals, dtype=np.float64) if pcd.has_normals() else None
+    return PreparedView(points=points, colors=colors, normals=normals, extent=extent, centre=centre)

@@ -1,0 +1,1 @@
+"""Figures: contour overlays, correspondence lines, attention and similarity maps."""
