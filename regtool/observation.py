@@ -177,6 +177,14 @@ class Observation:
                           depth_scale=self.depth_scale, meta=dict(self.meta))
         return obs, np.array([x0, y0])
 
+    def mask_from_box(self, box, grabcut: bool = False, **options) -> "Observation":
+        """A copy whose mask comes from a 2D box (x0, y0, x1, y1): dominant plane removed,
+        largest depth-connected component kept, optionally refined by GrabCut.
+        See ``regtool.masks.mask_from_box`` for the options."""
+        from regtool.masks import mask_from_box
+
+        return self.with_mask(mask_from_box(self, box, grabcut=grabcut, **options))
+
     def to_point_cloud(self, mask: np.ndarray | None = None):
         """Back-project the masked valid depth to an Open3D PointCloud (metres, camera frame), colours in [0, 1]."""
         from regtool._o3d import o3d

@@ -1,0 +1,137 @@
+"""Object masks for users without a segmenter: a mask from a 2D box and the depth.
+
+The dominant plane (table, wall) is fitted on a ring of pixels AROUND the box, where the object
+is not; box pixels on or behind that plane are dropped, depth edges cut the rest into pieces, and
+the largest piece is the object. GrabCut (OpenCV) can refine the boundary with colour.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from regtool.errors import InputError
+from regtool.preprocess import backproject, depth_edge_mask
+
+
+def _check_box(box, width: int, height: int) -> tuple[int, int, int, int]:
+    try:
+        x0, y0, x1, y1 = (int(round(float(v))) for v in box)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"box: expected (x0, y0, x1, y1) pixels, got {box!r}") from exc
+    x0, y0 = max(0, x0), max(0, y0)
+    x1, y1 = min(width, x1), min(height, y1)
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        raise InputError(f"box: ({x0}, {y0}, {x1}, {y1}) is empty or smaller than 4 px inside the {width}x{height} image")
+    return x0, y0, x1, y1
+
+
+def fit_plane_ransac(points: np.ndarray, threshold: float, iterations: int = 300,
+                     seed: int = 0) -> tuple[np.ndarray, float] | None:
+    """points (N, 3) metres -> ((4,) plane [n, d] with n.p + d = 0, |n| = 1, inlier fraction),
+    deterministic for a seed; None when fewer than 3 points."""
+    if len(points) < 3:
+        return None
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(points), size=(iterations, 3))
+    a, b, c = points[idx[:, 0]], points[idx[:, 1]], points[idx[:, 2]]
+    n = np.cross(b - a, c - a)
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-12
+    if not ok.any():
+        return None
+    n = n[ok] / norm[ok, None]
+    d = -np.sum(n * a[ok], axis=1)
+    sample = points if len(points) <= 4000 else points[rng.choice(len(points), 4000, replace=False)]
+    inliers = np.abs(sample @ n.T + d) < threshold
+    best = int(np.argmax(inliers.sum(axis=0)))
+    plane_n, plane_d = n[best], d[best]
+    # least-squares polish on the inliers of the best hypothesis
+    sel = np.abs(points @ plane_n + plane_d) < threshold
+    if sel.sum() >= 3:
+        centre = points[sel].mean(axis=0)
+        plane_n = np.linalg.svd(points[sel] - centre, full_matrices=False)[2][2]
+        plane_d = -plane_n @ centre
+    frac = float((np.abs(points @ plane_n + plane_d) < threshold).mean())
+    return np.append(plane_n, plane_d), frac
+
+
+def mask_from_box(obs, box, grabcut: bool = False, ring_rel: float = 0.15,
+                  plane_threshold_rel: float = 0.01, seed: int = 0) -> np.ndarray:
+    """(H, W) bool object mask from a box (x0, y0, x1, y1) in pixels and the observation's depth.
+
+    ring_rel: width of the plane-fitting ring around the box, a fraction of the box size.
+    plane_threshold_rel: plane inlier distance as a fraction of the median depth (1% of 0.8 m
+    = 8 mm). grabcut: refine with OpenCV GrabCut on the RGB (needs obs.rgb).
+    """
+    H, W = obs.height, obs.width
+    x0, y0, x1, y1 = _check_box(box, W, H)
+    depth_m = obs.depth_m
+    valid = depth_m > 0
+    in_box = np.zeros((H, W), bool)
+    in_box[y0:y1, x0:x1] = True
+    if (valid & in_box).sum() < 30:
+        raise InputError("box: fewer than 30 pixels with valid depth inside the box")
+    z_med = float(np.median(depth_m[valid & in_box]))
+    threshold = plane_threshold_rel * z_med
+
+    mx, my = max(2, int(ring_rel * (x1 - x0))), max(2, int(ring_rel * (y1 - y0)))
+    outer = np.zeros((H, W), bool)
+    outer[max(0, y0 - my):min(H, y1 + my), max(0, x0 - mx):min(W, x1 + mx)] = True
+    ring = outer & ~in_box & valid
+    keep = valid & in_box
+    if ring.sum() >= 30:
+        ring_pts, _ = backproject(depth_m, obs.K, ring)
+        fit = fit_plane_ransac(ring_pts, threshold, seed=seed)
+        if fit is not None and fit[1] > 0.3:
+            plane = fit[0]
+            if plane[3] < 0:      # orient the normal towards the camera (origin on the + side)
+                plane = -plane
+            box_pts, box_px = backproject(depth_m, obs.K, keep)
+            signed = box_pts @ plane[:3] + plane[3]
+            on_or_behind = signed < threshold
+            px = box_px[on_or_behind].astype(int)
+            keep[px[:, 1], px[:, 0]] = False
+    keep &= ~depth_edge_mask(depth_m, 0.03)
+    mask = _largest_component(keep)
+    if mask.sum() < 30:
+        raise InputError("box: no object found in the box above the dominant plane")
+    if grabcut:
+        if obs.rgb is None:
+            raise InputError("rgb: grabcut needs an RGB image")
+        mask = _grabcut(obs.rgb, mask, (x0, y0, x1, y1))
+    return mask
+
+
+def _largest_component(mask: np.ndarray) -> np.ndarray:
+    import cv2
+
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros_like(mask)
+    best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    out = labels == best
+    # fill the holes left by edge rejection inside the object
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    return cv2.morphologyEx(out.astype(np.uint8), cv2.MORPH_CLOSE, k) > 0
+
+
+def _grabcut(rgb: np.ndarray, mask: np.ndarray, box) -> np.ndarray:
+    """GrabCut on a crop around the box: outside the box is background, the mask's eroded core
+    foreground, the rest of the box probable foreground/background."""
+    import cv2
+
+    x0, y0, x1, y1 = box
+    H, W = mask.shape
+    m = max(x1 - x0, y1 - y0) // 4 + 4
+    cx0, cy0, cx1, cy1 = max(0, x0 - m), max(0, y0 - m), min(W, x1 + m), min(H, y1 + m)
+    sub = mask[cy0:cy1, cx0:cx1]
+    gc = np.full(sub.shape, cv2.GC_BGD, np.uint8)
+    gc[y0 - cy0:y1 - cy0, x0 - cx0:x1 - cx0] = cv2.GC_PR_BGD
+    gc[sub] = cv2.GC_PR_FGD
+    gc[cv2.erode(sub.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0] = cv2.GC_FGD
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    cv2.setRNGSeed(0)
+    crop = np.ascontiguousarray(rgb[cy0:cy1, cx0:cx1, ::-1])
+    cv2.grabCut(crop, gc, None, bgd, fgd, 3, cv2.GC_INIT_WITH_MASK)
+    out = np.zeros_like(mask)
+    out[cy0:cy1, cx0:cx1] = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
+    return out if out.sum() >= 30 else mask
