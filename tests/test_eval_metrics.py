@@ -127,3 +127,23 @@ def test_bad_pose_shape_raises_input_error_naming_the_argument():
         M.mssd(np.eye(3), np.eye(4), box_corners())
     with pytest.raises(InputError, match="model_points"):
         M.add(np.eye(4), np.eye(4), np.zeros((0, 3)))
+
+
+def test_models_info_with_both_kinds_combines_every_pair_of_them(tmp_path):
+    import json
+
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])                # 180 degrees about x
+    info = {"1": {"diameter": 50.0, "symmetries_discrete": [flip.ravel().tolist()],
+                  "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}}
+    path = tmp_path / "models_info.json"
+    path.write_text(json.dumps(info))
+    loaded = M.load_models_info(path)
+    assert set(loaded) == {"1"}
+    sym = M.symmetries_from_models_info(loaded["1"], max_sym_disc_step=0.1)
+    n_steps = int(np.ceil(np.pi / 0.1))
+    assert sym.shape == (2 * n_steps, 4, 4)
+    assert np.allclose(sym[0], np.eye(4))
+    assert any(np.allclose(S, flip) for S in sym)
+    # every transform is a rigid motion
+    for S in sym:
+        assert np.allclose(S[:3, :3] @ S[:3, :3].T, np.eye(3), atol=1e-9)

@@ -159,18 +159,19 @@ class RenderedView:
 def _shade(albedo, normals, view_dirs, lighting: Lighting):
     """Lambert + Blinn-Phong. albedo (N, 3), normals (N, 3) unit facing the camera, view_dirs (N, 3)
     unit from the camera to the point -> (N, 3) float32 linear colour."""
-    light = np.full((len(albedo), 1), lighting.ambient, np.float32)
-    spec = np.zeros((len(albedo), 1), np.float32)
+    normals = normals.astype(np.float32)
+    view_dirs = view_dirs.astype(np.float32)
+    light = np.full(len(albedo), lighting.ambient, np.float32)
+    spec = np.zeros(len(albedo), np.float32)
     for d, inten in zip(np.atleast_2d(lighting.directions), np.atleast_1d(lighting.intensities)):
-        d = np.asarray(d, np.float64) / np.linalg.norm(d)
-        lam = np.clip(-(normals @ d), 0, None)[:, None]
-        light += (inten * lam).astype(np.float32)
+        d = (np.asarray(d, np.float64) / np.linalg.norm(d)).astype(np.float32)
+        lam = np.clip(-(normals @ d), 0, None)
+        light += np.float32(inten) * lam
         if lighting.specular > 0:
             half = -(d + view_dirs)
-            half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-9)
-            spec += (lighting.specular * inten * np.clip((normals * half).sum(1), 0, None)[:, None]
-                     ** lighting.shininess * (lam > 0)).astype(np.float32)
-    return albedo * light * np.asarray(lighting.color, np.float32) + spec
+            hn = (normals * half).sum(1) / np.sqrt((half * half).sum(1) + 1e-12)
+            spec += np.float32(lighting.specular * inten) * np.clip(hn, 0, None) ** np.float32(lighting.shininess) * (lam > 0)
+    return albedo * (light[:, None] * np.asarray(lighting.color, np.float32)) + spec[:, None]
 
 
 def _plane_basis(n):
@@ -178,6 +179,54 @@ def _plane_basis(n):
     e1 = np.cross(n, a)
     e1 /= np.linalg.norm(e1)
     return e1, np.cross(n, e1)
+
+
+def _render_plane(plane: Plane, K, W, H, lighting: Lighting, depth, rgb_lin, labels) -> None:
+    """Analytic table plane written in place: exact depth per pixel; colour (texture and shading)
+    evaluated on every second pixel and bilinearly upsampled (float32 broadcasting throughout)."""
+    import cv2
+
+    n = np.asarray(plane.normal, np.float64)
+    nx, ny, nz = (float(c) for c in n)
+    x = ((np.arange(W, dtype=np.float32) - np.float32(K[0, 2])) / np.float32(K[0, 0]))[None, :]
+    y = ((np.arange(H, dtype=np.float32) - np.float32(K[1, 2])) / np.float32(K[1, 1]))[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.float32(plane.offset) / (nx * x + ny * y + nz)
+    ok = np.isfinite(z) & (z > 0) & (z < plane.max_depth)
+    np.copyto(depth, z, where=ok)
+    np.copyto(labels, np.int16(LABEL_PLANE), where=ok)
+    xs, ys = x[:, ::2], y[::2]
+    zs = np.where(ok[::2, ::2], z[::2, ::2], 0)
+    h2, w2 = zs.shape
+    if plane.texture is not None:
+        e1, e2 = _plane_basis(n)
+        scale = 1.0 / plane.tile_m
+        tu = (float(e1[0]) * xs + float(e1[1]) * ys + float(e1[2])) * zs * scale
+        tv = (float(e2[0]) * xs + float(e2[1]) * ys + float(e2[2])) * zs * scale
+        th, tw = plane.texture.shape[:2]
+        # mirrored repeat (a triangle wave in [0, 1]) tiles any texture without seams
+        tu = (1 - np.abs(np.mod(tu, 2.0) - 1)) * tw - 0.5
+        tv = (1 - np.abs(np.mod(tv, 2.0) - 1)) * th - 0.5
+        alb = cv2.remap(np.ascontiguousarray(plane.texture, np.float32), tu, tv, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REFLECT)
+    else:
+        alb = np.broadcast_to(np.asarray(plane.color, np.float32), (h2, w2, 3))
+    normal = [float(c) for c in (n if n[2] < 0 else -n)]  # facing the camera
+    light = float(lighting.ambient)
+    spec = np.zeros((h2, w2), np.float32)
+    inv_len = 1.0 / np.sqrt(xs * xs + ys * ys + 1.0)
+    for d, inten in zip(np.atleast_2d(lighting.directions), np.atleast_1d(lighting.intensities)):
+        d = [float(c) for c in np.asarray(d, np.float64) / np.linalg.norm(d)]
+        lam = max(0.0, -(normal[0] * d[0] + normal[1] * d[1] + normal[2] * d[2]))
+        light += float(inten) * lam
+        if lighting.specular > 0 and lam > 0:
+            # Blinn-Phong half vector h = -(d + view); n . h / |h| per pixel
+            hx, hy, hz = -(d[0] + xs * inv_len), -(d[1] + ys * inv_len), -(d[2] + inv_len)
+            hn = (normal[0] * hx + normal[1] * hy + normal[2] * hz) / np.sqrt(hx * hx + hy * hy + hz * hz)
+            spec += float(lighting.specular * inten) * np.clip(hn, 0, None) ** float(lighting.shininess)
+    col = alb * (light * np.asarray(lighting.color, np.float32)) + spec[..., None]
+    col = cv2.resize(col.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR)
+    np.copyto(rgb_lin, col, where=ok[..., None])  # (boolean-index assignment is ~10x slower)
 
 
 def render_scene(objects: list[SceneObject], K: np.ndarray, width: int, height: int,
@@ -199,27 +248,7 @@ def render_scene(objects: list[SceneObject], K: np.ndarray, width: int, height: 
         rgb_lin = np.array(background, np.float32, copy=True)
 
     if plane is not None:
-        v_all, u_all = pixel_grid((0, 0, W, H))
-        d_all = ray_directions(K, u_all, v_all)
-        n = np.asarray(plane.normal, np.float64)
-        denom = d_all @ n
-        with np.errstate(divide="ignore", invalid="ignore"):
-            z = plane.offset / denom
-        ok = np.isfinite(z) & (z > 0) & (z < plane.max_depth)
-        z_ok = z[ok]
-        pts = d_all[ok] * z_ok[:, None]
-        e1, e2 = _plane_basis(n)
-        if plane.texture is not None:
-            uv = np.stack([pts @ e1, pts @ e2], axis=1) / plane.tile_m
-            alb = sample_texture(plane.texture, uv, wrap=True)
-        else:
-            alb = np.broadcast_to(np.asarray(plane.color, np.float32), (len(z_ok), 3))
-        normals = np.broadcast_to(n if n[2] < 0 else -n, pts.shape)
-        view = d_all[ok] / np.linalg.norm(d_all[ok], axis=1, keepdims=True)
-        flat_d = depth.reshape(-1)
-        flat_d[np.flatnonzero(ok)] = z_ok
-        rgb_lin.reshape(-1, 3)[np.flatnonzero(ok)] = _shade(alb, normals, view, lighting)
-        labels.reshape(-1)[np.flatnonzero(ok)] = LABEL_PLANE
+        _render_plane(plane, K, W, H, lighting, depth, rgb_lin, labels)
 
     verts_cam = [o.asset.transformed_vertices(o.T_m2c) for o in objects]
     amodal = np.zeros((H, W), bool)

@@ -65,6 +65,10 @@ class _SymmetryTester:
         self.color_tol = color_tol
 
     def is_symmetry(self, T: np.ndarray) -> bool:
+        # cheap rejection on a few points first: most candidates are not symmetries
+        probe = (self.pts[:200] @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        if self.scene.compute_distance(o3d.core.Tensor(probe)).numpy().max() > 3 * self.tol:
+            return False
         moved = (self.pts @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
         q = o3d.core.Tensor(moved)
         dist = self.scene.compute_distance(q).numpy()

@@ -112,10 +112,10 @@ def texture_atlas(tiles: list[np.ndarray]) -> np.ndarray:
 
 def sample_texture(texture: np.ndarray, uv: np.ndarray, wrap: bool = False) -> np.ndarray:
     """Bilinear lookup. texture (Ht, Wt, 3) float32, uv (N, 2) with OBJ convention (v = 0 at the
-    bottom row) -> (N, 3) float32. ``wrap`` tiles the texture (uv taken modulo 1)."""
+    bottom row) -> (N, 3) float32. ``wrap`` tiles the texture with mirrored repeats (seamless)."""
     uv = np.asarray(uv, np.float32)
     if wrap:
-        uv = uv - np.floor(uv)
+        uv = 1 - np.abs(np.mod(uv, 2.0) - 1)
     h, w = texture.shape[:2]
     n = len(uv)
     if n == 0:
@@ -126,7 +126,7 @@ def sample_texture(texture: np.ndarray, uv: np.ndarray, wrap: bool = False) -> n
     map_y = np.zeros(rows * cols, np.float32)
     map_x[:n] = uv[:, 0] * w - 0.5
     map_y[:n] = (1.0 - uv[:, 1]) * h - 0.5
-    border = cv2.BORDER_WRAP if wrap else cv2.BORDER_REPLICATE
+    border = cv2.BORDER_REFLECT if wrap else cv2.BORDER_REPLICATE
     out = cv2.remap(np.ascontiguousarray(texture, np.float32), map_x.reshape(rows, cols),
                     map_y.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=border)
     return out.reshape(-1, texture.shape[2])[:n]

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from regtool.errors import InputError
 from regtool.geometry.se3 import rotation_angle_deg, transform_points
@@ -105,10 +104,11 @@ def add(T_est, T_gt, model_points) -> float:
 
 
 def adds(T_est, T_gt, model_points) -> float:
-    """ADD-S: mean distance from each estimated model point to the closest GT point, metres."""
+    """ADD-S: mean distance from each GT-posed model point to the closest estimated one, metres
+    (bop_toolkit's ``adi`` direction)."""
     T_est, T_gt = _as_pose(T_est, "T_est"), _as_pose(T_gt, "T_gt")
     pts = _as_points(model_points)
-    dist, _ = cKDTree(transform_points(T_gt, pts)).query(transform_points(T_est, pts), k=1)
+    dist, _ = cKDTree(transform_points(T_est, pts)).query(transform_points(T_gt, pts), k=1)
     return float(dist.mean())
 
 
@@ -210,40 +210,29 @@ def vsd(T_est, T_gt, mesh, depth_test, K, diameter: float, delta: float = VSD_DE
 # Symmetries from BOP models_info.json
 # ---------------------------------------------------------------------------------------------
 
-def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    axis = np.asarray(axis, dtype=np.float64)
-    return Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
-
-
 def symmetries_from_models_info(info: dict, max_sym_disc_step: float = 0.01,
                                 length_scale: float = 0.001) -> np.ndarray:
-    """(S, 4, 4) model-frame symmetries of one object from its BOP ``models_info.json`` entry.
+    """(S, 4, 4) model-frame symmetries (metres, identity first) of one object from its BOP
+    ``models_info.json`` entry.
 
     Discrete symmetries ("symmetries_discrete": flat 4x4, translation in model units) are taken as
-    given; each continuous one ("symmetries_continuous": axis, offset) is discretised into
-    ``ceil(pi / max_sym_disc_step)`` rotations about the axis through the offset, so a point on
-    the object's rim moves at most ``max_sym_disc_step`` x diameter per step (bop_toolkit's rule).
-    Combined as ``S_cont @ S_disc``. The identity is always included (bop_toolkit leaves it out
-    when the object has a continuous symmetry). ``length_scale`` converts model units to metres
-    (0.001 for BOP millimetres).
+    given; a continuous one ("symmetries_continuous": axis, offset in model units) is discretised
+    into ``ceil(pi / max_sym_disc_step)`` rotations about the axis through the offset, so a point on
+    the rim moves at most ``max_sym_disc_step`` x diameter per step (bop_toolkit's rule). Unlike
+    bop_toolkit, the identity is always included. ``length_scale`` converts model units to metres
+    (0.001 for BOP millimetres). The expansion is ``regtool.data.symmetry.symmetry_transforms``.
     """
-    discrete = [np.eye(4)]
+    from regtool.data.symmetry import symmetry_transforms
+
+    discrete = []
     for flat in info.get("symmetries_discrete", []) or []:
         S = np.asarray(flat, dtype=np.float64).reshape(4, 4).copy()
         S[:3, 3] *= length_scale
         discrete.append(S)
-    continuous = [np.eye(4)]
-    for sym in info.get("symmetries_continuous", []) or []:
-        axis = np.asarray(sym["axis"], dtype=np.float64)
-        offset = np.asarray(sym.get("offset", [0.0, 0.0, 0.0]), dtype=np.float64) * length_scale
-        n_steps = int(np.ceil(np.pi / max_sym_disc_step))
-        for i in range(1, n_steps):
-            R = _axis_rotation(axis, 2.0 * np.pi * i / n_steps)
-            S = np.eye(4)
-            S[:3, :3] = R
-            S[:3, 3] = offset - R @ offset
-            continuous.append(S)
-    return np.stack([C @ D for C in continuous for D in discrete])
+    continuous = [{"axis": np.asarray(c["axis"], dtype=np.float64),
+                   "offset": np.asarray(c.get("offset", [0.0, 0.0, 0.0]), dtype=np.float64) * length_scale}
+                  for c in info.get("symmetries_continuous", []) or []]
+    return symmetry_transforms(discrete, continuous, max_step_rad=max_sym_disc_step)
 
 
 def load_models_info(path) -> dict[str, dict]:

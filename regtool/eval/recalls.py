@@ -18,7 +18,8 @@ ADD_THRESHOLD_FRACTION = 0.1                          # ADD(-S) correct below 0.
 AUC_MAX_THRESHOLD_M = 0.10                            # PoseCNN: AUC up to 10 cm
 
 
-def _errors(values, name: str) -> np.ndarray:
+def _errors(values) -> np.ndarray:
+    """(N,) or (N, T) float errors with NaN replaced by inf (a missing estimate is wrong)."""
     values = np.asarray(values, dtype=np.float64)
     return np.where(np.isnan(values), np.inf, values)
 
@@ -32,7 +33,7 @@ def _per_item(values, n: int, name: str) -> np.ndarray:
 
 def recall(errors, thresholds) -> np.ndarray:
     """(T,) fraction of (N,) errors strictly below each of the (T,) thresholds (NaN/inf = wrong)."""
-    errors = _errors(errors, "errors")
+    errors = _errors(errors)
     thresholds = np.atleast_1d(np.asarray(thresholds, dtype=np.float64))
     if errors.size == 0:
         return np.full(len(thresholds), np.nan)
@@ -41,7 +42,7 @@ def recall(errors, thresholds) -> np.ndarray:
 
 def ar_mssd(mssd_errors_m, diameters_m, thresholds=BOP_CORRECT_THRESHOLDS) -> float:
     """AR_MSSD: mean recall of MSSD (metres, (N,)) below 0.05..0.5 x each object's diameter."""
-    errors = _errors(mssd_errors_m, "mssd_errors_m")
+    errors = _errors(mssd_errors_m)
     if errors.size == 0:
         return float("nan")
     return float(recall(errors / _per_item(diameters_m, errors.size, "diameters_m"), thresholds).mean())
@@ -49,7 +50,7 @@ def ar_mssd(mssd_errors_m, diameters_m, thresholds=BOP_CORRECT_THRESHOLDS) -> fl
 
 def ar_mspd(mspd_errors_px, image_widths_px, thresholds=MSPD_THRESHOLDS_PX) -> float:
     """AR_MSPD: mean recall of MSPD x 640 / image width below 5..50 px ((N,) errors and widths)."""
-    errors = _errors(mspd_errors_px, "mspd_errors_px")
+    errors = _errors(mspd_errors_px)
     if errors.size == 0:
         return float("nan")
     widths = _per_item(image_widths_px, errors.size, "image_widths_px")
@@ -58,7 +59,7 @@ def ar_mspd(mspd_errors_px, image_widths_px, thresholds=MSPD_THRESHOLDS_PX) -> f
 
 def ar_vsd(vsd_errors, thresholds=BOP_CORRECT_THRESHOLDS) -> float:
     """AR_VSD: mean recall over every (tau, threshold) of (N, n_tau) VSD errors below 0.05..0.5."""
-    errors = _errors(vsd_errors, "vsd_errors")
+    errors = _errors(vsd_errors)
     if errors.size == 0:
         return float("nan")
     if errors.ndim != 2:
@@ -73,7 +74,7 @@ def ar_bop(ar_vsd_value: float, ar_mssd_value: float, ar_mspd_value: float) -> f
 
 def add_recall(add_errors_m, diameters_m, fraction: float = ADD_THRESHOLD_FRACTION) -> float:
     """ADD(-S) recall: fraction of (N,) ADD or ADD-S errors (metres) below 0.1 x diameter."""
-    errors = _errors(add_errors_m, "add_errors_m")
+    errors = _errors(add_errors_m)
     if errors.size == 0:
         return float("nan")
     return float(np.mean(errors < fraction * _per_item(diameters_m, errors.size, "diameters_m")))
@@ -88,7 +89,7 @@ def auc(errors_m, max_threshold: float = AUC_MAX_THRESHOLD_M, rule: str = "posec
     the accuracy curve is integrated with right end-points, which adds ``e_max / (N x 0.1 m)``
     (e_max = the largest error below 10 cm); the difference vanishes as N grows.
     """
-    errors = np.sort(_errors(errors_m, "errors_m"))
+    errors = np.sort(_errors(errors_m))
     n = errors.size
     if n == 0:
         return float("nan")

@@ -72,3 +72,10 @@ def lrf_neighbourhood(points: torch.Tensor, nbr_idx: torch.Tensor, scale: torch.
     offsets = gather_neighbours(points, nbr_idx) - points[:, :, None]
     lrf = _signed_principal_axes(offsets)
     return offsets @ lrf.transpose(-1, -2) / scale[:, None, None, None]
+
+
+def mean_spacing(points: torch.Tensor) -> torch.Tensor:
+    """points (B, N, 3) -> (B,) mean distance of each point to its nearest other point."""
+    d = torch.cdist(points, points)
+    d = d + torch.eye(points.shape[1], device=points.device, dtype=points.dtype) * 1e9
+    return d.amin(dim=2).mean(dim=1)

@@ -47,3 +47,15 @@ def normals_towards_camera(points, radius: float, max_nn: int = NORMAL_MAX_NN,
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     estimate_normals_towards_camera(pcd, radius, max_nn, camera_location)
     return np.asarray(pcd.normals).copy()
+
+
+def downsample_with_normals(pcd, voxel: float, radius: float, max_nn: int = NORMAL_MAX_NN):
+    """Open3D PointCloud (camera frame, metres) -> voxel-grid average (cell ``voxel`` m) with unit
+    normals: the cloud's own normals averaged when it has them, else estimated within ``radius`` m
+    and oriented towards the camera at the origin. The input cloud is not modified."""
+    from regtool.geometry.sampling import voxel_downsample
+
+    down = voxel_downsample(pcd, voxel)
+    if not down.has_normals() and len(down.points) >= 3:
+        estimate_normals_towards_camera(down, radius, max_nn)
+    return down

@@ -55,7 +55,8 @@ class ModelConfig:
     n_triplets: int = 2000                  # sampled correspondence triplets (paper: 6000)
     n_hypotheses: int = 300                 # kept by residual ranking, then scored
     inlier_rel: float = 0.1                 # inlier distance, fraction of the reference radius
-    fine_inlier_rel: float = 0.05
+    fine_inlier_rel: float = 0.05           # fine inlier distance: max(this x radius,
+    fine_inlier_spacing: float = 2.0        #   this x mean spacing of the fine reference points)
     fine_svd_iters: int = 2                 # reweighted SVD rounds in the fine stage
 
     # losses (training only)

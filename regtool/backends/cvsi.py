@@ -1,0 +1,200 @@
+"""Backend "cvsi": the learned CVSI + GeoTransformer coarse-to-fine registration model.
+
+    res = regtool.register(q, r, method="cvsi", weights="model.pt", device="cpu")
+
+Algorithm: masked crops -> frozen backbone tokens -> CVSI -> coarse decoder -> pose hypotheses
+from sampled triplets -> fine decoder on denser points after coarse alignment -> weighted SVD.
+Inference only: eval mode, ``torch.inference_mode()``, no ground truth anywhere. The model
+(and its weights) load once per (weights, device). For many queries against one reference
+(several instances in an image, a video), encode the reference once:
+
+    reg = CVSIRegistrar("model.pt")
+    ref_enc = reg.encode_reference(ref_obs)
+    results = reg.register_many([q1, q2, q3], ref_enc)     # one batch; list of RegistrationResult
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from time import perf_counter
+
+import numpy as np
+import torch
+
+from regtool.backends.registry import Backend, BackendOutput, register_backend
+from regtool.errors import InputError
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "cvsi_default.pt"
+
+
+def resolve_weights(weights) -> Path:
+    """weights option (None or a path) -> an existing checkpoint path, or a clear InputError."""
+    if weights is None:
+        if DEFAULT_WEIGHTS.is_file():
+            return DEFAULT_WEIGHTS
+        raise InputError("weights: no trained CVSI weights ship with this install yet "
+                         f"({DEFAULT_WEIGHTS} is missing); pass weights=PATH to a CVSI checkpoint")
+    path = Path(weights).expanduser()
+    if not path.is_file():
+        raise InputError(f"weights: checkpoint file {str(path)!r} does not exist")
+    return path
+
+
+def resolve_device(device) -> torch.device:
+    """"cpu", "cuda" or "cuda:N" -> torch.device, an InputError if unavailable."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise InputError(f"device: expected 'cpu' or 'cuda', got {device!r}") from exc
+    if dev.type not in ("cpu", "cuda"):
+        raise InputError(f"device: expected 'cpu' or 'cuda', got {device!r}")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise InputError("device: 'cuda' requested but no CUDA device is available")
+    return dev
+
+
+@dataclass
+class ReferenceEncoding:
+    """A reference view prepared once: its PreparedView, sampled inputs and model encoding."""
+
+    view: object
+    inputs: dict
+    encoding: dict
+    seed: int
+    timings: dict
+
+
+class CVSIRegistrar:
+    """Loads a CVSI checkpoint once and registers queries against encoded references.
+
+    model: a checkpoint path or a CVSIRegistrationModel; device: "cpu" | "cuda".
+    """
+
+    def __init__(self, model=None, device="cpu"):
+        from regtool.models.model import CVSIRegistrationModel, load_checkpoint
+
+        self.device = resolve_device(device)
+        if isinstance(model, CVSIRegistrationModel):
+            self.model = model.to(self.device).eval()
+        else:
+            self.model = load_checkpoint(resolve_weights(model), device=self.device)
+        self.config = self.model.config
+        self.model.backbone.to(self.device)
+
+    # --------------------------------------------------------------- views
+    def _ref_view(self, ref):
+        from regtool.observation import Observation
+        from regtool.preprocess import prepare_view
+
+        return prepare_view(ref, name="ref") if isinstance(ref, Observation) else ref
+
+    def _query_view(self, query, ref_view):
+        from regtool.observation import Observation
+        from regtool.preprocess import prepare_view
+
+        if isinstance(query, Observation):
+            return prepare_view(query, ref_extent=ref_view.extent, name="query")
+        return query
+
+    def _inputs(self, view, seed):
+        from regtool.models.inputs import view_inputs
+
+        if view.rgb is None or view.pixels is None:
+            raise InputError("query/ref.rgb: method 'cvsi' needs RGB-D Observations with rgb")
+        return view_inputs(view, self.config, seed)
+
+    # --------------------------------------------------------------- API
+    def encode_reference(self, ref, seed: int = 0) -> ReferenceEncoding:
+        """ref: Observation or PreparedView -> ReferenceEncoding (reuse it for many queries)."""
+        t0 = perf_counter()
+        view = self._ref_view(ref)
+        inputs = self._inputs(view, seed)
+        t1 = perf_counter()
+        batch = {f"{k}_r": v[None].to(self.device) for k, v in inputs.items() if not k.startswith("idx")}
+        with torch.inference_mode():
+            enc = self.model.encode_reference(batch)
+        timings = {"inputs_ref": t1 - t0, **enc["timings"]}
+        return ReferenceEncoding(view, inputs, enc, seed, timings)
+
+    def estimate_many(self, query_views: list, ref_enc: ReferenceEncoding, seed: int = 0) -> list[BackendOutput]:
+        """PreparedViews of B queries (one batch) -> B BackendOutputs against ``ref_enc``."""
+        from regtool.models.inputs import collate
+
+        t0 = perf_counter()
+        q_inputs = [self._inputs(v, seed) for v in query_views]
+        batch = collate([{f"{k}_q": v for k, v in d.items() if not k.startswith("idx")} for d in q_inputs])
+        batch = {k: v.to(self.device) for k, v in batch.items()}
+        t_inputs = perf_counter() - t0
+        with torch.inference_mode():
+            out = self.model.forward_query(batch, ref_enc.encoding, compute_poses=True, seed=seed)
+        B = len(query_views)
+        stage_t = {k: v / B for k, v in out["timings"].items()
+                   if k in ("cvsi", "decoder", "hypotheses", "fine")}
+        stage_t["backbone"] = (out["timings"].get("backbone", 0.0) + ref_enc.timings.get("backbone_ref", 0.0)) / B
+        stage_t["inputs"] = t_inputs / B + ref_enc.timings.get("inputs_ref", 0.0) / B
+        stage_t["encode_ref"] = ref_enc.timings.get("encode_ref", 0.0) / B
+        results = []
+        for b, (view, inp) in enumerate(zip(query_views, q_inputs)):
+            results.append(self._output(b, out, view, inp, ref_enc, stage_t))
+        return results
+
+    def _output(self, b, out, view, inp, ref_enc, timings) -> BackendOutput:
+        stage = "f" if "fine_match" in out else "c"
+        match = out["fine_match" if stage == "f" else "coarse_match"]
+        q_idx, r_idx = inp[f"idx_{stage}"].numpy(), ref_enc.inputs[f"idx_{stage}"].numpy()
+        inl = match["inliers"][b].cpu().numpy()
+        pairs = np.stack([np.nonzero(inl)[0], match["match_idx"][b].cpu().numpy()[inl]], axis=1).astype(np.int64)
+        T = out["T"][b].double().cpu().numpy()
+        T[3] = [0, 0, 0, 1]
+        info = {"n_coarse": self.config.n_coarse, "n_fine": self.config.n_fine if stage == "f" else 0,
+                "n_hypotheses": int(self.config.n_hypotheses),
+                "T_coarse": out["T_coarse"][b].double().cpu().numpy().tolist(),
+                "coarse_inlier_score": float(out["confidence"][b])}
+        return BackendOutput(transformation=T, query_points=view.points[q_idx],
+                             ref_points=ref_enc.view.points[r_idx], correspondences=pairs,
+                             confidence=float(out["confidence"][b]), timings=dict(timings), info=info)
+
+    def register_many(self, queries: list, ref_enc: ReferenceEncoding, seed: int = 0,
+                      batch_size: int = 8, threshold: float | None = None) -> list:
+        """Observations (or PreparedViews) of several queries against one encoded reference ->
+        list of RegistrationResult, computed in batches of ``batch_size``."""
+        from regtool.api import FITNESS_THRESHOLD_REL, evaluate_fit
+        from regtool.result import RegistrationResult
+
+        results = []
+        for start in range(0, len(queries), batch_size):
+            t0 = perf_counter()
+            views = [self._query_view(q, ref_enc.view) for q in queries[start:start + batch_size]]
+            t_pre = (perf_counter() - t0) / len(views)
+            outs = self.estimate_many(views, ref_enc, seed)
+            for view, o in zip(views, outs):
+                thr = threshold or FITNESS_THRESHOLD_REL * ref_enc.view.extent
+                fitness, rmse = evaluate_fit(view, ref_enc.view, o.transformation, thr)
+                timings = {"preprocess": t_pre, **o.timings}
+                timings["total"] = sum(timings.values())
+                results.append(RegistrationResult(
+                    transformation=o.transformation, method="cvsi", fitness=fitness, inlier_rmse=rmse,
+                    correspondences=o.correspondences, query_points=o.query_points, ref_points=o.ref_points,
+                    confidence=float(np.clip(o.confidence, 0, 1)), timings=timings,
+                    info={**o.info, "fitness_threshold": float(thr), "ref_extent": float(ref_enc.view.extent)}))
+        return results
+
+
+@register_backend("cvsi")
+class CVSIBackend(Backend):
+    """The learned coarse-to-fine CVSI registration (see the module docstring)."""
+
+    needs_image = True
+
+    @dataclass
+    class Options:
+        weights: str | None = None     # checkpoint path; None: the shipped cvsi_default.pt
+        device: str = "cpu"            # "cpu" | "cuda"
+
+    def __init__(self, options):
+        super().__init__(options)
+        self.registrar = CVSIRegistrar(options.weights, options.device)
+
+    def estimate(self, query, ref, seed: int) -> BackendOutput:
+        ref_enc = self.registrar.encode_reference(ref, seed)
+        return self.registrar.estimate_many([query], ref_enc, seed)[0]

@@ -1,0 +1,74 @@
+"""Centroid-aligned initialisation + multi-scale ICP, for small motions.
+
+1. start from the identity rotation with the query's robust centre moved onto the reference's;
+2. refine with regtool.refine (point-to-plane by default, Tukey kernel), its first level
+   searching correspondences within ``initial_distance_rel`` x the REFERENCE extent;
+3. confidence = the fraction of voxelised query points within ``fitness_distance_rel`` x extent
+   of the reference under the final pose (ICP always converges somewhere: this says how well).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from time import perf_counter
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from regtool.backends.registry import Backend, BackendFailure, BackendOutput, register_backend
+from regtool.geometry.sampling import voxel_downsample
+from regtool.geometry.se3 import make_transform, transform_points
+
+MIN_POINTS = 10
+
+
+@register_backend("icp")
+class Icp(Backend):
+    """Centroid alignment + ICP (regtool.refine)."""
+
+    @dataclass
+    class Options:
+        refine_method: str = "point_to_plane"   # any regtool.refine method
+        kernel: str = "tukey"
+        initial_distance_rel: float = 0.2  # first level's correspondence distance (x extent)
+        max_iterations: int = 50
+        fitness_distance_rel: float = 0.02
+        voxel_rel: float = 0.01            # points reported and scored
+
+        def __post_init__(self):
+            from regtool.refine import REFINE_METHODS
+
+            if self.refine_method not in REFINE_METHODS:
+                raise ValueError(f"refine_method: expected one of {list(REFINE_METHODS)}, got {self.refine_method!r}")
+            for name in ("initial_distance_rel", "fitness_distance_rel", "voxel_rel"):
+                value = getattr(self, name)
+                if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
+                    raise ValueError(f"{name}: expected a positive number, got {value!r}")
+
+    def estimate(self, query, ref, seed: int) -> BackendOutput:
+        from regtool.refine import refine_pose
+
+        opts = self.options
+        T_init = make_transform(np.eye(3), ref.centre - query.centre)
+
+        t0 = perf_counter()
+        d0 = float(opts.initial_distance_rel)
+        levels = ((0.03, d0), (0.02, d0 / 2), (0.015, d0 / 4), (0.01, 0.02))
+        T, refine_info = refine_pose(query, ref, T_init, method=opts.refine_method, levels=levels,
+                                     kernel=opts.kernel, max_iterations=int(opts.max_iterations))
+        timings = {"icp": perf_counter() - t0}
+        if refine_info.get("skipped"):
+            raise BackendFailure(f"ICP could not run: {refine_info.get('note')}")
+
+        voxel = opts.voxel_rel * ref.extent
+        query_pts = np.asarray(voxel_downsample(query.point_cloud(), voxel).points)
+        ref_pts = np.asarray(voxel_downsample(ref.point_cloud(), voxel).points)
+        if len(query_pts) < MIN_POINTS or len(ref_pts) < MIN_POINTS:
+            raise BackendFailure(f"too few points after voxelising at {voxel:.4g} m")
+        threshold = opts.fitness_distance_rel * ref.extent
+        d, j = cKDTree(ref_pts).query(transform_points(T, query_pts), distance_upper_bound=threshold)
+        inlier = np.isfinite(d)
+        corr = np.stack([np.nonzero(inlier)[0], j[inlier]], axis=1).astype(np.int64)
+        fitness = float(inlier.mean())
+        info = {"initial_translation": T_init[:3, 3].tolist(), "fitness_voxel": fitness,
+                "distance_threshold": threshold, "refine": refine_info}
+        return BackendOutput(T, query_pts, ref_pts, corr, fitness, timings, info)

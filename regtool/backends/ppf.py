@@ -1,0 +1,333 @@
+"""Point pair feature voting (Drost et al. 2010), vectorised in numpy; ``ppf_icp`` adds ICP.
+
+The reference is the model, the query is the scene. Algorithm:
+1. voxelise both clouds at ``voxel_rel`` x the REFERENCE extent, with normals (towards the camera);
+2. model table: for every ordered model point pair (m_r, m_i) the point pair feature
+   F = (|d|, angle(n_r, d), angle(n_i, d), angle(n_r, n_i)), d = m_i - m_r, quantised (distance step
+   = voxel, angle step = pi / angle_bins) and hashed to one integer key, stored with m_r's index
+   and the pair's angle alpha_m about the x axis once m_r sits at the origin with n_r along +x;
+3. voting: every ``scene_ref_step``-th scene point s_r pairs with every scene point within the
+   model's diameter; equal keys look up model pairs, each voting for (m_r, alpha_m - alpha_s) in
+   s_r's accumulator; each s_r's peaks give poses T = T_m^-1 R_x(alpha) T_s;
+4. pose clustering: poses closer than ``cluster_rotation_deg`` and ``cluster_translation_rel`` x
+   extent join the highest-voted pose's cluster; the cluster with most votes wins, its poses
+   averaged (vote-weighted).
+No Python loop runs over point pairs; the greedy clustering loops over the (few hundred) poses.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from time import perf_counter
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from regtool.backends.registry import Backend, BackendFailure, BackendOutput, register_backend
+from regtool.geometry.normals import downsample_with_normals, estimate_normals_towards_camera
+from regtool.geometry.se3 import transform_points
+
+MIN_POINTS = 10
+COARSE_ICP_LEVELS = ((0.03, 0.1),)   # ppf_icp's quick ICP of each candidate (x reference extent)
+FULL_CONFIDENCE_CLUSTER = 3   # winning cluster size (poses) at which size stops limiting confidence
+
+
+@dataclass
+class PpfOptions:
+    """Scales are fractions of the REFERENCE extent; angles in bins or degrees."""
+
+    voxel_rel: float = 0.05          # sampling and distance step (Drost: 0.05 x diameter)
+    normal_radius_rel: float = 0.04  # normals on the full cloud, radius = this x extent
+    angle_bins: int = 30             # feature angle step pi / 30 = 6 deg
+    alpha_bins: int = 30             # rotation angle step 2 pi / 30 = 12 deg
+    scene_ref_step: int = 5          # every 5th scene point is a reference point
+    peaks_per_ref: int = 3           # accumulator peaks kept per scene reference point
+    cluster_rotation_deg: float = 20.0
+    cluster_translation_rel: float = 0.1
+    fitness_distance_mult: float = 1.5   # confidence's inlier distance = this x voxel
+    max_model_points: int = 600      # model points kept (farthest-point) if voxelising leaves more
+    max_pairs_per_key: int = 40      # model pairs kept per feature key (frequent keys thinned)
+
+    def __post_init__(self):
+        for name in ("voxel_rel", "normal_radius_rel", "cluster_rotation_deg", "cluster_translation_rel",
+                     "fitness_distance_mult"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: expected a positive number, got {value!r}")
+        for name in ("angle_bins", "alpha_bins", "scene_ref_step", "peaks_per_ref", "max_model_points",
+                     "max_pairs_per_key"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}: expected a positive integer, got {getattr(self, name)!r}")
+
+
+# ---------------------------------------------------------------------------- features
+def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle in [0, pi] between (..., 3) vectors (robust atan2 form)."""
+    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
+
+
+def point_pair_features(p_r, n_r, p_i, n_i) -> np.ndarray:
+    """(P, 3) points/normals of reference and second points -> (P, 4) features
+    (distance m, angle(n_r, d), angle(n_i, d), angle(n_r, n_i)) in radians, d = p_i - p_r."""
+    d = p_i - p_r
+    return np.stack([np.linalg.norm(d, axis=1), _angle(n_r, d), _angle(n_i, d), _angle(n_r, n_i)], axis=1)
+
+
+def quantise_features(F: np.ndarray, distance_step: float, angle_bins: int) -> np.ndarray:
+    """(P, 4) features -> (P,) int64 hash keys of the quantised features."""
+    f_dist = np.floor(F[:, 0] / distance_step).astype(np.int64)
+    f_ang = np.minimum(np.floor(F[:, 1:] / (np.pi / angle_bins)).astype(np.int64), angle_bins - 1)
+    return ((f_dist * angle_bins + f_ang[:, 0]) * angle_bins + f_ang[:, 1]) * angle_bins + f_ang[:, 2]
+
+
+def local_frames(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(N, 3) points and unit normals -> (N, 4, 4) T_local_from_cam moving the point to the
+    origin and its normal onto +x (the rotation about n x e_x, Rodrigues)."""
+    n = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    axis = np.stack([np.zeros(len(n)), n[:, 2], -n[:, 1]], axis=1)     # n x e_x
+    s, c = np.linalg.norm(axis, axis=1), n[:, 0]
+    k = axis / np.maximum(s, 1e-12)[:, None]
+    Kx = np.zeros((len(n), 3, 3))
+    Kx[:, 0, 1], Kx[:, 0, 2] = -k[:, 2], k[:, 1]
+    Kx[:, 1, 0], Kx[:, 1, 2] = k[:, 2], -k[:, 0]
+    Kx[:, 2, 0], Kx[:, 2, 1] = -k[:, 1], k[:, 0]
+    R = np.eye(3) + s[:, None, None] * Kx + (1 - c)[:, None, None] * (Kx @ Kx)
+    R[c < -1 + 1e-9] = np.diag([-1.0, -1.0, 1.0])      # normal along -x: half turn about z
+    T = np.tile(np.eye(4), (len(n), 1, 1))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = -np.einsum("nij,nj->ni", R, points)
+    return T
+
+
+def pair_alpha(T_local: np.ndarray, p_i: np.ndarray) -> np.ndarray:
+    """(P, 4, 4) local frames of the reference points, (P, 3) second points -> (P,) angle alpha
+    in (-pi, pi] of the second point about +x in the local frame."""
+    q = np.einsum("pij,pj->pi", T_local[:, :3, :3], p_i) + T_local[:, :3, 3]
+    return np.arctan2(q[:, 2], q[:, 1])
+
+
+def rotation_x(alpha: np.ndarray) -> np.ndarray:
+    """(P,) angles (rad) -> (P, 4, 4) rotations about +x."""
+    c, s = np.cos(alpha), np.sin(alpha)
+    T = np.tile(np.eye(4), (len(alpha), 1, 1))
+    T[:, 1, 1], T[:, 1, 2], T[:, 2, 1], T[:, 2, 2] = c, -s, s, c
+    return T
+
+
+# ---------------------------------------------------------------------------- model and voting
+@dataclass
+class PpfModel:
+    """Hashed model table: keys sorted (P,), and per entry the model reference point index and
+    alpha_m; plus the model's points, normals, local frames and diameter (m)."""
+
+    keys: np.ndarray
+    ref_index: np.ndarray
+    alpha: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    frames: np.ndarray
+    diameter: float
+
+
+def thin_frequent_keys(sorted_keys: np.ndarray, max_per_key: int) -> np.ndarray:
+    """(P,) sorted keys -> (P,) bool keeping at most ``max_per_key`` evenly spread entries of each
+    key. Very frequent features (flat regions) match everywhere and would dominate the votes."""
+    starts = np.r_[0, np.nonzero(np.diff(sorted_keys))[0] + 1]
+    counts = np.diff(np.r_[starts, len(sorted_keys)])
+    count = np.repeat(counts, counts)
+    rank = np.arange(len(sorted_keys)) - np.repeat(starts, counts)
+    return (count <= max_per_key) | ((rank + 1) * max_per_key // count > rank * max_per_key // count)
+
+
+def build_model(points: np.ndarray, normals: np.ndarray, distance_step: float, angle_bins: int,
+                max_per_key: int) -> PpfModel:
+    """Every ordered pair (r, i), r != i, of the model points (M, 3) with unit normals (M, 3);
+    at most ``max_per_key`` pairs per hash key."""
+    M = len(points)
+    r, i = np.nonzero(~np.eye(M, dtype=bool))
+    keys = quantise_features(point_pair_features(points[r], normals[r], points[i], normals[i]),
+                             distance_step, angle_bins)
+    frames = local_frames(points, normals)
+    alpha = pair_alpha(frames[r], points[i])
+    order = np.argsort(keys, kind="stable")
+    order = order[thin_frequent_keys(keys[order], max_per_key)]
+    diameter = float(np.max(np.linalg.norm(points[r] - points[i], axis=1)))
+    return PpfModel(keys[order], r[order], alpha[order], points, normals, frames, diameter)
+
+
+def vote(model: PpfModel, scene_points, scene_normals, scene_refs: np.ndarray, distance_step: float,
+         angle_bins: int, alpha_bins: int, peaks_per_ref: int):
+    """Hough voting of the scene reference points ``scene_refs`` (R,) over (model point, alpha).
+
+    Returns (poses (R * peaks, 4, 4) T_model_from_scene, votes (R * peaks,) float)."""
+    n_scene = len(scene_points)
+    ref_local = np.repeat(np.arange(len(scene_refs)), n_scene)
+    r = scene_refs[ref_local]
+    i = np.tile(np.arange(n_scene), len(scene_refs))
+    dist = np.linalg.norm(scene_points[i] - scene_points[r], axis=1)
+    keep = (r != i) & (dist <= model.diameter)
+    ref_local, r, i = ref_local[keep], r[keep], i[keep]
+    keys = quantise_features(point_pair_features(scene_points[r], scene_normals[r], scene_points[i],
+                                                 scene_normals[i]), distance_step, angle_bins)
+    frames_scene = local_frames(scene_points[scene_refs], scene_normals[scene_refs])
+    alpha_s = pair_alpha(frames_scene[ref_local], scene_points[i])
+
+    lo = np.searchsorted(model.keys, keys, side="left")
+    counts = np.searchsorted(model.keys, keys, side="right") - lo
+    pair_of_match = np.repeat(np.arange(len(keys)), counts)
+    offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    entry = np.repeat(lo, counts) + offsets
+
+    alpha = np.mod(model.alpha[entry] - alpha_s[pair_of_match] + np.pi, 2 * np.pi)
+    alpha_bin = np.minimum((alpha / (2 * np.pi) * alpha_bins).astype(np.int64), alpha_bins - 1)
+    M, R = len(model.points), len(scene_refs)
+    cell = (ref_local[pair_of_match] * M + model.ref_index[entry]) * alpha_bins + alpha_bin
+    acc = np.bincount(cell, minlength=R * M * alpha_bins).reshape(R, M * alpha_bins).astype(np.float64)
+
+    k = min(peaks_per_ref, M * alpha_bins)
+    peak = np.argpartition(-acc, k - 1, axis=1)[:, :k]
+    votes = np.take_along_axis(acc, peak, axis=1).reshape(-1)
+    model_index, peak_alpha = np.divmod(peak.reshape(-1), alpha_bins)
+    alpha_value = (peak_alpha + 0.5) * (2 * np.pi / alpha_bins) - np.pi
+    frames_s = np.repeat(frames_scene, k, axis=0)
+    poses = np.linalg.inv(model.frames[model_index]) @ rotation_x(alpha_value) @ frames_s
+    return poses[votes > 0], votes[votes > 0]
+
+
+def cluster_poses(poses: np.ndarray, votes: np.ndarray, rotation_deg: float, translation: float,
+                  centre: np.ndarray) -> list[dict]:
+    """Greedy pose clustering: in vote order, an unclustered pose gathers every unclustered pose
+    within rotation_deg and ``translation`` m (translation compared at the scene ``centre`` (3,)).
+    Returns clusters sorted by total votes: dicts with pose (4, 4) (vote-weighted mean), votes, size."""
+    order = np.argsort(-votes, kind="stable")
+    poses, votes = poses[order], votes[order]
+    R = poses[:, :3, :3]
+    cos = (np.einsum("aij,bij->ab", R, R) - 1.0) / 2.0
+    close_rot = cos > np.cos(np.radians(rotation_deg))
+    moved_centre = np.einsum("nij,j->ni", R, centre) + poses[:, :3, 3]
+    close_trans = np.linalg.norm(moved_centre[:, None] - moved_centre[None], axis=2) < translation
+    close = close_rot & close_trans
+    free = np.ones(len(poses), dtype=bool)
+    clusters = []
+    for a in range(len(poses)):
+        if not free[a]:
+            continue
+        members = np.nonzero(close[a] & free)[0]
+        free[members] = False
+        w = votes[members]
+        U, _, Vt = np.linalg.svd(np.einsum("n,nij->ij", w, R[members]))
+        R_mean = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0]) @ Vt
+        pose = np.eye(4)
+        pose[:3, :3] = R_mean
+        # mean translation keeping the mean of the moved scene centre
+        pose[:3, 3] = (w @ moved_centre[members]) / w.sum() - R_mean @ centre
+        clusters.append({"pose": pose, "votes": float(w.sum()), "size": int(len(members))})
+    clusters.sort(key=lambda c: -c["votes"])
+    return clusters
+
+
+# ---------------------------------------------------------------------------- backends
+def ppf_cloud(view, voxel: float, normal_radius: float):
+    """PreparedView -> voxelised (points (N, 3), unit normals (N, 3)); normals estimated on the
+    full cloud towards the camera (unless it has its own), then voxel-averaged."""
+    pcd = view.point_cloud()
+    if not pcd.has_normals():
+        estimate_normals_towards_camera(pcd, normal_radius)
+    down = downsample_with_normals(pcd, voxel, normal_radius)
+    if len(down.points) < MIN_POINTS:
+        raise BackendFailure(f"only {len(down.points)} points after voxelising at {voxel:.4g} m "
+                             f"(need {MIN_POINTS}); lower voxel_rel")
+    return np.asarray(down.points), np.asarray(down.normals)
+
+
+def _fitness(T, query_points, ref_tree, threshold):
+    d, j = ref_tree.query(transform_points(T, query_points), distance_upper_bound=threshold)
+    inlier = np.isfinite(d)
+    return float(inlier.mean()), np.stack([np.nonzero(inlier)[0], j[inlier]], axis=1).astype(np.int64)
+
+
+@register_backend("ppf")
+class Ppf(Backend):
+    """Drost et al. 2010 point pair feature voting; the reference is the model."""
+
+    Options = PpfOptions
+    refine_candidates = 0   # ppf_icp refines this many best clusters
+
+    def estimate(self, query, ref, seed: int) -> BackendOutput:
+        opts = self.options
+        voxel = opts.voxel_rel * ref.extent
+        normal_radius = opts.normal_radius_rel * ref.extent
+        t0 = perf_counter()
+        ref_pts, ref_nrm = ppf_cloud(ref, voxel, normal_radius)
+        if len(ref_pts) > opts.max_model_points:
+            from regtool.geometry.sampling import farthest_point_indices
+
+            keep = farthest_point_indices(ref_pts, int(opts.max_model_points), seed)
+            ref_pts, ref_nrm = ref_pts[keep], ref_nrm[keep]
+        query_pts, query_nrm = ppf_cloud(query, voxel, normal_radius)
+        model = build_model(ref_pts, ref_nrm, voxel, int(opts.angle_bins), int(opts.max_pairs_per_key))
+        t1 = perf_counter()
+
+        scene_refs = np.arange(0, len(query_pts), int(opts.scene_ref_step))
+        poses, votes = vote(model, query_pts, query_nrm, scene_refs, voxel, int(opts.angle_bins),
+                            int(opts.alpha_bins), int(opts.peaks_per_ref))
+        if len(poses) == 0:
+            raise BackendFailure("no model pair matched any scene pair feature")
+        t2 = perf_counter()
+        clusters = cluster_poses(poses, votes, opts.cluster_rotation_deg,
+                                 opts.cluster_translation_rel * ref.extent, query_pts.mean(axis=0))
+        timings = {"model": t1 - t0, "voting": t2 - t1, "clustering": perf_counter() - t2}
+
+        threshold = opts.fitness_distance_mult * voxel
+        ref_tree = cKDTree(ref_pts)
+        best = self._choose(clusters, query, ref, query_pts, ref_tree, threshold, timings)
+        T, fitness, corr = best["pose"], best["fitness"], best["corr"]
+        confidence = fitness * min(1.0, best["size"] / FULL_CONFIDENCE_CLUSTER)
+        info = {"voxel": voxel, "model_points": int(len(ref_pts)), "model_pairs": int(len(model.keys)),
+                "scene_points": int(len(query_pts)), "scene_reference_points": int(len(scene_refs)),
+                "votes": best["votes"], "cluster_size": best["size"], "num_clusters": len(clusters),
+                "second_votes": clusters[1]["votes"] if len(clusters) > 1 else 0.0,
+                "fitness_voxel": fitness, "distance_threshold": threshold}
+        if "refine" in best:
+            info["refine"] = best["refine"]
+        return BackendOutput(T, query_pts, ref_pts, corr, confidence, timings, info)
+
+    def _choose(self, clusters, query, ref, query_pts, ref_tree, threshold, timings):
+        best = dict(clusters[0])
+        best["fitness"], best["corr"] = _fitness(best["pose"], query_pts, ref_tree, threshold)
+        return best
+
+
+@register_backend("ppf_icp")
+class PpfIcp(Ppf):
+    """PPF voting, then a coarse ICP from each of the best clusters; the best fit is refined fully."""
+
+    @dataclass
+    class Options(PpfOptions):
+        refine_candidates: int = 3
+        refine_method: str = "point_to_plane"
+
+        def __post_init__(self):
+            super().__post_init__()
+            from regtool.refine import REFINE_METHODS
+
+            if self.refine_method not in REFINE_METHODS:
+                raise ValueError(f"refine_method: expected one of {list(REFINE_METHODS)}, got {self.refine_method!r}")
+            if int(self.refine_candidates) < 1:
+                raise ValueError(f"refine_candidates: expected a positive integer, got {self.refine_candidates!r}")
+
+    def _choose(self, clusters, query, ref, query_pts, ref_tree, threshold, timings):
+        from regtool.refine import refine_pose
+
+        t0 = perf_counter()
+        method = self.options.refine_method
+        candidates = []
+        for cluster in clusters[: int(self.options.refine_candidates)]:
+            T, _ = refine_pose(query, ref, cluster["pose"], method=method, levels=COARSE_ICP_LEVELS)
+            fitness, _ = _fitness(T, query_pts, ref_tree, threshold)
+            candidates.append(dict(cluster, pose=T, fitness=fitness))
+        # the best coarse fit (earlier, more voted clusters win ties) gets the full refinement
+        best = max(candidates, key=lambda c: c["fitness"])
+        best["pose"], best["refine"] = refine_pose(query, ref, best["pose"], method=method)
+        best["fitness"], best["corr"] = _fitness(best["pose"], query_pts, ref_tree, threshold)
+        timings["refine"] = perf_counter() - t0
+        return best

@@ -1,0 +1,84 @@
+"""``regtool demo``: register the bundled sample pairs with the default model and the classical
+baselines, print a table and write overlay images. Offline, CPU, well under a minute."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from time import perf_counter
+
+import numpy as np
+
+DEFAULT_METHODS = ("cvsi", "vfm_fpfh", "fpfh_ransac", "ppf_icp")
+
+
+def sample_dir() -> Path:
+    """The repository's data_samples/ folder (rendered pairs with ground truth)."""
+    here = Path(__file__).resolve().parent
+    for cand in (here.parent / "data_samples", here / "data_samples"):
+        if (cand / "pairs.json").exists():
+            return cand
+    from regtool.errors import InputError
+
+    raise InputError("data_samples/: the sample pairs are missing (run from a regtool checkout)")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                        help="comma-separated methods (default: %(default)s)")
+    parser.add_argument("--refine", default=None, help="ICP variant applied after every method")
+    parser.add_argument("--data", default=None, help="pairs folder (default: the bundled data_samples/)")
+    parser.add_argument("--out", default="regtool_demo", help="folder for the overlay images")
+
+
+def run_demo(data=None, methods=DEFAULT_METHODS, refine=None, out="regtool_demo") -> list[dict]:
+    """Register every pair with every method; returns one row per (pair, method) and writes
+    ``out/<pair>_<method>.png`` overlays (green: ground truth, magenta: estimate)."""
+    import regtool
+    from regtool.data.pairs import load_pairs
+    from regtool.eval.bench import pose_errors
+    from regtool.eval.gallery import write_overlay
+    from regtool.eval.recalls import ar_mspd, ar_mssd
+    from regtool.geometry import invert_transform
+
+    pairs = load_pairs(data or sample_dir())
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    available = set(regtool.methods())
+    rows = []
+    for method in methods:
+        if method not in available:
+            print(f"skipping {method}: not available ({sorted(available)})")
+            continue
+        for pair in pairs:
+            t0 = perf_counter()
+            res = regtool.register(pair.query, pair.ref, method=method, refine=refine)
+            seconds = perf_counter() - t0
+            T_est = invert_transform(res.transformation) @ pair.T_ref_m2c
+            err = pose_errors(T_est, pair)
+            ar = 0.5 * (ar_mssd([err["mssd"]], [pair.diameter]) + ar_mspd([err["mspd"]], [pair.query.width]))
+            write_overlay(out / f"{pair.pair_id}_{method}.png", pair, T_est)
+            rows.append({"pair": pair.pair_id, "method": method, "re_deg": err["re_deg"],
+                         "te_mm": 1000 * err["te_m"], "ar": ar, "seconds": seconds,
+                         "confidence": res.confidence})
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    """Per-method means: rotation error (deg), translation error (mm), AR (mean of AR_MSSD and
+    AR_MSPD), median seconds per pair."""
+    lines = ["| method | pairs | rot. err (deg) | trans. err (mm) | AR (MSSD+MSPD)/2 | s/pair |",
+             "|---|---|---|---|---|---|"]
+    for method in dict.fromkeys(r["method"] for r in rows):
+        rs = [r for r in rows if r["method"] == method]
+        lines.append(f"| {method} | {len(rs)} | {np.mean([r['re_deg'] for r in rs]):.1f} | "
+                     f"{np.mean([r['te_mm'] for r in rs]):.1f} | {np.mean([r['ar'] for r in rs]):.3f} | "
+                     f"{np.median([r['seconds'] for r in rs]):.2f} |")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    rows = run_demo(args.data, methods, args.refine, args.out)
+    print(format_table(rows))
+    print(f"overlays (green: ground truth, magenta: estimate) in {Path(args.out).resolve()}")
+    return 0

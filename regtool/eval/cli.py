@@ -1,0 +1,85 @@
+"""``regtool bench``: run methods on the same pairs and write a report.
+
+    regtool bench --data DIR_or_protocol --methods cvsi,fpfh_ransac,ppf_icp [--refine icp]
+                  [--pairs N] [--seed S] [--shard K/N] --out REPORT_DIR
+    regtool bench --merge --out REPORT_DIR            # report from the shards in REPORT_DIR
+    torchrun --nproc_per_node 4 -m regtool bench ...  # each rank one shard, rank 0 merges
+
+A Slurm array runs ``--shard $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT`` per task, then one
+``--merge``. Interrupted runs resume: rerun the same command.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+from regtool.errors import InputError
+
+DEFAULT_METHODS = "cvsi,fpfh_ransac,fpfh_fgr,ppf,ppf_icp"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = __doc__.replace("``", "")
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("--data", help="a directory written by `regtool render` or a protocol name "
+                                       "(view-pairs, challenging, first-frame)")
+    parser.add_argument("--methods", default=DEFAULT_METHODS, help=f"comma-separated (default {DEFAULT_METHODS})")
+    parser.add_argument("--refine", default=None, help="refinement after every method, e.g. icp")
+    parser.add_argument("--pairs", type=int, default=None, help="evaluate the first N pairs only")
+    parser.add_argument("--seed", type=int, default=0, help="seed for pair sampling and every method")
+    parser.add_argument("--shard", default=None, help="K/N: evaluate shard K (0-based) of N and stop")
+    parser.add_argument("--merge", action="store_true", help="only build the report from the shards in --out")
+    parser.add_argument("--out", required=True, help="report directory")
+    parser.add_argument("--gallery", type=int, default=8, help="failure overlays per method (default 8)")
+    parser.add_argument("--options", default=None,
+                        help='backend options as JSON per method, e.g. \'{"ppf": {"n_points": 500}}\'')
+    parser.add_argument("--overwrite", action="store_true", help="discard earlier results of these shards")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _spec_from_args(args):
+    import regtool
+    from regtool.api import REFINE_METHODS
+    from regtool.eval.bench import BenchSpec
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if not methods:
+        raise InputError("--methods: expected at least one method name")
+    unknown = [m for m in methods if m not in regtool.methods()]
+    if unknown:
+        raise InputError(f"--methods: unknown {unknown}; available: {regtool.methods()}")
+    if args.refine is not None and args.refine not in REFINE_METHODS:
+        raise InputError(f"--refine: expected one of {list(REFINE_METHODS)}, got {args.refine!r}")
+    if args.pairs is not None and args.pairs < 1:
+        raise InputError(f"--pairs: expected a positive number, got {args.pairs}")
+    options = {}
+    if args.options:
+        try:
+            options = json.loads(args.options)
+        except json.JSONDecodeError as exc:
+            raise InputError(f"--options: not valid JSON ({exc})") from exc
+        if not isinstance(options, dict) or not all(isinstance(v, dict) for v in options.values()):
+            raise InputError('--options: expected {"method": {"option": value}}')
+    return BenchSpec(methods=methods, data=str(args.data), n_pairs=args.pairs, refine=args.refine,
+                     seed=args.seed, gallery_size=args.gallery, options=options)
+
+
+def run(args: argparse.Namespace) -> int:
+    from regtool.eval import bench
+
+    if args.merge:
+        out = bench.merge(args.out)
+        print(f"report: {out / 'report.md'}")
+        return 0
+    if not args.data:
+        raise InputError("--data: required (a rendered directory or a protocol name) unless --merge")
+    spec = _spec_from_args(args)
+    shard = bench.parse_shard(args.shard) if args.shard else None
+    out = bench.run_bench(args.data, spec, args.out, shard=shard, progress=not args.no_progress,
+                          overwrite=args.overwrite)
+    if out is not None:
+        print(f"report: {out / 'report.md'}")
+    elif shard is not None:
+        print(f"shard {shard[0]}/{shard[1]} done; when every shard is done: "
+              f"regtool bench --merge --out {args.out}")
+    return 0

@@ -1,0 +1,1 @@
+"""Torch modules: image backbone, CVSI, geometric transformer, heads, matcher, model."""

@@ -1,0 +1,154 @@
+"""Multi-scale ICP refinement of T_ref_from_query over Open3D's ICP variants.
+
+Query = source, reference = target (Open3D's order). Each level voxelises both clouds at
+``voxel_rel`` x the REFERENCE extent and searches correspondences within ``max_distance_rel`` x
+that extent; the levels go from coarse to fine. Robust kernels (Tukey, Huber) take the level's
+correspondence distance as their scale. Clouds too small for a level fall back to the finer
+resolution, and a pair that is still too small is returned unchanged with a note: Open3D is
+never handed an empty or degenerate cloud.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from regtool.errors import InputError
+from regtool.geometry.normals import NORMAL_RADIUS_REL, downsample_with_normals
+
+REFINE_METHODS = ("icp", "point_to_point", "point_to_plane", "colored_icp", "gicp")
+KERNELS = ("tukey", "huber", "none")
+MIN_REFINE_POINTS = 10
+
+
+@dataclass
+class RefineOptions:
+    """levels: (voxel_rel, max_distance_rel) pairs, fractions of the reference extent, coarse to
+    fine; kernel: "tukey" | "huber" | "none"; max_iterations per level; normal_radius_rel: normal
+    radius as a fraction of the reference extent (estimated only where the cloud has none)."""
+
+    levels: tuple = ((0.02, 0.08), (0.015, 0.04), (0.01, 0.02))
+    kernel: str = "tukey"
+    max_iterations: int = 30
+    normal_radius_rel: float = NORMAL_RADIUS_REL
+    relative_fitness: float = 1e-6
+    relative_rmse: float = 1e-6
+
+    def __post_init__(self):
+        if self.kernel not in KERNELS:
+            raise InputError(f"kernel: expected one of {list(KERNELS)}, got {self.kernel!r}")
+        levels = tuple(tuple(float(x) for x in level) for level in self.levels)
+        if not levels or any(len(lv) != 2 or not (lv[0] > 0 and lv[1] > 0) for lv in levels):
+            raise InputError(f"levels: expected (voxel_rel, max_distance_rel) pairs of positive numbers, got {self.levels!r}")
+        self.levels = levels
+        if int(self.max_iterations) < 1:
+            raise InputError(f"max_iterations: expected a positive integer, got {self.max_iterations}")
+
+
+def _kernel(name: str, scale: float):
+    from regtool._o3d import o3d
+
+    reg = o3d.pipelines.registration
+    if name == "tukey":
+        return reg.TukeyLoss(k=scale)
+    if name == "huber":
+        return reg.HuberLoss(k=scale / 3.0)
+    return reg.L2Loss()
+
+
+def _estimation(method: str, kernel):
+    from regtool._o3d import o3d
+
+    reg = o3d.pipelines.registration
+    if method in ("icp", "point_to_point"):
+        return reg.TransformationEstimationPointToPoint(False)
+    if method == "point_to_plane":
+        return reg.TransformationEstimationPointToPlane(kernel)
+    if method == "colored_icp":
+        return reg.TransformationEstimationForColoredICP(0.968, kernel)
+    return reg.TransformationEstimationForGeneralizedICP(1e-3, kernel)
+
+
+def _level_clouds(query_pcd, ref_pcd, voxel: float, radius: float):
+    """Both clouds at ``voxel`` with normals; None where a cloud has too few points even raw."""
+    pair = []
+    for pcd in (query_pcd, ref_pcd):
+        down = downsample_with_normals(pcd, voxel, radius)
+        if len(down.points) < MIN_REFINE_POINTS:
+            down = downsample_with_normals(pcd, voxel / 4.0, radius)
+        if len(down.points) < MIN_REFINE_POINTS:
+            return None
+        pair.append(down)
+    return pair
+
+
+def _is_degenerate(pcd) -> bool:
+    """True when the points span less than a plane's worth of directions (a line or a point)."""
+    pts = np.asarray(pcd.points)
+    sv = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
+    return bool(sv[0] <= 0 or sv[1] < 1e-6 * sv[0])
+
+
+def refine_pose(query_view, ref_view, T_init, method: str = "point_to_plane",
+                **options) -> tuple[np.ndarray, dict]:
+    """Refine T_init (4, 4) T_ref_from_query (``P_ref = P_query @ R.T + t``, metres).
+
+    query_view, ref_view: PreparedViews (camera frames, metres). method: "icp" /
+    "point_to_point", "point_to_plane", "colored_icp" (needs colours on both views; falls back to
+    point-to-plane with info["note"] otherwise) or "gicp". options: RefineOptions fields.
+    Returns (T (4, 4) float64, info dict with per-level and final fitness / inlier_rmse).
+    """
+    from regtool._o3d import o3d
+
+    if method not in REFINE_METHODS:
+        raise InputError(f"refine: expected one of {list(REFINE_METHODS)}, got {method!r}")
+    try:
+        opts = RefineOptions(**options)
+    except TypeError as exc:
+        raise InputError(f"refine options: {exc}") from exc
+    T = np.asarray(T_init, dtype=np.float64).copy()
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise InputError(f"T_init: expected a finite (4, 4) transform, got shape {T.shape}")
+    info = {"method": method, "kernel": opts.kernel, "levels": []}
+    if method == "colored_icp" and (query_view.colors is None or ref_view.colors is None):
+        method = "point_to_plane"
+        info["note"] = "colored_icp needs colours on both views; used point_to_plane instead"
+    extent = float(ref_view.extent)
+    radius = opts.normal_radius_rel * extent
+    query_pcd, ref_pcd = query_view.point_cloud(), ref_view.point_cloud()
+    if len(query_pcd.points) < MIN_REFINE_POINTS or len(ref_pcd.points) < MIN_REFINE_POINTS \
+            or _is_degenerate(query_pcd) or _is_degenerate(ref_pcd):
+        info["note"] = "clouds too small or degenerate for ICP; pose returned unchanged"
+        info.update(fitness=0.0, inlier_rmse=0.0, skipped=True)
+        return T, info
+
+    result = None
+    for voxel_rel, dist_rel in opts.levels:
+        clouds = _level_clouds(query_pcd, ref_pcd, voxel_rel * extent, radius)
+        if clouds is None:
+            continue
+        src, tgt = clouds
+        max_dist = dist_rel * extent
+        criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
+            opts.relative_fitness, opts.relative_rmse, int(opts.max_iterations))
+        estimation = _estimation(method, _kernel(opts.kernel, max_dist))
+        if method == "colored_icp":
+            result = o3d.pipelines.registration.registration_colored_icp(src, tgt, max_dist, T, estimation, criteria)
+        elif method == "gicp":
+            result = o3d.pipelines.registration.registration_generalized_icp(src, tgt, max_dist, T, estimation, criteria)
+        else:
+            result = o3d.pipelines.registration.registration_icp(src, tgt, max_dist, T, estimation, criteria)
+        T_level = np.asarray(result.transformation, dtype=np.float64)
+        # a level that found no correspondences leaves the pose as it was
+        if np.all(np.isfinite(T_level)) and len(result.correspondence_set) >= 3:
+            T = T_level.copy()
+        info["levels"].append({"voxel": voxel_rel * extent, "max_distance": max_dist,
+                               "fitness": float(result.fitness), "inlier_rmse": float(result.inlier_rmse),
+                               "correspondences": int(len(result.correspondence_set))})
+    if result is None:
+        info["note"] = "clouds too small at every level; pose returned unchanged"
+        info.update(fitness=0.0, inlier_rmse=0.0, skipped=True)
+        return T, info
+    info["fitness"] = info["levels"][-1]["fitness"]
+    info["inlier_rmse"] = info["levels"][-1]["inlier_rmse"]
+    return T, info

@@ -1,0 +1,96 @@
+"""Where training and validation pairs come from (a thin adapter over ``regtool.data.pairs``).
+
+Training (``training_pair_source``): stream sample ``i`` draws its protocol from
+``data.protocol_mix`` and its object from the first ``data.n_train_objects`` TRAINING objects,
+then renders the pair with ``render_pair`` (deterministic in the seed and index alone), so any
+worker, rank or resumed run renders the same pair for the same ``i``. With ``data.pool_size > 0``
+the stream cycles over that many distinct pairs (render once, reuse; see ``samples_cache``).
+A ``data.source`` directory written by ``regtool render`` is read instead (a finite set).
+
+Validation (``validation_pairs``): ``data.val_pairs_per_protocol`` pairs per protocol of
+``data.val_protocols`` from the VALIDATION objects (never used in training).
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from regtool.errors import InputError
+from regtool.train.config import DataConfig
+
+ON_THE_FLY = "on-the-fly"
+ATTEMPT_STRIDE = 16           # render index = position * ATTEMPT_STRIDE + attempt
+
+
+def _scene_config(cfg: DataConfig):
+    from regtool.data.scene import SceneConfig
+
+    return SceneConfig(width=cfg.image_width, height=cfg.image_height)
+
+
+@lru_cache(maxsize=4)
+def _cached_pair_set(path: str) -> list:
+    from regtool.data.pairs import load_pairs
+
+    return load_pairs(path)
+
+
+def _distractor_pool(n_train_objects: int, n_distractors: int) -> list:
+    from regtool.data.pairs import object_pool
+
+    # training objects after the target range: never validation objects
+    return object_pool("train", range(n_train_objects, n_train_objects + n_distractors))
+
+
+def training_pair_source(cfg: DataConfig):
+    """-> (draw_pair(position, attempt) -> Pair, finite: bool, length or None)."""
+    if cfg.source != ON_THE_FLY:
+        path = Path(cfg.source)
+        if not path.is_dir():
+            raise InputError(f"data.source: expected {ON_THE_FLY!r} or a directory written by "
+                             f"`regtool render`, got {cfg.source!r}")
+        n = len(_cached_pair_set(str(path)))
+
+        def draw_cached(position: int, attempt: int):
+            pairs = _cached_pair_set(str(path))
+            return pairs[(position + attempt) % len(pairs)]
+
+        return draw_cached, True, n
+
+    from regtool.data.objects import cached_procedural_object, object_seed
+    from regtool.data.pairs import get_protocol, render_pair
+
+    names = list(cfg.protocol_mix)
+    for name in names:
+        get_protocol(name)
+    weights = np.array([cfg.protocol_mix[n] for n in names], dtype=np.float64)
+    weights /= weights.sum()
+    scene_cfg = _scene_config(cfg)
+    state = {}
+
+    def draw(position: int, attempt: int):
+        if "distractors" not in state:
+            state["distractors"] = _distractor_pool(cfg.n_train_objects, cfg.n_distractor_objects)
+        rng = np.random.default_rng([cfg.seed, 104729, position, attempt])
+        protocol = names[int(rng.choice(len(names), p=weights))]
+        target = cached_procedural_object(object_seed("train", int(rng.integers(cfg.n_train_objects))))
+        return render_pair(position * ATTEMPT_STRIDE + attempt, protocol, [target], state["distractors"],
+                           seed=cfg.seed, scene_cfg=scene_cfg, write_meshes=False)
+
+    if cfg.pool_size > 0:
+        return (lambda position, attempt: draw(position % cfg.pool_size, attempt)), False, None
+    return draw, False, None
+
+
+def validation_pairs(cfg: DataConfig) -> list:
+    """Pairs of unseen (validation) objects, ``val_pairs_per_protocol`` per protocol."""
+    from regtool.data.pairs import generate_pairs
+
+    pairs = []
+    for protocol in cfg.val_protocols:
+        pairs.extend(generate_pairs(protocol, cfg.val_pairs_per_protocol, seed=cfg.val_seed, split="val",
+                                    n_objects=cfg.n_val_objects, n_distractor_objects=cfg.n_distractor_objects,
+                                    scene_cfg=_scene_config(cfg)))
+    return pairs

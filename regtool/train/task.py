@@ -1,0 +1,122 @@
+"""CvsiTask: the CVSI model, its losses and regtool's synthetic pairs, as the trainer's TrainTask.
+
+Training samples: ``PairSampleDataset`` turns stream sample ``i`` into one pair of the protocol
+mix (rendered on the fly, or read from a ``regtool render`` cache) and then into model inputs +
+ground truth (``regtool.train.samples.pair_sample``). Training forward: the fine stage starts
+from the ground truth perturbed by coarse-size errors (``fine_init_from_gt``) and no pose
+hypotheses are computed. Validation forward: the model alone (coarse hypotheses seed the fine
+stage), on pairs of VALIDATION objects (``regtool.data.pairs.load_pairs``).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from regtool.errors import InputError
+from regtool.losses.targets import compute_losses, fine_init_from_gt
+from regtool.models.model import build_model, save_checkpoint
+from regtool.train.config import TrainConfig
+from regtool.train.samples import collate_samples, pair_sample
+
+MAX_SAMPLE_RETRIES = 8
+
+
+class PairSampleDataset(Dataset):
+    """Stream index -> training sample dict. ``draw_pair(index, attempt)`` gives a Pair; a pair
+    whose views are unusable (too few points) is replaced by the next attempt."""
+
+    def __init__(self, draw_pair, model_config, finite: bool = False, length: int | None = None):
+        self.draw_pair = draw_pair
+        self.model_config = model_config
+        self.finite = finite
+        self._length = length
+
+    def __len__(self) -> int:
+        return self._length if self._length is not None else 2**62
+
+    def __getitem__(self, index: int) -> dict:
+        last_error = None
+        for attempt in range(MAX_SAMPLE_RETRIES):
+            try:
+                pair = self.draw_pair(int(index), attempt)
+                return pair_sample(pair, self.model_config, seed=int(np.random.randint(0, 2**31 - 1)))
+            except (InputError, RuntimeError) as exc:      # unusable render: too few points
+                last_error = exc
+        raise RuntimeError(f"training sample {index}: no usable pair in {MAX_SAMPLE_RETRIES} attempts "
+                           f"({last_error})")
+
+
+class CvsiTask:
+    """TrainTask of ``regtool.train.trainer`` for the CVSI registration model."""
+
+    def __init__(self, config: TrainConfig):
+        self.config = config
+        self.model_config = config.model
+        self._val_pairs = None
+
+    # model -----------------------------------------------------------------------------------
+    def setup(self) -> None:
+        """Build the frozen backbone (memoised per process) before the seeded model build, so
+        the initial weights do not depend on whether it was already built."""
+        from regtool.models.backbone import get_backbone
+
+        get_backbone(self.model_config.backbone, self.model_config.backbone_weights)
+
+    def build_model(self):
+        model = build_model(self.model_config)
+        self.model_config = model.config              # backbone_dim filled in
+        return model
+
+    def model_config_dict(self) -> dict:
+        return self.model_config.to_dict()
+
+    def forward(self, model, batch):
+        if model.training:
+            cfg = self.model_config
+            batch = {**batch, "T_fine_init": fine_init_from_gt(batch, cfg.fine_init_rot_deg, cfg.fine_init_trans_rel)}
+            return model(batch, compute_poses=False)
+        return model(batch, compute_poses=True, seed=0)
+
+    def compute_losses(self, outputs, batch):
+        return compute_losses(outputs, batch, self.model_config)
+
+    def export_model(self, model, path: Path) -> None:
+        save_checkpoint(path, model, train_config=self.config.to_dict())
+
+    # data ------------------------------------------------------------------------------------
+    def train_dataset(self) -> Dataset:
+        from regtool.train.data_source import training_pair_source
+
+        draw_pair, finite, length = training_pair_source(self.config.data)
+        return PairSampleDataset(draw_pair, self.model_config, finite=finite, length=length)
+
+    def collate(self, samples):
+        return collate_samples(samples)
+
+    def validation_pairs(self) -> list:
+        if self._val_pairs is None:
+            from regtool.train.data_source import validation_pairs
+
+            self._val_pairs = validation_pairs(self.config.data)
+        return self._val_pairs
+
+    def pairs_to_batch(self, pairs):
+        samples, valid = [], []
+        for i, pair in enumerate(pairs):
+            try:
+                samples.append(pair_sample(pair, self.model_config, seed=i))
+                valid.append(True)
+            except InputError:
+                valid.append(False)
+        if not samples:
+            return None
+        batch = collate_samples(samples)
+        batch["_valid"] = valid
+        return batch
+
+    def predicted_poses(self, outputs, batch) -> list:
+        poses = iter(outputs["T"].detach().double().cpu().numpy())
+        return [next(poses) if ok else None for ok in batch["_valid"]]

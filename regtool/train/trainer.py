@@ -1,0 +1,406 @@
+"""Trainer: one ``step()`` for training and validation, exact resume, torch DDP via torchrun.
+
+What is trained and on which data comes from a task object (``TrainTask``; the CVSI one is
+``regtool.train.task.CvsiTask``), so the loop itself is model-agnostic::
+
+    trainer = Trainer(config)                # task defaults to CvsiTask(config)
+    summary = trainer.fit(resume=True)       # continues out/ckpt_last.pt when it exists
+
+Determinism: training sample ``i`` of the stream is rendered from a seed derived from
+``(data.seed, i)`` only (``StreamDataset``), rank ``r`` of ``W`` takes stream samples
+``(step * W + r) * B ... + B - 1`` (``StreamSampler``), and checkpoints hold every generator
+state, so N straight steps and k steps + resume + N - k steps give the same weights.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Protocol
+
+import numpy as np
+import torch
+import torch.nn as nn
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from regtool.train import checkpoints as ckpt
+from regtool.train.config import TrainConfig
+from regtool.train.distributed import (DistInfo, all_gather_objects, all_reduce_mean, barrier,
+                                       init_distributed)
+from regtool.train.logs import CsvLog, TensorBoardLog, plot_curves
+from regtool.train.validation import pair_errors, summarize
+
+
+class TrainTask(Protocol):
+    """What the trainer needs from a model + data combination (optional: ``setup()``, called
+    before the seeded ``build_model``; ``export_model(model, path)`` at the end of training)."""
+
+    def build_model(self) -> nn.Module: ...
+    def model_config_dict(self) -> dict: ...
+    def train_dataset(self) -> Dataset: ...                        # __getitem__(i): one sample
+    def collate(self, samples: list) -> Any: ...
+    def forward(self, model: nn.Module, batch) -> Any: ...         # model outputs
+    def compute_losses(self, outputs, batch) -> dict[str, torch.Tensor]: ...   # "total" included
+    def validation_pairs(self) -> list: ...                        # Pair-like ground truth
+    def pairs_to_batch(self, pairs: list) -> Any: ...                # None: no usable pair
+    def predicted_poses(self, outputs, batch) -> list: ...         # (4, 4) T_ref_from_query or None
+
+
+# ---------------------------------------------------------------------------------------------
+# the training stream
+
+def sample_seed(base_seed: int, index: int) -> int:
+    """A 63-bit seed for stream sample ``index`` (independent of worker, rank and resume)."""
+    high, low = np.random.SeedSequence([int(base_seed) % 2**32, int(index)]).generate_state(2, np.uint32)
+    return ((int(high) << 32) | int(low)) % (2**63 - 1)
+
+
+@contextlib.contextmanager
+def isolated_rng(seed: int):
+    """Seed python/numpy/torch (CPU) for the block, then restore the previous generator states."""
+    saved = (random.getstate(), np.random.get_state(), torch.get_rng_state())
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    try:
+        yield
+    finally:
+        random.setstate(saved[0])
+        np.random.set_state(saved[1])
+        torch.set_rng_state(saved[2])
+
+
+class StreamDataset(Dataset):
+    """Stream position ``i`` -> sample of ``base``, rendered under the seed ``sample_seed(seed, i)``.
+
+    A finite ``base`` (a rendered cache, ``finite=True``) is walked in a fresh permutation per
+    epoch; an on-the-fly ``base`` is indexed by the position itself.
+    """
+
+    def __init__(self, base: Dataset, seed: int, finite: bool = False):
+        self.base = base
+        self.seed = int(seed)
+        self.finite = finite
+        if finite and len(base) == 0:
+            from regtool.errors import InputError
+            raise InputError("data: the training set is empty")
+
+    def __len__(self) -> int:
+        return 2**62
+
+    def base_index(self, position: int) -> int:
+        if not self.finite:
+            return position
+        n = len(self.base)
+        epoch, offset = divmod(position, n)
+        return int(np.random.default_rng([self.seed, epoch]).permutation(n)[offset])
+
+    def __getitem__(self, position: int):
+        with isolated_rng(sample_seed(self.seed, position)):
+            return self.base[self.base_index(position)]
+
+
+class StreamSampler(Sampler):
+    """Endless stream positions of one rank, from optimisation step ``start_step`` on."""
+
+    def __init__(self, batch_size: int, rank: int = 0, world_size: int = 1, start_step: int = 0):
+        self.batch_size, self.rank, self.world_size, self.start_step = batch_size, rank, world_size, start_step
+
+    def __iter__(self) -> Iterator[int]:
+        step = self.start_step
+        while True:
+            first = (step * self.world_size + self.rank) * self.batch_size
+            yield from range(first, first + self.batch_size)
+            step += 1
+
+    def __len__(self) -> int:
+        return 2**62
+
+
+# ---------------------------------------------------------------------------------------------
+# optimisation
+
+def lr_factor(step: int, warmup_steps: int, max_steps: int, min_ratio: float) -> float:
+    """Linear warm-up to 1 over ``warmup_steps``, then cosine to ``min_ratio`` at ``max_steps``."""
+    if warmup_steps > 0 and step < warmup_steps:
+        return (step + 1) / warmup_steps
+    span = max(1, max_steps - warmup_steps)
+    progress = min(1.0, (step - warmup_steps) / span)
+    return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def move_to_device(value, device: torch.device):
+    """Tensors inside nested dicts/lists/tuples moved to ``device``; other values untouched."""
+    if torch.is_tensor(value):
+        return value.to(device, non_blocking=True)
+    if isinstance(value, dict):
+        return {k: move_to_device(v, device) for k, v in value.items()}
+    if isinstance(value, (list, tuple)) and not hasattr(value, "_fields"):
+        return type(value)(move_to_device(v, device) for v in value)
+    return value
+
+
+@dataclass
+class StepResult:
+    losses: dict[str, float]
+    outputs: Any = None
+    grad_norm: float | None = None
+    extras: dict = field(default_factory=dict)
+
+
+class Trainer:
+    def __init__(self, config: TrainConfig, task: TrainTask | None = None, dist_info: DistInfo | None = None,
+                 progress: bool = True):
+        self.config = config
+        self.dist = dist_info or init_distributed(config.device)
+        if config.num_threads > 0:
+            torch.set_num_threads(config.num_threads)
+        self.out_dir = Path(config.out)
+        self.progress = progress
+        if task is None:
+            from regtool.train.task import CvsiTask
+            task = CvsiTask(config)
+        self.task = task
+
+        setup = getattr(task, "setup", None)
+        if setup is not None:        # frozen parts first: building them may draw random numbers
+            setup()
+        ckpt.seed_everything(config.seed)                    # identical initial weights on every rank
+        model = task.build_model().to(self.dist.device)
+        self.model = model
+        self.ddp_model: nn.Module = model
+        if self.dist.is_distributed:
+            self.ddp_model = nn.parallel.DistributedDataParallel(
+                model, device_ids=[self.dist.device.index] if self.dist.device.type == "cuda" else None,
+                find_unused_parameters=config.ddp_find_unused_parameters)
+        params = [p for p in model.parameters() if p.requires_grad]
+        opt = config.optim
+        self.optimizer = torch.optim.Adam(params, lr=opt.lr, betas=tuple(opt.betas), weight_decay=opt.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda s: lr_factor(s, opt.warmup_steps, config.max_steps, opt.min_lr_ratio))
+        self.amp_dtype = {"off": None, "bf16": torch.bfloat16, "fp16": torch.float16}[config.amp]
+        self.scaler = torch.amp.GradScaler("cuda") if (config.amp == "fp16" and self.dist.device.type == "cuda") else None
+        self.step_count = 0
+        self.best: dict | None = None
+        self.last_metrics: dict = {}
+        ckpt.seed_everything(config.seed + 7919 * (self.dist.rank + 1))   # per-rank stochasticity
+
+    # -----------------------------------------------------------------------------------------
+    def step(self, batch, train: bool = True) -> StepResult:
+        """One forward pass + losses; with ``train`` also backward, clipping and an optimiser step.
+
+        Validation calls it with ``train=False``: eval mode, no gradients, same forward and losses.
+        """
+        model = self.ddp_model if train else self.model
+        model.train(train)
+        batch = move_to_device(batch, self.dist.device)
+        autocast = torch.autocast(self.dist.device.type, dtype=self.amp_dtype, enabled=self.amp_dtype is not None)
+        with torch.set_grad_enabled(train), autocast:
+            outputs = self.task.forward(model, batch)
+            losses = self.task.compute_losses(outputs, batch)
+        total = losses["total"]
+        grad_norm = None
+        if train:
+            self.optimizer.zero_grad(set_to_none=True)
+            if self.scaler is not None:
+                self.scaler.scale(total).backward()
+                self.scaler.unscale_(self.optimizer)
+            else:
+                total.backward()
+            params = [p for p in self.model.parameters() if p.requires_grad]
+            if self.config.optim.grad_clip_norm > 0:
+                grad_norm = float(torch.nn.utils.clip_grad_norm_(params, self.config.optim.grad_clip_norm))
+            if self.scaler is not None:
+                self.scaler.step(self.optimizer)
+                self.scaler.update()
+            else:
+                self.optimizer.step()
+            self.scheduler.step()
+            self.step_count += 1
+        values = {k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()}
+        return StepResult(losses=values, outputs=outputs, grad_norm=grad_norm)
+
+    # -----------------------------------------------------------------------------------------
+    def train_loader(self) -> DataLoader:
+        cfg = self.config
+        base = self.task.train_dataset()
+        finite = bool(getattr(base, "finite", False))
+        dataset = StreamDataset(base, seed=cfg.data.seed, finite=finite)
+        sampler = StreamSampler(cfg.optim.batch_size, self.dist.rank, self.dist.world_size, self.step_count)
+        workers = cfg.data.num_workers
+        return DataLoader(
+            dataset, batch_size=cfg.optim.batch_size, sampler=sampler, collate_fn=self.task.collate,
+            num_workers=workers, prefetch_factor=cfg.data.prefetch_factor if workers > 0 else None,
+            persistent_workers=False, pin_memory=self.dist.device.type == "cuda",
+            worker_init_fn=_worker_init if workers > 0 else None,
+            # the loader's own generator: making its iterator never draws from the global stream
+            generator=torch.Generator().manual_seed(cfg.data.seed + self.dist.rank))
+
+    def validate(self) -> dict[str, float]:
+        """Validation on the task's pairs of unseen objects: losses and pose recalls, all ranks."""
+        pairs = self.task.validation_pairs()
+        mine = pairs[self.dist.rank::self.dist.world_size]
+        batch_size = self.config.optim.batch_size
+        rows, loss_sums, n_batches = [], {}, 0
+        with isolated_rng(self.config.data.val_seed):
+            for i in range(0, len(mine), batch_size):
+                chunk = mine[i:i + batch_size]
+                batch = self.task.pairs_to_batch(chunk)
+                if batch is None:                   # no usable view in the chunk: all failures
+                    rows.extend(pair_errors(None, pair) for pair in chunk)
+                    continue
+                result = self.step(batch, train=False)
+                for k, v in result.losses.items():
+                    loss_sums[k] = loss_sums.get(k, 0.0) + v
+                n_batches += 1
+                poses = self.task.predicted_poses(result.outputs, batch)
+                rows.extend(pair_errors(T, pair) for T, pair in zip(poses, chunk))
+        all_rows = [r for part in all_gather_objects(rows, self.dist) for r in part]
+        metrics = summarize(all_rows)
+        keys = sorted(all_gather_objects(sorted(loss_sums), self.dist)[0])
+        mean_losses = {f"loss_{k}": loss_sums.get(k, 0.0) / max(1, n_batches) for k in keys}
+        metrics.update(all_reduce_mean(mean_losses, self.dist))
+        return metrics
+
+    # -----------------------------------------------------------------------------------------
+    def state_payload(self) -> dict:
+        """Checkpoint payload; collective (every rank must call it: RNG states are gathered)."""
+        rng_states = all_gather_objects(ckpt.capture_rng_state(), self.dist)
+        return {
+            "model_config": self.task.model_config_dict(),
+            "model": self.model.state_dict(),
+            "train_config": self.config.to_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict() if self.scaler is not None else None,
+            "step": self.step_count,
+            "rng": rng_states,
+            "data": {"seed": self.config.data.seed, "world_size": self.dist.world_size,
+                     "batch_size": self.config.optim.batch_size,
+                     "samples_per_rank": self.step_count * self.config.optim.batch_size},
+            "best": self.best,
+            "metrics": self.last_metrics,
+        }
+
+    def save(self, name: str = ckpt.LAST_NAME) -> Path | None:
+        payload = self.state_payload()
+        path = None
+        if self.dist.is_main:
+            path = ckpt.save_checkpoint(self.out_dir / name, payload)
+        barrier(self.dist)
+        return path
+
+    def load(self, path: str | Path) -> None:
+        payload = ckpt.load_checkpoint(path)
+        self.model.load_state_dict(payload["model"])
+        self.optimizer.load_state_dict(payload["optimizer"])
+        self.scheduler.load_state_dict(payload["scheduler"])
+        if self.scaler is not None and payload.get("scaler"):
+            self.scaler.load_state_dict(payload["scaler"])
+        self.step_count = int(payload["step"])
+        self.best = payload.get("best")
+        self.last_metrics = payload.get("metrics") or {}
+        rng = payload["rng"]
+        if len(rng) == self.dist.world_size:
+            ckpt.restore_rng_state(rng[self.dist.rank])
+        else:   # a different number of ranks: the stream stays exact, model-side noise re-seeded
+            ckpt.seed_everything(self.config.seed + 7919 * (self.dist.rank + 1) + self.step_count)
+
+    # -----------------------------------------------------------------------------------------
+    def fit(self, resume: str | Path | bool | None = None, stop_at_step: int | None = None) -> dict:
+        """Train to ``config.max_steps`` (or stop early at ``stop_at_step`` of the same schedule,
+        with a checkpoint); returns {"step", "best", "metrics", "wall_s", "out"}."""
+        cfg = self.config
+        end = cfg.max_steps if stop_at_step is None else min(cfg.max_steps, int(stop_at_step))
+        main = self.dist.is_main
+        if main:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            (self.out_dir / "config.yaml").write_text(cfg.to_yaml())
+        start_path = ckpt.resume_path(self.out_dir, resume)
+        if start_path is not None:
+            self.load(start_path)
+        train_log = CsvLog(self.out_dir / "train_log.csv", resume_step=self.step_count) if main else None
+        val_log = CsvLog(self.out_dir / "val_log.csv", resume_step=self.step_count) if main else None
+        tb = TensorBoardLog(self.out_dir / "tensorboard") if main else None
+        t0 = time.perf_counter()
+        bar = _progress_bar(cfg.max_steps, self.step_count, enabled=main and self.progress, desc=cfg.name)
+        batches = iter(self.train_loader()) if self.step_count < end else iter(())
+        window: dict[str, list[float]] = {}
+        try:
+            for batch in batches:
+                if self.step_count >= end:
+                    break
+                lr = self.optimizer.param_groups[0]["lr"]
+                result = self.step(batch, train=True)
+                for k, v in result.losses.items():
+                    window.setdefault(k, []).append(v)
+                if result.grad_norm is not None:
+                    window.setdefault("grad_norm", []).append(result.grad_norm)
+                step = self.step_count
+                if step % cfg.log_every == 0 or step == end:
+                    means = all_reduce_mean({k: float(np.mean(v)) for k, v in window.items()}, self.dist)
+                    window = {}
+                    if main:
+                        row = {"step": step, "wall_s": round(time.perf_counter() - t0, 3), "lr": lr, **means}
+                        train_log.append(row)
+                        tb.scalars("train", {"lr": lr, **means}, step)
+                        bar.set_postfix(loss=f"{means.get('total', float('nan')):.4f}", lr=f"{lr:.2e}")
+                if cfg.val_every and (step % cfg.val_every == 0 or step == cfg.max_steps):
+                    self._validate_and_keep_best(step, val_log, tb)
+                if step % cfg.ckpt_every == 0 or step == end:
+                    self.save(ckpt.LAST_NAME)
+                    if main and cfg.plot:
+                        plot_curves(train_log, val_log, self.out_dir / "curves.png", title=cfg.name)
+                bar.update(1)
+                if step >= end:
+                    break
+        finally:
+            bar.close()
+            if tb is not None:
+                tb.close()
+            _shutdown_loader(batches)
+        if main and cfg.plot and train_log.rows:
+            plot_curves(train_log, val_log, self.out_dir / "curves.png", title=cfg.name)
+        if main and self.step_count >= cfg.max_steps:
+            self.task_export_final()
+        barrier(self.dist)
+        return {"step": self.step_count, "best": self.best, "metrics": self.last_metrics,
+                "wall_s": time.perf_counter() - t0, "out": str(self.out_dir)}
+
+    def _validate_and_keep_best(self, step: int, val_log: CsvLog | None, tb: TensorBoardLog | None) -> None:
+        metrics = self.validate()
+        self.last_metrics = metrics
+        if self.dist.is_main:
+            val_log.append({"step": step, **metrics})
+            tb.scalars("val", metrics, step)
+        value = metrics.get(self.config.best_metric)
+        if value is not None and math.isfinite(value) and (self.best is None or value > self.best["value"]):
+            self.best = {"metric": self.config.best_metric, "value": float(value), "step": step}
+            self.save(ckpt.BEST_NAME)
+
+    def task_export_final(self) -> None:
+        """Let the task write an inference checkpoint (e.g. ``model_final.pt``) next to the logs."""
+        export = getattr(self.task, "export_model", None)
+        if export is not None:
+            export(self.model, self.out_dir / "model_final.pt")
+
+
+def _worker_init(worker_id: int) -> None:
+    torch.set_num_threads(1)
+
+
+def _progress_bar(total: int, initial: int, enabled: bool, desc: str):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, disable=not enabled, desc=f"train {desc}", unit="step",
+                dynamic_ncols=True)
+
+
+def _shutdown_loader(iterator) -> None:
+    """Stop the workers of an endless DataLoader iterator now rather than at garbage collection."""
+    shutdown = getattr(iterator, "_shutdown_workers", None)
+    if shutdown is not None:
+        shutdown()

@@ -1,0 +1,143 @@
+"""Renderer: depth against analytic geometry, masks against projected geometry, texture lookup."""
+import numpy as np
+import pytest
+
+from regtool._o3d import o3d
+from regtool.data.asset import MeshAsset
+from regtool.data.objects import procedural_object
+from regtool.data.render import Lighting, Plane, SceneObject, render_depth, render_scene
+from regtool.geometry import make_transform, random_rotation, transform_points
+from regtool.preprocess import backproject
+
+K = np.array([[500.0, 0, 159.5], [0, 500.0, 119.5], [0, 0, 1]])
+W, H = 320, 240
+
+
+def _rays(K, W, H):
+    v, u = np.mgrid[0:H, 0:W]
+    return np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
+
+
+def _tilted_square(normal, offset, half=2.0):
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    e1 = np.cross(n, [1.0, 0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    c = n * offset
+    verts = np.array([c + half * (a * e1 + b * e2) for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+    return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts),
+                                     o3d.utility.Vector3iVector(np.array([[0, 1, 2], [0, 2, 3]])))
+
+
+def test_plane_depth_equals_analytic_ray_plane_intersection():
+    normal, offset = np.array([0.2, -0.3, -1.0]) / np.linalg.norm([0.2, -0.3, -1.0]), -0.7
+    depth = render_depth(_tilted_square(normal, offset), np.eye(4), K, W, H)
+    expected = offset / (_rays(K, W, H) @ normal)  # n . (z d) = offset, d = (x, y, 1)
+    assert depth.shape == (H, W) and depth.dtype == np.float32
+    assert (depth > 0).all()
+    np.testing.assert_allclose(depth, expected, atol=1e-5)
+
+
+def test_sphere_depth_equals_analytic_and_silhouette_matches():
+    r, c = 0.05, np.array([0.01, -0.02, 0.5])
+    mesh = o3d.geometry.TriangleMesh.create_sphere(r, resolution=120)
+    depth = render_depth(mesh, make_transform(np.eye(3), c), K, W, H)
+    d = _rays(K, W, H)
+    dc, dd = d @ c, (d * d).sum(-1)
+    disc = dc ** 2 - dd * (c @ c - r * r)
+    inside = disc > 0
+    z = np.where(inside, (dc - np.sqrt(np.clip(disc, 0, None))) / dd, 0)
+    # away from grazing rays the inscribed tessellation is at most ~r(1 - cos(pi/120)) behind
+    frontal = disc > (0.3 * r) ** 2 * dd
+    err = depth[frontal] - z[frontal]
+    assert frontal.sum() > 500
+    assert err.min() > -1e-6 and err.max() < 2e-4
+    # silhouette: rendered and analytic masks differ only on a one-pixel ring
+    from scipy.ndimage import binary_dilation, binary_erosion
+
+    hit = depth > 0
+    ring = binary_dilation(inside) & ~binary_erosion(inside)
+    assert not np.any((hit ^ inside) & ~ring)
+
+
+def test_render_depth_is_zero_where_nothing_is_hit():
+    mesh = o3d.geometry.TriangleMesh.create_box(0.02, 0.02, 0.02)
+    depth = render_depth(mesh, make_transform(np.eye(3), [0, 0, -1.0]), K, W, H)  # behind the camera
+    assert depth.shape == (H, W) and not depth.any()
+
+
+def _scene(seed=3, with_occluder=True):
+    rng = np.random.default_rng(seed)
+    target = procedural_object(11, detect_symmetry=False)
+    T = make_transform(random_rotation(rng), [0.0, 0.0, 0.45])
+    objects = [SceneObject(target, T)]
+    if with_occluder:
+        box = o3d.geometry.TriangleMesh.create_box(0.03, 0.03, 0.03)
+        occ = MeshAsset("occ", np.asarray(box.vertices) - 0.015, np.asarray(box.triangles))
+        objects.append(SceneObject(occ, make_transform(np.eye(3), [0.01, 0.0, 0.3])))
+    plane = Plane(normal=np.array([0, -0.5, -0.866]), offset=-0.6)
+    return objects, plane, render_scene(objects, K, W, H, plane=plane, target=0)
+
+
+def test_backprojected_target_pixels_lie_on_the_mesh_surface():
+    objects, _, view = _scene()
+    target = objects[0]
+    pts_cam, _ = backproject(view.depth_m.astype(np.float64), K, view.mask_visib)
+    pts_model = transform_points(np.linalg.inv(target.T_m2c), pts_cam)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(target.asset.vertices.astype(np.float32)),
+                        o3d.core.Tensor(target.asset.triangles.astype(np.uint32)))
+    dist = scene.compute_distance(o3d.core.Tensor(pts_model.astype(np.float32))).numpy()
+    assert len(dist) > 200
+    assert dist.max() < 1e-4  # sub-millimetre (float32 ray parameter)
+
+
+def test_masks_agree_with_projected_geometry():
+    objects, _, view = _scene()
+    alone = render_depth(objects[0].asset, objects[0].T_m2c, K, W, H)
+    np.testing.assert_array_equal(view.mask_amodal, alone > 0)
+    assert np.all(view.mask_amodal[view.mask_visib])
+    np.testing.assert_allclose(view.depth_m[view.mask_visib], alone[view.mask_visib], atol=1e-6)
+    hidden = view.mask_amodal & ~view.mask_visib
+    assert hidden.sum() > 20, "the occluder should hide part of the target"
+    assert np.all(view.depth_m[hidden] < alone[hidden])
+    assert view.visib_fract == pytest.approx(view.mask_visib.sum() / view.mask_amodal.sum())
+    # every projected vertex of the target falls inside the (1-px dilated) amodal mask
+    from scipy.ndimage import binary_dilation
+
+    vc = objects[0].asset.transformed_vertices(objects[0].T_m2c)
+    uv = np.round(vc[:, :2] / vc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]).astype(int)
+    ok = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    assert binary_dilation(view.mask_amodal, iterations=1)[uv[ok, 1], uv[ok, 0]].all()
+
+
+def test_plane_pixels_outside_objects_have_analytic_depth():
+    _, plane, view = _scene()
+    expected = plane.offset / (_rays(K, W, H) @ plane.normal)
+    bg = view.labels == -1
+    assert bg.sum() > 1000
+    np.testing.assert_allclose(view.depth_m[bg], expected[bg], rtol=1e-5)
+
+
+def test_texture_lookup_uses_barycentric_uvs_obj_convention():
+    # a square facing the camera, u along +x; texture: left half red, right half blue,
+    # top rows (v near 1) green-tinted: checks both axes of the UV convention
+    verts = np.array([[-0.1, -0.1, 0], [0.1, -0.1, 0], [0.1, 0.1, 0], [-0.1, 0.1, 0]])
+    tris = np.array([[0, 1, 2], [0, 2, 3]])
+    uv_v = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], float)  # image y down = model +y -> v decreases
+    tex = np.zeros((64, 64, 3), np.float32)
+    tex[:, :32, 0] = 1.0
+    tex[:, 32:, 2] = 1.0
+    tex[:16, :, 1] = 1.0  # top rows of the image = v close to 1
+    asset = MeshAsset("quad", verts, tris, mode="texture", triangle_uvs=uv_v[tris].astype(np.float32), texture=tex)
+    light = Lighting(ambient=1.0, directions=np.array([[0, 0, 1.0]]), intensities=np.array([0.0]), specular=0.0)
+    view = render_scene([SceneObject(asset, make_transform(np.eye(3), [0, 0, 0.5]))], K, W, H, lighting=light)
+    rgb = view.rgb.astype(int)
+    # model x = -0.05 -> u = 0.25 (red); model y = -0.08 -> image top -> v = 0.9 (green)
+    col_left = int(round(K[0, 2] - 0.05 / 0.5 * K[0, 0]))
+    col_right = int(round(K[0, 2] + 0.05 / 0.5 * K[0, 0]))
+    row_top = int(round(K[1, 2] - 0.08 / 0.5 * K[1, 1]))
+    row_mid = int(round(K[1, 2]))
+    assert tuple(rgb[row_mid, col_left]) == (255, 0, 0)
+    assert tuple(rgb[row_mid, col_right]) == (0, 0, 255)
+    assert tuple(rgb[row_top, col_left]) == (255, 255, 0)

@@ -1,0 +1,113 @@
+"""Backend "cvsi" behind regtool.register, with a randomly initialised tiny checkpoint."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import regtool
+from regtool.backends import cvsi as cvsi_backend
+from regtool.backends.cvsi import CVSIRegistrar
+from regtool.geometry.se3 import make_transform, random_rotation
+from regtool.models.config import ModelConfig
+from regtool.models.model import build_model, save_checkpoint
+from tests._model_fixtures import one_thread  # noqa: F401 (fixture)
+from tests.conftest import make_box_depth
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+STAGES = ("backbone", "cvsi", "decoder", "hypotheses", "fine", "total")
+
+
+@pytest.fixture(scope="module")
+def tiny_weights(tmp_path_factory):
+    torch.manual_seed(0)
+    return str(save_checkpoint(tmp_path_factory.mktemp("cvsi") / "tiny.pt", build_model("tiny")))
+
+
+def _box_obs(T_m2c, seed):
+    depth, mask, K = make_box_depth(T_m2c)
+    rgb = np.random.default_rng(seed).integers(0, 255, depth.shape + (3,), dtype=np.uint8)
+    return regtool.Observation(rgb=rgb, depth=depth.astype(np.float32), K=K, mask=mask, depth_scale=1.0)
+
+
+@pytest.fixture(scope="module")
+def box_pair():
+    rng = np.random.default_rng(0)
+    T_q = make_transform(random_rotation(rng, 30, 20), [0.0, 0.0, 0.6])
+    T_r = make_transform(random_rotation(rng, 30, 20), [0.01, 0.0, 0.62])
+    from regtool.data.pairs import Pair
+
+    return Pair("box", _box_obs(T_q, 1), _box_obs(T_r, 2), T_q, T_r, "box", rng.normal(size=(50, 3)) * 0.03,
+                0.1, np.eye(4)[None], None, "view-pairs", 30.0, query_visib_mask=None)
+
+
+def test_register_cvsi_returns_a_rigid_pose_with_stage_timings(tiny_weights, box_pair):
+    res = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights)
+    T = res.transformation
+    assert T.shape == (4, 4) and np.all(np.isfinite(T))
+    assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-5) and np.linalg.det(T[:3, :3]) > 0
+    assert 0.0 <= res.confidence <= 1.0 and res.method == "cvsi"
+    assert all(k in res.timings for k in STAGES)
+    if len(res.correspondences):
+        assert res.correspondences[:, 0].max() < len(res.query_points)
+        assert res.correspondences[:, 1].max() < len(res.ref_points)
+
+
+def test_output_ignores_every_ground_truth_field(tiny_weights, box_pair):
+    first = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, seed=3)
+    changed = dataclasses.replace(
+        box_pair, T_query_m2c=np.eye(4), T_ref_m2c=make_transform(np.eye(3), [1, 2, 3]),
+        model_points=np.zeros((5, 3)), diameter=9.0, symmetries=np.stack([np.eye(4)] * 3),
+        rotation_deg=0.0, query_visib_mask=np.zeros(box_pair.query.depth.shape, bool), obj_id="other")
+    second = regtool.register(changed.query, changed.ref, method="cvsi", weights=tiny_weights, seed=3)
+    assert np.array_equal(first.transformation, second.transformation)
+    assert first.confidence == second.confidence
+
+
+def test_model_inference_does_not_read_ground_truth_fields():
+    from tests._model_fixtures import synthetic_pair_batch
+
+    torch.manual_seed(0)
+    cfg = ModelConfig.preset("tiny")
+    model = build_model(cfg).eval()
+    batch = synthetic_pair_batch(cfg)
+    inputs_only = {k: v for k, v in batch.items() if k.startswith(("tokens", "pts", "uv"))}
+    garbage = dict(inputs_only, T_ref_from_query=torch.eye(4)[None] * 5, rac_centre=torch.ones(1, 3),
+                   rac_scale=torch.ones(1), visible_c_q=torch.zeros(1, cfg.n_coarse, dtype=torch.bool),
+                   T_ref_from_query_sym=torch.zeros(1, 2, 4, 4))
+    with torch.inference_mode():
+        a, b = model(inputs_only, seed=1), model(garbage, seed=1)
+    assert torch.equal(a["T"], b["T"]) and torch.equal(a["confidence"], b["confidence"])
+
+
+def test_same_seed_gives_the_same_result(tiny_weights, box_pair):
+    a = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, seed=5)
+    b = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, seed=5)
+    assert np.array_equal(a.transformation, b.transformation)
+
+
+def test_reference_encoding_is_reused_and_batched_queries_match_single_ones(tiny_weights, box_pair):
+    reg = CVSIRegistrar(tiny_weights)
+    ref_enc = reg.encode_reference(box_pair.ref)
+    queries = [box_pair.query, box_pair.ref, box_pair.query]
+    batched = reg.register_many(queries, ref_enc, batch_size=3)
+    single = [reg.register_many([q], ref_enc)[0] for q in queries]
+    assert len(batched) == 3
+    for a, b in zip(batched, single):
+        assert np.allclose(a.transformation, b.transformation, atol=1e-4)
+    via_api = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights)
+    assert np.allclose(via_api.transformation, single[0].transformation, atol=1e-4)
+
+
+def test_missing_weights_is_an_input_error_naming_the_option(monkeypatch, box_pair, tmp_path):
+    monkeypatch.setattr(cvsi_backend, "DEFAULT_WEIGHTS", tmp_path / "absent.pt")
+    with pytest.raises(regtool.InputError, match="weights=PATH"):
+        regtool.register(box_pair.query, box_pair.ref, method="cvsi")
+    with pytest.raises(regtool.InputError, match="does not exist"):
+        regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=str(tmp_path / "x.pt"))
+
+
+def test_bad_device_is_an_input_error(tiny_weights, box_pair):
+    with pytest.raises(regtool.InputError, match="device"):
+        regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, device="tpu")

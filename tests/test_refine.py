@@ -1,0 +1,147 @@
+"""ICP refinement (regtool.refine.refine_pose): every variant converges from a perturbed pose,
+robust kernels survive outliers, real sensor data converges, bad inputs never crash."""
+import numpy as np
+import pytest
+
+import regtool
+from regtool.errors import InputError
+from regtool.geometry.se3 import make_transform, random_rotation, transform_points
+from regtool.preprocess import prepare_view, view_from_point_cloud
+from regtool.refine import REFINE_METHODS, refine_pose
+from tests._classical_shapes import asymmetric_mesh, cloud, moved_pair, pose_errors, rotation_about, texture_colors
+
+
+def _pair(rng, angle_deg=10.0, shift=0.01, outlier_frac=0.05):
+    mesh = asymmetric_mesh()
+    T = make_transform(random_rotation(rng, angle_deg, angle_deg), rng.normal(size=3) * shift / np.sqrt(3))
+    q, r = moved_pair(mesh, T, rng, n=1500, outlier_frac=outlier_frac)
+    return view_from_point_cloud(q, "query"), view_from_point_cloud(r, "ref"), T
+
+
+def _colour(view, T_to_model):
+    view.colors = texture_colors(transform_points(T_to_model, view.points))
+    return view
+
+
+@pytest.mark.parametrize("method", REFINE_METHODS)
+def test_every_icp_variant_converges_from_a_10_degree_1_cm_perturbation(method):
+    rng = np.random.default_rng(1)
+    mesh = asymmetric_mesh()
+    T = make_transform(random_rotation(rng, 10.0, 10.0), [0.006, -0.005, 0.006])
+    q, r = moved_pair(mesh, T, rng, n=1500)
+    qv, rv = view_from_point_cloud(q, "query"), view_from_point_cloud(r, "ref")
+    _colour(qv, T)
+    _colour(rv, np.eye(4))
+    T_est, info = refine_pose(qv, rv, np.eye(4), method=method)
+    rot, disp = pose_errors(T_est, T, qv.points)
+    assert rot < 1.0 and disp < 0.002, (method, rot, disp, info)
+    assert info["method"] == method and "note" not in info
+    assert 0.5 < info["fitness"] <= 1.0
+
+
+def test_colored_icp_without_colours_falls_back_to_point_to_plane_and_says_so():
+    rng = np.random.default_rng(2)
+    mesh = asymmetric_mesh()
+    T = make_transform(random_rotation(rng, 8.0, 8.0), [0.005, 0.0, 0.0])
+    q, r = moved_pair(mesh, T, rng, n=1000)
+    qv, rv = view_from_point_cloud(q, "query"), view_from_point_cloud(r, "ref")
+    T_est, info = refine_pose(qv, rv, np.eye(4), method="colored_icp")
+    assert "point_to_plane" in info["note"]
+    assert pose_errors(T_est, T, qv.points)[0] < 1.0
+
+
+@pytest.mark.parametrize("kernel", ["tukey", "huber"])
+def test_robust_kernels_converge_with_30_percent_outliers(kernel):
+    rng = np.random.default_rng(3)
+    mesh = asymmetric_mesh()
+    T = make_transform(random_rotation(rng, 10.0, 10.0), [0.0, 0.008, -0.004])
+    q, r = moved_pair(mesh, T, rng, n=1500, outlier_frac=0.3)
+    qv, rv = view_from_point_cloud(q, "query"), view_from_point_cloud(r, "ref")
+    T_est, _ = refine_pose(qv, rv, np.eye(4), method="point_to_plane", kernel=kernel)
+    rot, disp = pose_errors(T_est, T, qv.points)
+    assert rot < 1.5 and disp < 0.003, (kernel, rot, disp)
+
+
+def test_refinement_keeps_an_already_correct_pose():
+    rng = np.random.default_rng(4)
+    mesh = asymmetric_mesh()
+    T = make_transform(random_rotation(rng, 60.0, 60.0), [0.02, 0.0, 0.01])
+    q, r = moved_pair(mesh, T, rng, n=1500)
+    qv, rv = view_from_point_cloud(q, "query"), view_from_point_cloud(r, "ref")
+    T_est, _ = refine_pose(qv, rv, T, method="point_to_plane")
+    rot, disp = pose_errors(T_est, T, qv.points)
+    assert rot < 0.5 and disp < 0.001
+
+
+def test_register_refine_option_improves_a_coarse_backend():
+    rng = np.random.default_rng(5)
+    mesh = asymmetric_mesh()
+    T = make_transform(random_rotation(rng, 40.0, 40.0), [0.01, 0.02, 0.0])
+    q, r = moved_pair(mesh, T, rng, n=1500)
+    coarse = regtool.register(q, r, method="fpfh_ransac")
+    fine = regtool.register(q, r, method="fpfh_ransac", refine="point_to_plane")
+    pts = np.asarray(q.points)
+    assert pose_errors(fine.transformation, T, pts)[0] < 1.0
+    assert pose_errors(fine.transformation, T, pts)[0] <= pose_errors(coarse.transformation, T, pts)[0] + 0.1
+    assert fine.info["refine"]["method"] == "point_to_plane" and "refine" in fine.timings
+
+
+def test_refine_rejects_unknown_methods_kernels_and_bad_initial_poses():
+    rng = np.random.default_rng(6)
+    qv, rv, _ = _pair(rng)
+    with pytest.raises(InputError, match="refine"):
+        refine_pose(qv, rv, np.eye(4), method="sicp")
+    with pytest.raises(InputError, match="kernel"):
+        refine_pose(qv, rv, np.eye(4), method="point_to_plane", kernel="cauchy2")
+    with pytest.raises(InputError, match="T_init"):
+        refine_pose(qv, rv, np.full((4, 4), np.nan), method="point_to_plane")
+    with pytest.raises(InputError, match="levels"):
+        refine_pose(qv, rv, np.eye(4), levels=((0.01, -1.0),))
+
+
+@pytest.mark.parametrize("method", REFINE_METHODS)
+def test_degenerate_clouds_return_the_initial_pose_with_a_note_instead_of_crashing(method):
+    t = np.linspace(0.0, 0.1, 100)
+    line = np.stack([t, 0.5 * t, np.full_like(t, 0.5)], axis=1)
+    line_view = view_from_point_cloud(cloud(line), "query")
+    T0 = make_transform(np.eye(3), [0.001, 0.0, 0.0])
+    T_est, info = refine_pose(line_view, line_view, T0, method=method)
+    assert np.array_equal(T_est, T0) and info.get("skipped") and "degenerate" in info["note"]
+
+
+def test_tiny_voxelised_clouds_fall_back_to_finer_levels_without_crashing():
+    rng = np.random.default_rng(7)
+    # 40 points in two tight clumps: coarse voxels would leave 2 points
+    pts = np.vstack([rng.normal(scale=1e-4, size=(20, 3)), rng.normal(scale=1e-4, size=(20, 3)) + [0.05, 0.01, 0]])
+    pts += [0.0, 0.0, 0.5]
+    view = view_from_point_cloud(cloud(pts), "query")
+    T_est, info = refine_pose(view, view, np.eye(4), method="point_to_plane")
+    assert np.all(np.isfinite(T_est))
+
+
+def test_real_frame_gt_model_projects_into_the_label_and_icp_from_a_perturbed_gt_converges(real_frame):
+    """Query = the object's back-projected depth; reference = the GT-posed visible model points in
+    the same camera, so the true T_ref_from_query is the identity. Start 8 deg / 1.5 cm off; end
+    within 4 mm mean model-point distance (sensor noise and GT error are a few mm)."""
+    f = real_frame
+    rng = np.random.default_rng(8)
+    K = f["K"]
+    for obj in f["objects"]:
+        mask = f["label"] == obj["label_id"]
+        T_m2c = np.array(obj["T_model_to_camera"])
+        model_cam = transform_points(T_m2c, f["model_points"][obj["name"]])
+        uv = model_cam[:, :2] / model_cam[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        px = np.round(uv).astype(int)
+        assert mask[px[:, 1].clip(0, 479), px[:, 0].clip(0, 639)].mean() > 0.6, obj["name"]
+
+        obs = regtool.Observation(rgb=f["rgb"], depth=f["depth"], K=K, mask=mask, depth_scale=f["depth_scale"])
+        query = prepare_view(obs)
+        # the reference: the GT-posed model points the camera sees (inside the label, not behind the depth)
+        z_seen = f["depth"][px[:, 1].clip(0, 479), px[:, 0].clip(0, 639)] * f["depth_scale"]
+        visible = mask[px[:, 1].clip(0, 479), px[:, 0].clip(0, 639)] & (model_cam[:, 2] < z_seen + 0.01)
+        ref = view_from_point_cloud(cloud(model_cam[visible]), "ref")
+        T_init = rotation_about(query.centre, random_rotation(rng, 8.0, 8.0), rng.normal(size=3) * 0.015 / np.sqrt(3))
+        before = np.linalg.norm(transform_points(T_init, model_cam) - model_cam, axis=1).mean()
+        T_est, info = refine_pose(query, ref, T_init, method="point_to_plane")
+        after = np.linalg.norm(transform_points(T_est, model_cam) - model_cam, axis=1).mean()
+        assert after < 0.004 and after < 0.4 * before, (obj["name"], before, after)

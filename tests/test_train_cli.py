@@ -1,0 +1,71 @@
+"""`regtool train` end to end with the real CVSI model and on-the-fly synthetic pairs (tiny config)."""
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from regtool.models.model import load_checkpoint as load_model_checkpoint
+from regtool.train.checkpoints import LAST_NAME, load_checkpoint
+from regtool.train.config import load_config
+from regtool.train.trainer import Trainer
+
+
+def run_cli(args, cwd, launcher=None, timeout=300):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = (launcher or [sys.executable, "-m", "regtool"]) + ["train", *args]
+    return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def test_python_m_regtool_train_tiny_runs_and_writes_checkpoint_logs_plot_and_weights(tmp_path):
+    out = tmp_path / "run"
+    proc = run_cli(["--config", "tiny", "--max-steps", "3", "--out", str(out), "--no-progress"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    payload = load_checkpoint(out / LAST_NAME)
+    assert payload["step"] == 3
+    with (out / "train_log.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3]
+    assert all(float(r["total"]) == float(r["total"]) for r in rows)       # finite, not NaN
+    assert (out / "curves.png").stat().st_size > 1000
+    with (out / "val_log.csv").open() as f:                               # validated at the last step
+        val = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in val] == [3]
+    for key in ("ar", "ar_mssd", "ar_mspd", "add_s", "view-pairs/ar", "challenging/ar"):
+        assert 0.0 <= float(val[0][key]) <= 1.0
+    model = load_model_checkpoint(out / "model_final.pt")                  # rebuilds from its config
+    assert model.config.n_coarse == payload["model_config"]["n_coarse"]
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, payload["model"][k])
+
+
+def test_real_task_resumes_exactly(tmp_path):
+    def config(out):
+        return load_config("tiny", [f"out={out}", "max_steps=4", "ckpt_every=2", "plot=false", "val_every=0"])
+
+    straight = Trainer(config(tmp_path / "a"), progress=False)
+    straight.fit()
+    Trainer(config(tmp_path / "b"), progress=False).fit(stop_at_step=2)
+    resumed = Trainer(config(tmp_path / "b"), progress=False)
+    resumed.fit(resume=True)
+    for k, v in straight.model.state_dict().items():
+        assert torch.equal(v, resumed.model.state_dict()[k]), k
+
+
+@pytest.mark.slow
+def test_torchrun_two_cpu_processes_train_tiny(tmp_path):
+    torchrun = shutil.which("torchrun")
+    if torchrun is None:
+        pytest.skip("torchrun is not on PATH")
+    out = tmp_path / "ddp"
+    proc = run_cli(["--config", "tiny", "--max-steps", "5", "--out", str(out), "--no-progress"], cwd=tmp_path,
+                   launcher=[torchrun, "--nproc_per_node", "2", "-m", "regtool"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    payload = load_checkpoint(out / LAST_NAME)
+    assert payload["step"] == 5 and len(payload["rng"]) == 2
+    assert payload["data"]["world_size"] == 2

@@ -1,0 +1,163 @@
+"""Trainer loop: schedule, stream determinism, exact resume, logs, checkpoints (stand-in task)."""
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from regtool.train.checkpoints import BEST_NAME, LAST_NAME, load_checkpoint
+from regtool.train.config import load_config
+from regtool.train.trainer import StreamDataset, StreamSampler, Trainer, lr_factor, sample_seed
+from tests._train_standin import NoisyLinearDataset, StandInTask
+
+
+def standin_config(out, **overrides):
+    base = {"max_steps": 4, "log_every": 1, "ckpt_every": 2, "val_every": 0, "num_threads": 1,
+            "optim.batch_size": 3, "optim.warmup_steps": 1, "data.num_workers": 0, "plot": False,
+            "out": str(out)}
+    base.update(overrides)
+    return load_config("tiny", [f"{k}={v}" for k, v in base.items()])
+
+
+def weights(trainer):
+    return {k: v.detach().clone() for k, v in trainer.model.state_dict().items()}
+
+
+def test_lr_factor_warms_up_linearly_then_follows_a_cosine_to_the_floor():
+    assert lr_factor(0, 4, 104, 0.0) == pytest.approx(0.25)
+    assert lr_factor(3, 4, 104, 0.0) == pytest.approx(1.0)
+    assert lr_factor(4, 4, 104, 0.0) == pytest.approx(1.0)
+    assert lr_factor(54, 4, 104, 0.0) == pytest.approx(0.5)           # half-way: cos(pi/2)
+    assert lr_factor(104, 4, 104, 0.1) == pytest.approx(0.1)
+    assert lr_factor(79, 4, 104, 0.0) == pytest.approx(0.5 * (1 + math.cos(math.pi * 0.75)))
+
+
+def test_stream_sampler_ranks_take_disjoint_shards_that_together_form_the_single_process_batch():
+    B, W = 3, 2
+    single = StreamSampler(B * W, 0, 1, start_step=5)
+    ranks = [StreamSampler(B, r, W, start_step=5) for r in range(W)]
+    first_single = [i for _, i in zip(range(B * W), iter(single))]
+    first_ranks = [[i for _, i in zip(range(B), iter(s))] for s in ranks]
+    assert sorted(sum(first_ranks, [])) == first_single
+    assert set(first_ranks[0]).isdisjoint(first_ranks[1])
+    assert first_single[0] == 5 * B * W
+
+
+def test_stream_samples_depend_only_on_their_position_not_on_the_global_generator():
+    ds = StreamDataset(NoisyLinearDataset(), seed=3)
+    torch.manual_seed(0)
+    a = ds[17]["x"]
+    torch.manual_seed(123)
+    torch.randn(10)
+    b = ds[17]["x"]
+    assert torch.equal(a, b)
+    assert not torch.equal(ds[17]["x"], ds[18]["x"])
+    assert sample_seed(3, 17) != sample_seed(4, 17)
+
+
+def test_stream_dataset_walks_a_finite_cache_once_per_epoch():
+    class Finite(torch.utils.data.Dataset):
+        def __len__(self):
+            return 5
+
+        def __getitem__(self, i):
+            return i
+
+    ds = StreamDataset(Finite(), seed=0, finite=True)
+    assert sorted(ds[i] for i in range(5)) == list(range(5))
+    assert sorted(ds[i] for i in range(5, 10)) == list(range(5))
+
+
+def test_training_reduces_the_loss_of_a_learnable_problem(tmp_path):
+    cfg = standin_config(tmp_path, max_steps=60, **{"optim.lr": 1e-2, "log_every": 10})
+    trainer = Trainer(cfg, task=StandInTask(dropout=0.0), progress=False)
+    trainer.fit()
+    with (tmp_path / "train_log.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert float(rows[-1]["total"]) < 0.5 * float(rows[0]["total"])
+
+
+def test_four_straight_steps_equal_two_steps_plus_resume_plus_two(tmp_path):
+    straight = Trainer(standin_config(tmp_path / "a"), task=StandInTask(), progress=False)
+    straight.fit()
+    first = Trainer(standin_config(tmp_path / "b"), task=StandInTask(), progress=False)
+    first.fit(stop_at_step=2)                      # an interruption after step 2 of the same schedule
+    resumed = Trainer(standin_config(tmp_path / "b"), task=StandInTask(), progress=False)
+    resumed.fit(resume=True)
+    assert resumed.step_count == 4
+    wa, wb = weights(straight), weights(resumed)
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+    # the optimizer moments continue identically too
+    sa = straight.optimizer.state_dict()["state"]
+    sb = resumed.optimizer.state_dict()["state"]
+    for k in sa:
+        assert torch.equal(sa[k]["exp_avg_sq"], sb[k]["exp_avg_sq"])
+    # the resumed log holds each step once, in order
+    with (tmp_path / "b" / "train_log.csv").open() as f:
+        assert [int(r["step"]) for r in csv.DictReader(f)] == [1, 2, 3, 4]
+
+
+def test_resume_is_exact_with_worker_processes_as_well(tmp_path):
+    over = {"data.num_workers": 2}
+    straight = Trainer(standin_config(tmp_path / "a", **over), task=StandInTask(), progress=False)
+    straight.fit()
+    Trainer(standin_config(tmp_path / "b", **over), task=StandInTask(), progress=False).fit(stop_at_step=2)
+    resumed = Trainer(standin_config(tmp_path / "b", **over), task=StandInTask(), progress=False)
+    resumed.fit(resume=True)
+    for k, v in weights(straight).items():
+        assert torch.equal(v, weights(resumed)[k]), k
+
+
+def test_different_seeds_give_different_weights(tmp_path):
+    a = Trainer(standin_config(tmp_path / "a", max_steps=2), task=StandInTask(), progress=False)
+    a.fit()
+    b = Trainer(standin_config(tmp_path / "b", max_steps=2, **{"data.seed": 1}), task=StandInTask(), progress=False)
+    b.fit()
+    assert not all(torch.equal(v, weights(b)[k]) for k, v in weights(a).items())
+
+
+def test_checkpoint_holds_config_weights_optimizer_scheduler_step_and_every_rng(tmp_path):
+    trainer = Trainer(standin_config(tmp_path, max_steps=2), task=StandInTask(), progress=False)
+    trainer.fit()
+    payload = load_checkpoint(tmp_path / LAST_NAME)
+    assert payload["step"] == 2
+    assert payload["model_config"] == {"kind": "stand-in", "dropout": 0.2}
+    assert payload["train_config"]["max_steps"] == 2
+    assert payload["scheduler"]["last_epoch"] == 2
+    assert set(payload["rng"][0]) >= {"python", "numpy", "torch"}
+    assert payload["data"]["samples_per_rank"] == 2 * 3
+    for k, v in payload["model"].items():
+        assert torch.equal(v, trainer.model.state_dict()[k])
+
+
+def test_validation_reports_recalls_per_protocol_and_keeps_the_best_checkpoint(tmp_path):
+    cfg = standin_config(tmp_path, max_steps=4, val_every=2, plot=True)
+    trainer = Trainer(cfg, task=StandInTask(dropout=0.0), progress=False)
+    summary = trainer.fit()
+    metrics = summary["metrics"]
+    for key in ("ar", "ar_mssd", "ar_mspd", "add_s", "view-pairs/ar", "challenging/ar", "loss_total"):
+        assert key in metrics
+        assert np.isfinite(metrics[key])
+    assert 0.0 <= metrics["ar"] <= 1.0
+    assert (tmp_path / BEST_NAME).is_file()
+    assert summary["best"]["metric"] == "ar"
+    with (tmp_path / "val_log.csv").open() as f:
+        assert [int(r["step"]) for r in csv.DictReader(f)] == [2, 4]
+    assert (tmp_path / "curves.png").stat().st_size > 1000
+
+
+def test_one_step_serves_training_and_validation(tmp_path):
+    trainer = Trainer(standin_config(tmp_path), task=StandInTask(), progress=False)
+    batch = trainer.task.collate([trainer.task.train_dataset()[i] for i in range(3)])
+    before = weights(trainer)
+    val = trainer.step(batch, train=False)
+    assert not trainer.model.training
+    assert all(torch.equal(v, weights(trainer)[k]) for k, v in before.items())
+    assert val.grad_norm is None and trainer.step_count == 0
+    train = trainer.step(batch, train=True)
+    assert trainer.step_count == 1 and train.grad_norm is not None
+    assert not all(torch.equal(v, weights(trainer)[k]) for k, v in before.items())
