@@ -1,13 +1,12 @@
 """Benchmark (not a test): vfm_fpfh against fpfh_ransac, with and without ICP, and a fusion-weight
 study, on rendered view-pair and challenging pairs of VALIDATION objects.
 
-    python examples/bench_vfm_fpfh.py --n 30 --out bench_vfm_fpfh.jsonl
+    python examples/bench_vfm_fpfh.py --n 48 --out bench_vfm_fpfh.jsonl
+    python examples/bench_vfm_fpfh.py --split train --n 30 --out tune.jsonl   # tuning set
 
-Pairs come from ``regtool.data.pairs.load_pairs(protocol, n)`` when that module exists; otherwise
-they are rendered here from validation procedural objects (regtool.data.objects, scene.py):
-"view-pairs" draws the relative rotation uniformly in 0-90 degrees, "challenging" in 60-90
-degrees with the query mask dilated (regtool.data.masks.challenging_dilation). Each view is its
-own scene (camera, light, background, table). Metrics: MSSD recall averaged over thresholds
+Pairs come from ``regtool.data.pairs.load_pairs(protocol, n)`` (VALIDATION objects, the default)
+or, with ``--split train``, from ``generate_pairs(..., split="train")`` over 20 training objects:
+the set the defaults of vfm_fpfh were tuned on. Metrics: MSSD recall averaged over thresholds
 0.05..0.5 of the diameter (AR_MSSD), success rate MSSD < 0.1 d, median seconds per pair.
 Results append to a JSONL file (resumable: finished (pair, method) records are skipped).
 """
@@ -26,56 +25,17 @@ import regtool
 from regtool.eval.metrics import mssd
 
 THRESHOLDS = np.arange(0.05, 0.51, 0.05)
+TRAIN_OBJECTS = 20
 
 
-class SimplePair:
-    def __init__(self, pair_id, query, ref, T_q, T_r, model_points, diameter, symmetries, angle):
-        self.pair_id, self.query, self.ref = pair_id, query, ref
-        self.T_query_m2c, self.T_ref_m2c = T_q, T_r
-        self.model_points, self.diameter, self.symmetries, self.rotation_deg = model_points, diameter, symmetries, angle
+def load(protocol: str, n: int, split: str) -> tuple[list, str]:
+    """Pairs of a protocol: validation objects via load_pairs, or training objects (for tuning)."""
+    from regtool.data.pairs import generate_pairs, load_pairs
 
-
-def render_pairs(protocol: str, n: int, seed: int = 0) -> list:
-    from scipy.spatial.transform import Rotation
-
-    from regtool.data.masks import challenging_dilation
-    from regtool.data.objects import cached_procedural_object, object_seed
-    from regtool.data.scene import SceneConfig, build_scene
-    from regtool.data.symmetry import symmetry_transforms
-
-    rng = np.random.default_rng(seed + (0 if protocol == "view-pairs" else 1000))
-    cfg = SceneConfig(n_distractors=(0, 0))
-    pairs = []
-    for i in tqdm(range(n), desc=f"render {protocol}"):
-        obj = cached_procedural_object(object_seed("val", i % max(1, n // 2)))
-        syms = symmetry_transforms(obj.symmetries_discrete, obj.symmetries_continuous, 0.05)
-        lo, hi = (0.0, 90.0) if protocol == "view-pairs" else (60.0, 90.0)
-        angle = rng.uniform(lo, hi)
-        axis = rng.normal(size=3)
-        R_r = Rotation.random(random_state=int(rng.integers(2**31))).as_matrix()
-        R_q = Rotation.from_rotvec(np.deg2rad(angle) * axis / np.linalg.norm(axis)).as_matrix() @ R_r
-        views = []
-        for R in (R_q, R_r):
-            spec = build_scene(rng, obj, R, [], cfg)
-            v = spec.render()
-            views.append((v, spec.objects[0].T_m2c))
-        (vq, T_q), (vr, T_r) = views
-        mask_q = vq.mask_visib
-        if protocol == "challenging":
-            mask_q = challenging_dilation(mask_q, rng)
-        q = regtool.Observation(rgb=vq.rgb, depth=vq.depth_m, K=vq.K, mask=mask_q, depth_scale=1.0)
-        r = regtool.Observation(rgb=vr.rgb, depth=vr.depth_m, K=vr.K, mask=vr.mask_visib, depth_scale=1.0)
-        pts = obj.vertices[np.random.default_rng(i).choice(len(obj.vertices), min(1500, len(obj.vertices)), replace=False)]
-        pairs.append(SimplePair(f"{protocol}-{i:04d}", q, r, T_q, T_r, pts, float(obj.diameter), syms, angle))
-    return pairs
-
-
-def load(protocol: str, n: int) -> tuple[list, str]:
-    try:
-        from regtool.data.pairs import load_pairs
-    except ImportError:
-        return render_pairs(protocol, n), "rendered by bench_vfm_fpfh.py (regtool.data.pairs missing)"
-    return load_pairs(protocol, n), "regtool.data.pairs.load_pairs"
+    if split == "val":
+        return load_pairs(protocol, n), "regtool.data.pairs.load_pairs (validation objects)"
+    return (generate_pairs(protocol, n, seed=0, split="train", n_objects=TRAIN_OBJECTS),
+            f"generate_pairs(split='train', n_objects={TRAIN_OBJECTS}) (training objects, for tuning)")
 
 
 def run_method(pair, method: str, refine, options: dict) -> dict:
@@ -108,7 +68,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=30, help="pairs per protocol")
     ap.add_argument("--out", default="bench_vfm_fpfh.jsonl")
-    ap.add_argument("--weights", default="0,0.25,0.5,0.75,1", help="fusion weights of the study")
+    ap.add_argument("--split", default="val", choices=("val", "train"), help="objects of the pairs")
+    ap.add_argument("--weights", default="0,0.25,0.5,0.65,0.8,1", help="fusion weights of the study")
+    ap.add_argument("--study-protocols", default="view-pairs,challenging",
+                    help="protocols that also run the fusion-weight study")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     out = Path(args.out)
@@ -124,9 +87,9 @@ def main(argv=None) -> int:
     study = {f"vfm_fpfh w={w}": ("vfm_fpfh", None, {"fusion_weight": float(w)}) for w in args.weights.split(",")}
     summary = {}
     for protocol in ("view-pairs", "challenging"):
-        pairs, source = load(protocol, args.n)
+        pairs, source = load(protocol, args.n, args.split)
         print(f"{protocol}: {len(pairs)} pairs from {source}")
-        todo = dict(configs, **(study if protocol == "view-pairs" else {}))
+        todo = dict(configs, **(study if protocol in args.study_protocols.split(",") else {}))
         with out.open("a") as fh:
             for pair in tqdm(pairs, desc=protocol):
                 for name, (method, refine, options) in todo.items():

@@ -15,6 +15,7 @@ SUBCOMMANDS = {
     "demo": ("regtool.demo", "register the bundled sample pairs and write overlays"),
     "render": ("regtool.data.cli", "render synthetic RGB-D pairs in BOP format"),
     "bench": ("regtool.eval.cli", "benchmark methods on pairs and write a report"),
+    "eval": ("regtool.eval.cli", "evaluate a cvsi checkpoint on validation pairs"),
     "train": ("regtool.train.cli", "train the learned cvsi model"),
 }
 

@@ -5,7 +5,7 @@ import pytest
 from regtool._o3d import o3d
 from regtool.data.masks import challenging_dilation, mild_mask_noise
 from regtool.data.objects import VALIDATION_SEED_OFFSET
-from regtool.data.pairs import (Pair, generate_pairs, get_protocol, load_pairs, object_pool, render_pair,
+from regtool.data.pairs import (Pair, get_protocol, load_pairs, object_pool, render_pair,
                                 sample_rotation_pair)
 from regtool.data.scene import SceneConfig
 from regtool.data.sensor import SensorConfig

@@ -111,3 +111,41 @@ def test_missing_weights_is_an_input_error_naming_the_option(monkeypatch, box_pa
 def test_bad_device_is_an_input_error(tiny_weights, box_pair):
     with pytest.raises(regtool.InputError, match="device"):
         regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, device="tpu")
+
+
+def test_pool_keeps_the_better_fitting_candidate_and_learned_only_is_available(tiny_weights, box_pair):
+    """With an untrained tiny model the training-free candidate fits better and wins; with
+    pool=None the learned pose is returned alone (its value recorded as T_learned otherwise)."""
+    pooled = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights)
+    learned = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, pool=None)
+    scores = pooled.info["pool_scores"]
+    assert pooled.info["pool_winner"] == max(scores, key=scores.get)
+    assert np.allclose(pooled.info["T_learned"], learned.transformation)
+    assert "pool_winner" not in learned.info
+    with pytest.raises(regtool.InputError, match="pool"):
+        regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, pool="magic")
+
+
+def _write_calibration(path, p_cvsi, p_vfm):
+    """Constant calibrations: every raw confidence maps to p."""
+    import json
+
+    path.write_text(json.dumps({"cvsi": {"x": [0.0, 1.0], "y": [p_cvsi, p_cvsi]},
+                                "vfm_fpfh": {"x": [0.0, 1.0], "y": [p_vfm, p_vfm]}}))
+    return str(path)
+
+
+@pytest.mark.parametrize("p_cvsi, p_vfm, chosen", [(0.9, 0.95, "cvsi"), (0.2, 0.6, "vfm_fpfh"), (0.3, 0.1, "cvsi")])
+def test_auto_falls_back_only_when_the_calibrated_cvsi_confidence_is_low(tiny_weights, box_pair, tmp_path,
+                                                                       p_cvsi, p_vfm, chosen):
+    cal = _write_calibration(tmp_path / "cal.json", p_cvsi, p_vfm)
+    res = regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, calibration=cal)
+    assert res.info["chosen"] == chosen
+    assert res.confidence == pytest.approx(max(p_cvsi, p_vfm) if chosen == "vfm_fpfh" else p_cvsi)
+    assert ("p_vfm_fpfh" in res.info) == (p_cvsi < 0.5)
+
+
+def test_auto_without_a_calibration_file_is_an_input_error(tiny_weights, box_pair, tmp_path):
+    with pytest.raises(regtool.InputError, match="calibration"):
+        regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights,
+                         calibration=str(tmp_path / "none.json"))

@@ -104,6 +104,6 @@ def test_tabulated_embedding_equals_the_direct_sinusoid_formula():
     angle = torch.atan2(torch.linalg.cross(v_x[:, :, None].expand(-1, -1, 30, -1, -1),
                                            v[:, :, :, None].expand(-1, -1, -1, 2, -1)).norm(dim=-1),
                         (v_x[:, :, None] * v[:, :, :, None]).sum(-1))
-    direct = direct + emb.proj_a(sinusoidal_embedding(angle / np.radians(15.0), 16)).amax(dim=3)
-    got = emb(pts, idx)
+    direct = (direct + emb.proj_a(sinusoidal_embedding(angle / np.radians(15.0), 16)).amax(dim=3)).detach()
+    got = emb(pts, idx).detach()
     assert torch.allclose(got, direct, atol=2e-3 * float(direct.abs().max()))

@@ -42,6 +42,11 @@ def test_python_m_regtool_train_tiny_runs_and_writes_checkpoint_logs_plot_and_we
     assert model.config.n_coarse == payload["model_config"]["n_coarse"]
     for k, v in model.state_dict().items():
         assert torch.equal(v, payload["model"][k])
+    exported = tmp_path / "weights.pt"
+    proc = run_cli(["--export-weights", str(out / LAST_NAME), str(exported)], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for k, v in load_model_checkpoint(exported).state_dict().items():
+        assert torch.equal(v, payload["model"][k])
 
 
 def test_real_task_resumes_exactly(tmp_path):
@@ -69,3 +74,29 @@ def test_torchrun_two_cpu_processes_train_tiny(tmp_path):
     payload = load_checkpoint(out / LAST_NAME)
     assert payload["step"] == 5 and len(payload["rng"]) == 2
     assert payload["data"]["world_size"] == 2
+
+
+def test_training_reads_a_rendered_pair_set_instead_of_rendering_on_the_fly(tmp_path):
+    cache = tmp_path / "cache"
+    proc = subprocess.run([sys.executable, "-m", "regtool", "render", "--out", str(cache), "--pairs", "3",
+                           "--protocol", "mild", "--split", "train", "--objects", "2", "--width", "160",
+                           "--height", "120"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    cfg = load_config("tiny", [f"out={tmp_path / 'run'}", "max_steps=2", "val_every=0", "plot=false",
+                               f"data.source={cache}"])
+    trainer = Trainer(cfg, progress=False)
+    assert len(trainer.task.train_dataset()) == 3
+    assert trainer.fit()["step"] == 2
+
+
+@pytest.mark.parametrize("source", ["on-the-fly", "view-cache"])
+def test_training_sources_give_the_same_pair_for_the_same_stream_position(source):
+    from regtool.train.data_source import training_pair_source
+
+    cfg = load_config("tiny", [f"data.source={source}", "data.n_train_objects=2"]).data
+    a = training_pair_source(cfg)[0](5, 0)
+    b = training_pair_source(cfg)[0](5, 0)          # a fresh source, as in another worker or run
+    c = training_pair_source(cfg)[0](6, 0)
+    assert a.protocol in cfg.protocol_mix
+    assert (a.T_query_m2c == b.T_query_m2c).all() and (a.query.depth == b.query.depth).all()
+    assert not (a.T_query_m2c == c.T_query_m2c).all()

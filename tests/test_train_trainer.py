@@ -161,3 +161,32 @@ def test_one_step_serves_training_and_validation(tmp_path):
     train = trainer.step(batch, train=True)
     assert trainer.step_count == 1 and train.grad_norm is not None
     assert not all(torch.equal(v, weights(trainer)[k]) for k, v in before.items())
+
+
+def test_resuming_with_more_steps_follows_the_longer_cosine_from_the_resumed_step(tmp_path):
+    Trainer(standin_config(tmp_path, max_steps=2), task=StandInTask(), progress=False).fit()
+    longer = standin_config(tmp_path, max_steps=10)
+    resumed = Trainer(longer, task=StandInTask(), progress=False)
+    resumed.load(tmp_path / LAST_NAME)
+    expected = longer.optim.lr * lr_factor(2, longer.optim.warmup_steps, 10, longer.optim.min_lr_ratio)
+    assert resumed.optimizer.param_groups[0]["lr"] == pytest.approx(expected)
+    assert resumed.elapsed_before > 0
+
+
+def test_a_non_finite_loss_skips_the_update_but_keeps_the_schedule(tmp_path):
+    trainer = Trainer(standin_config(tmp_path), task=StandInTask(), progress=False)
+    batch = trainer.task.collate([trainer.task.train_dataset()[i] for i in range(3)])
+    batch["target"][0, 0] = float("nan")
+    before = weights(trainer)
+    result = trainer.step(batch, train=True)
+    assert result.skipped and trainer.step_count == 1 and trainer.scheduler.last_epoch == 1
+    assert all(torch.equal(v, weights(trainer)[k]) for k, v in before.items())
+
+
+def test_resuming_with_a_different_model_config_is_an_input_error(tmp_path):
+    from regtool.errors import InputError
+
+    Trainer(standin_config(tmp_path, max_steps=1), task=StandInTask(dropout=0.2), progress=False).fit()
+    other = Trainer(standin_config(tmp_path, max_steps=2), task=StandInTask(dropout=0.5), progress=False)
+    with pytest.raises(InputError, match="dropout"):
+        other.fit(resume=True)

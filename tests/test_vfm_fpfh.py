@@ -7,7 +7,9 @@ from scipy.spatial.transform import Rotation
 import regtool
 from regtool._o3d import o3d
 from regtool.backends.registry import make_options
-from regtool.backends.vfm_fpfh import VfmFpfhBackend, match_similarity, voxel_representatives
+from regtool.backends.fpfh import FpfhOptions, fpfh_cloud
+from regtool.backends.vfm_fpfh import (VfmFpfhBackend, fused_similarity, match_similarity,
+                                      project_points)
 from regtool.errors import InputError
 from regtool.geometry.se3 import make_transform, rotation_error_deg, transform_points
 from regtool.preprocess import prepare_pair
@@ -78,15 +80,17 @@ def test_recovers_known_motions_of_a_textured_object(angle_deg, axis):
         assert stage in res.timings
 
 
-def test_same_inputs_and_seed_give_the_same_pose_and_other_seeds_agree():
+def test_same_inputs_and_seed_give_the_same_pose_and_other_seeds_also_recover_the_motion():
     query, ref, T_gt = relative_pair(asymmetric_mesh(), 40, (1, 0, 1))
     q_view, r_view = prepare_pair(query, ref)
-    opts = make_options(VfmFpfhBackend, {})
+    opts = make_options(VfmFpfhBackend, {"icp": "point_to_plane"})
     runs = [VfmFpfhBackend(opts).estimate(q_view, r_view, seed=3) for _ in range(2)]
     assert np.array_equal(runs[0].transformation, runs[1].transformation)
     assert np.array_equal(runs[0].correspondences, runs[1].correspondences)
     other = VfmFpfhBackend(opts).estimate(q_view, r_view, seed=4)
-    assert rotation_error_deg(other.transformation[:3, :3], runs[0].transformation[:3, :3]) < 3.0
+    # RANSAC fits a 4%-voxel cloud, so seeds differ by a few degrees; the built-in ICP brings both to the truth
+    for T in (runs[0].transformation, other.transformation):
+        assert rotation_error_deg(T[:3, :3], T_gt[:3, :3]) < 2.0
 
 
 def test_runs_on_the_real_frame_and_registers_it_to_itself(real_frame):
@@ -111,6 +115,8 @@ def test_bad_inputs_raise_input_error():
         regtool.register(pcd, pcd, method="vfm_fpfh")
     with pytest.raises(InputError, match="fusion_weight"):
         regtool.register(query, ref, method="vfm_fpfh", fusion_weight=1.5)
+    with pytest.raises(InputError, match="stages"):
+        regtool.register(query, ref, method="vfm_fpfh", stages="s8,s64")
     with pytest.raises(InputError, match="matching"):
         regtool.register(query, ref, method="vfm_fpfh", matching="best")
     with pytest.raises(InputError, match="unknown option"):
@@ -121,11 +127,37 @@ def test_bad_inputs_raise_input_error():
         regtool.register(query, ref, method="vfm_fpfh", backbone_weights="/nonexistent/weights.pth")
 
 
-def test_voxel_representatives_keep_one_real_point_per_voxel():
-    pts = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [0.09, 0.09, 0.09], [0.15, 0.01, 0.01]])
-    idx = voxel_representatives(pts, 0.1)
-    # voxel (0,0,0) holds points 0, 1, 2 (mean 0.04): point 1 is nearest; voxel (1,0,0) holds 3
-    assert idx.tolist() == [1, 3]
+def test_projection_inverts_the_back_projection_of_pixel_centres():
+    # pixel (u, v) = (200, 50) at depth 0.8 m back-projects to x = (200 - 160) 0.8 / 320 = 0.1,
+    # y = (50 - 120) 0.8 / 320 = -0.175
+    pts = np.array([[0.1, -0.175, 0.8], [0.0, 0.0, 0.5]])
+    assert np.allclose(project_points(pts, K), [[200.0, 50.0], [160.0, 120.0]])
+
+
+def test_geometric_front_end_is_fpfh_ransacs_and_image_features_sit_at_the_voxel_points():
+    query, ref, _ = relative_pair(asymmetric_mesh(), 20, (0, 1, 0))
+    q_view, r_view = prepare_pair(query, ref)
+    backend = VfmFpfhBackend(make_options(VfmFpfhBackend, {}))
+    out = backend.estimate(q_view, r_view, seed=0)
+    down, _ = fpfh_cloud(q_view, 0.04 * r_view.extent, FpfhOptions())
+    assert np.array_equal(out.query_points, np.asarray(down.points))   # voxel averages, not raw points
+    feats = backend.image_features([q_view], [out.query_points])[0]
+    assert feats.shape == (len(out.query_points), 40 + 112 + 320)
+    assert np.allclose(np.linalg.norm(feats, axis=1), 1.0)
+    # a voxel point and the raw point nearest to it project to nearby pixels: similar features
+    raw = q_view.points[np.argmin(np.linalg.norm(q_view.points - out.query_points[0], axis=1))]
+    near = backend.image_features([q_view], [raw[None]])[0][0]
+    assert feats[0] @ near > 0.9
+
+
+def test_fusion_weight_blends_the_two_cosine_similarities():
+    fq, fr = np.array([[1.0, 0.0], [0.0, 2.0]]), np.array([[3.0, 0.0], [1.0, 1.0]])
+    vq, vr = np.array([[0.0, 1.0], [1.0, 0.0]]), np.array([[0.0, 5.0], [1.0, 0.0]])
+    cos_f = np.array([[1.0, 0.5 ** 0.5], [0.0, 0.5 ** 0.5]])
+    cos_v = np.array([[1.0, 0.0], [0.0, 1.0]])
+    for w in (0.0, 0.3, 1.0):
+        sim = fused_similarity(fq, fr, vq if w else None, vr if w else None, w, centre_fpfh=False, centre_vfm=False)
+        assert np.allclose(sim, (1 - w) * cos_f + w * cos_v)
 
 
 def test_mutual_matching_keeps_only_pairs_that_choose_each_other():

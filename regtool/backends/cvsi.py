@@ -190,6 +190,14 @@ class CVSIBackend(Backend):
     class Options:
         weights: str | None = None     # checkpoint path; None: the shipped cvsi_default.pt
         device: str = "cpu"            # "cpu" | "cuda"
+        pool: str | None = "vfm_fpfh"  # a training-free backend whose pose joins the hypotheses; None: learned only
+        pool_score_rel: float = 0.03   # candidates are scored by fitness at this x reference extent
+
+        def __post_init__(self):
+            if self.pool is not None and self.pool not in ("vfm_fpfh", "fpfh_ransac"):
+                raise InputError(f"pool: expected None, 'vfm_fpfh' or 'fpfh_ransac', got {self.pool!r}")
+            if not 0 < self.pool_score_rel < 1:
+                raise InputError(f"pool_score_rel: expected a fraction in (0, 1), got {self.pool_score_rel}")
 
     def __init__(self, options):
         super().__init__(options)
@@ -197,4 +205,34 @@ class CVSIBackend(Backend):
 
     def estimate(self, query, ref, seed: int) -> BackendOutput:
         ref_enc = self.registrar.encode_reference(ref, seed)
-        return self.registrar.estimate_many([query], ref_enc, seed)[0]
+        learned = self.registrar.estimate_many([query], ref_enc, seed)[0]
+        if self.options.pool is None:
+            return learned
+        return self._best_of_pool(learned, query, ref, seed)
+
+    def _best_of_pool(self, learned: BackendOutput, query, ref, seed: int) -> BackendOutput:
+        """The learned pose and the training-free backend's pose, scored alike: the fitness of
+        the whole query cloud against the reference at pool_score_rel x the reference extent
+        (no ground truth). info records both candidates and the winner."""
+        from regtool.api import evaluate_fit
+        from regtool.backends.registry import BackendFailure, get_backend
+
+        t0 = perf_counter()
+        threshold = self.options.pool_score_rel * ref.extent
+        candidates = {"learned": learned}
+        try:
+            candidates[self.options.pool] = get_backend(self.options.pool, {}).estimate(query, ref, seed)
+        except BackendFailure:
+            pass
+        scores = {name: evaluate_fit(query, ref, out.transformation, threshold)[0]
+                  for name, out in candidates.items()}
+        winner = max(scores, key=lambda name: (scores[name], name == "learned"))
+        out = candidates[winner]
+        info = {**learned.info, **{f"pool_{k}": v for k, v in out.info.items() if k != "failure"},
+                "pool_winner": winner, "pool_scores": {k: float(v) for k, v in scores.items()},
+                "T_learned": learned.transformation.tolist()}
+        timings = dict(learned.timings)
+        timings["pool"] = perf_counter() - t0
+        confidence = learned.confidence if winner == "learned" else min(out.confidence, scores[winner])
+        return BackendOutput(out.transformation, out.query_points, out.ref_points, out.correspondences,
+                             float(confidence), timings=timings, info=info)

@@ -12,9 +12,10 @@ fraction of the REFERENCE extent, exactly as in fpfh_ransac):
 3. fusion: each descriptor is centred on the joint mean of both views (``centre_fpfh`` /
    ``centre_vfm``) and L2-normalised; the fused similarity is
    ``(1 - w) cos(fpfh) + w cos(vfm)``, w = ``fusion_weight`` (0: FPFH only, 1: image only).
-4. matching: mutual nearest neighbours of the fused similarity ("mutual"; fewer than
-   ``min_mutual``: the best one-way matches), Lowe's ratio test ("ratio") or every query point's
-   nearest neighbour ("nn").
+4. matching: every query point's nearest neighbour of the fused similarity ("nn", the default:
+   RANSAC sorts out the outliers, and it beat mutual matching on training objects), mutual
+   nearest neighbours ("mutual"; fewer than ``min_mutual``: the best one-way matches) or Lowe's
+   ratio test ("ratio").
 5. ransac: fpfh_ransac's seeded, vectorised RANSAC (regtool.backends.fpfh.ransac_correspondences;
    Open3D's checks and stopping rule), inlier distance ``distance_mult`` voxels. Deterministic:
    same inputs + seed, same pose (Open3D's own multi-threaded RANSAC is not).
@@ -49,17 +50,17 @@ class VfmFpfhOptions:
     backbone: str = "efficientnet_lite0"
     backbone_weights: str | None = None
     device: str = "cpu"
-    stages: str = "s8,s16"               # EfficientNet-Lite0 token maps sampled (comma-separated)
+    stages: str = "s8,s16,s32"           # EfficientNet-Lite0 token maps sampled (comma-separated)
     crop_background: str = "zero"        # "zero" | "keep"
     crop_pad_rel: float = 0.1            # crop square = mask box x (1 + pad)
     voxel_rel: float = 0.04
     normal_radius_mult: float = 2.0
     feature_radius_mult: float = 5.0
     feature_max_nn: int = 100
-    fusion_weight: float = 0.25          # weight of the image-feature similarity (0..1)
+    fusion_weight: float = 0.65          # weight of the image-feature similarity (0..1), tuned on training objects
     centre_fpfh: bool = True             # centre FPFH on the joint mean before normalising
     centre_vfm: bool = True
-    matching: str = "mutual"             # "mutual" | "ratio" | "nn"
+    matching: str = "nn"                 # "nn" (tuned on training objects) | "mutual" | "ratio"
     ratio: float = 0.9                   # Lowe ratio for matching="ratio"
     min_mutual: int = 12                 # fewer mutual matches: fall back to one-way matches
     ransac_max_iterations: int = 100_000
@@ -177,7 +178,7 @@ def match_similarity(similarity: np.ndarray, mode: str = "mutual", ratio: float 
 
 @register_backend("vfm_fpfh")
 class VfmFpfhBackend(Backend):
-    """Frozen image-backbone features + fpfh_ransac's FPFH, mutual matching, deterministic RANSAC (+ ICP)."""
+    """Frozen image-backbone features + fpfh_ransac's FPFH, fused matching, deterministic RANSAC (+ ICP)."""
 
     needs_image = True
     Options = VfmFpfhOptions

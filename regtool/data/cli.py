@@ -28,6 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--objects", type=int, default=10, help="number of distinct target objects")
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
+    parser.add_argument("--random-size", action="store_true", help="draw each image size from 320x240 to 800x600")
+    parser.add_argument("--fixed-intrinsics", action="store_true", help="no focal / principal point jitter")
     parser.add_argument("--clean", action="store_true", help="no sensor noise (exact depth, float)")
 
 
@@ -51,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         targets = object_pool(args.split, range(args.objects))
     distractors = object_pool(args.split, range(args.objects, args.objects + 8), detect_symmetry=False)
-    scene_cfg = SceneConfig(width=args.width, height=args.height)
+    scene_cfg = SceneConfig(width=args.width, height=args.height, random_image_size=args.random_size,
+                            random_intrinsics=not args.fixed_intrinsics)
     sensor_cfg = SensorConfig.clean() if args.clean else SensorConfig()
     writer = BopWriter(out)
     names = {v.get("regtool_name"): int(k) for k, v in writer.models_info.items()}

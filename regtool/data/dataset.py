@@ -80,9 +80,12 @@ class RenderedPairDataset(Dataset):
                  protocols: dict | None = None, views_per_object: int = 18, seed: int = 0,
                  cache_dir: str | None = None, scene_cfg: SceneConfig | None = None,
                  sensor_cfg: SensorConfig | None = None, memory_cache: int = 64,
-                 n_distractor_objects: int = 32, crop_margin: float | None = 0.6, with_mesh_path: bool = False):
+                 n_distractor_objects: int = 32, crop_margin: float | None = 0.6, with_mesh_path: bool = False,
+                 extra_assets=None):
         self.split = split
         self.targets = object_pool(split, range(n_objects))
+        # extra_assets: e.g. mesh_sources.pybullet_meshes("train"), appended to the targets
+        self.extra_assets = list(extra_assets or [])
         self.distractors = object_pool(split, range(n_objects, n_objects + n_distractor_objects), detect_symmetry=False)
         self.length = int(length)
         protocols = protocols or {"view-pairs": 0.6, "mild": 0.2, "challenging": 0.2}
@@ -113,8 +116,12 @@ class RenderedPairDataset(Dataset):
         if k in self._caches:
             self._caches.move_to_end(k)
             return self._caches[k]
-        asset = self.targets[k]
-        index = self.targets.indices[k]
+        if k >= len(self.targets):
+            asset = self.extra_assets[k - len(self.targets)]
+            index = 90_000_000 + (k - len(self.targets))
+        else:
+            asset = self.targets[k]
+            index = self.targets.indices[k]
         seed = hash_seed(self.seed, self.split, index)
         path = None if self.cache_dir is None else cache_path(self.cache_dir, index, self.split,
                                                               self.views_per_object, self.seed)
@@ -132,7 +139,7 @@ class RenderedPairDataset(Dataset):
 
     def get_pair(self, idx: int) -> Pair:
         rng = np.random.default_rng([self.seed, self.epoch, int(idx), 99])
-        k = int(rng.integers(len(self.targets)))
+        k = int(rng.integers(len(self.targets) + len(self.extra_assets)))
         proto = PROTOCOLS[self.protocol_names[int(rng.choice(len(self.protocol_names), p=self.protocol_p))]]
         cache = self.view_cache(k)
         i, j, _ = cache.draw(rng, proto.angle_range)

@@ -162,9 +162,12 @@ def mesh_file(asset: MeshAsset, folder: str | os.PathLike | None = None) -> str:
     """Write (once) the asset as a metres PLY with vertex colours; return its path."""
     from regtool._o3d import o3d
 
+    import zlib
+
     folder = Path(folder or Path(tempfile.gettempdir()) / "regtool_meshes")
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{asset.obj_id}.ply"
+    digest = zlib.crc32(np.ascontiguousarray(asset.vertices).tobytes()) ^ zlib.crc32(asset.triangles.tobytes())
+    path = folder / f"{asset.obj_id}_{digest:08x}.ply"  # content-keyed: equal names, other meshes
     if not path.exists():
         tmp = folder / f".{asset.obj_id}.{os.getpid()}.ply"
         o3d.io.write_triangle_mesh(str(tmp), asset.to_open3d(), write_ascii=False)
@@ -275,6 +278,10 @@ def load_pairs(source: str | os.PathLike, n_pairs: int | None = None, seed: int 
     if not path.exists():
         raise InputError(f"source: {source!r} is neither a protocol name ({sorted(PROTOCOLS)}) "
                          "nor an existing directory")
+    if not (path / "pairs.json").exists():
+        raise InputError(f"source: {path} has no pairs.json; render one with `regtool render --out {path}` "
+                         "or, for a real BOP dataset, build a pair list with regtool.data.bop.bop_protocol_pairs "
+                         "and read it with regtool.data.bop.read_pair_set(root, pair_list=...)")
     from regtool.data.bop import read_pair_set
 
     return read_pair_set(path, n_pairs=n_pairs)

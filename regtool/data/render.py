@@ -13,7 +13,6 @@ import numpy as np
 
 from regtool._o3d import o3d
 from regtool.data.asset import MeshAsset
-from regtool.data.textures import sample_texture
 
 LABEL_NONE = -2
 LABEL_PLANE = -1

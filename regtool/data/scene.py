@@ -120,7 +120,7 @@ def _rest_on_plane(asset: MeshAsset, T: np.ndarray, normal, offset) -> np.ndarra
 
 
 def _slide_to_contact(target_scene, d_asset: MeshAsset, T_d: np.ndarray, direction: np.ndarray,
-                      gap_m: float = 0.0005, iters: int = 5, max_move: float = np.inf) -> np.ndarray:
+                      gap_m: float = 0.0005, iters: int = 3, max_move: float = np.inf) -> np.ndarray:
     """Move a distractor along -direction (in the table plane) until its surface is ``gap_m``
     from the target's: each step moves by the current vertex-to-target-surface distance, which
     never makes a vertex pass through the target."""
@@ -129,8 +129,8 @@ def _slide_to_contact(target_scene, d_asset: MeshAsset, T_d: np.ndarray, directi
     T = T_d.copy()
     moved = 0.0
     verts_model = d_asset.vertices
-    if len(verts_model) > 400:  # a fixed vertex subset is enough to find the contact
-        verts_model = verts_model[np.linspace(0, len(verts_model) - 1, 400).astype(int)]
+    if len(verts_model) > 250:  # a fixed vertex subset is enough to find the contact
+        verts_model = verts_model[np.linspace(0, len(verts_model) - 1, 250).astype(int)]
     for _ in range(iters):
         verts = (verts_model @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
         dist = float(target_scene.compute_distance(o3d.core.Tensor(verts)).numpy().min())

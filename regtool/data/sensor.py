@@ -71,22 +71,26 @@ def depth_edges(depth_m: np.ndarray, rel_threshold: float = 0.03) -> np.ndarray:
 def apply_depth_effects(depth_m: np.ndarray, rng: np.random.Generator, cfg: SensorConfig) -> np.ndarray:
     """(H, W) float metres -> (H, W) float32 metres with the enabled effects (0 = missing)."""
     d = np.array(depth_m, np.float32, copy=True)
-    valid = d > 0
+    flat = d.reshape(-1)
     if cfg.flying_pixels or cfg.edge_dropout:
-        edges = depth_edges(d)
+        edge_idx = np.flatnonzero(depth_edges(d))  # sparse: draw random numbers for these only
+        u = rng.uniform(size=len(edge_idx))
         if cfg.flying_pixels:
-            hi = cv2.dilate(d, np.ones((3, 3), np.uint8))
-            lo = cv2.erode(np.where(valid, d, 1e4).astype(np.float32), np.ones((3, 3), np.uint8))
-            fly = edges & (rng.uniform(size=d.shape) < cfg.flying_prob)
-            alpha = rng.uniform(size=int(fly.sum())).astype(np.float32)
-            d[fly] = lo[fly] + alpha * (hi[fly] - lo[fly])
-            edges &= ~fly
+            valid = d > 0
+            hi = cv2.dilate(d, np.ones((3, 3), np.uint8)).reshape(-1)
+            lo = cv2.erode(np.where(valid, d, 1e4).astype(np.float32), np.ones((3, 3), np.uint8)).reshape(-1)
+            fly = edge_idx[u < cfg.flying_prob]
+            alpha = rng.uniform(size=len(fly)).astype(np.float32)
+            flat[fly] = lo[fly] + alpha * (hi[fly] - lo[fly])
         if cfg.edge_dropout:
-            d[edges & (rng.uniform(size=d.shape) < cfg.edge_dropout_prob)] = 0
+            start = cfg.flying_prob if cfg.flying_pixels else 0.0
+            drop = (u >= start) & (u < start + (1 - start) * cfg.edge_dropout_prob)
+            flat[edge_idx[drop]] = 0
     if cfg.axial_noise:
         scale = rng.uniform(*cfg.noise_scale)
         noise = standard_noise(rng, d.shape)
-        d = np.where(d > 0, d + scale * axial_sigma_m(d) * noise, 0).astype(np.float32)
+        d = (d + scale * axial_sigma_m(d) * noise) * (d > 0)
+        flat = d.reshape(-1)
     if cfg.holes:
         h, w = d.shape
         holes = np.zeros(d.shape, np.uint8)
@@ -94,10 +98,11 @@ def apply_depth_effects(depth_m: np.ndarray, rng: np.random.Generator, cfg: Sens
             c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
             ax = (int(rng.integers(2, max(3, w // 40))), int(rng.integers(2, max(3, h // 40))))
             cv2.ellipse(holes, c, ax, float(rng.uniform(0, 180)), 0, 360, 1, -1)
-        d[holes > 0] = 0
-        d[rng.uniform(size=d.shape) < cfg.dropout_prob] = 0
-    d[d < 0] = 0
-    return d
+        np.copyto(d, np.float32(0), where=holes > 0)
+        n_drop = int(rng.binomial(d.size, cfg.dropout_prob))
+        flat[rng.integers(0, d.size, n_drop)] = 0
+    np.maximum(d, 0, out=d)
+    return d.astype(np.float32, copy=False)
 
 
 def to_sensor_depth(depth_m: np.ndarray, cfg: SensorConfig) -> tuple[np.ndarray, float]:
@@ -109,15 +114,18 @@ def to_sensor_depth(depth_m: np.ndarray, cfg: SensorConfig) -> tuple[np.ndarray,
 
 def apply_rgb_effects(rgb: np.ndarray, rng: np.random.Generator, cfg: SensorConfig) -> np.ndarray:
     """(H, W, 3) uint8 -> (H, W, 3) uint8 with the enabled effects."""
-    img = rgb.astype(np.float32)
+    gain = np.ones(3, np.float32)
     if cfg.exposure:
-        img *= rng.uniform(*cfg.exposure_gain)
+        gain *= np.float32(rng.uniform(*cfg.exposure_gain))
     if cfg.color_jitter:
-        img *= rng.uniform(*cfg.channel_gain, size=3).astype(np.float32)
+        gain *= rng.uniform(*cfg.channel_gain, size=3).astype(np.float32)
+    img = rgb.astype(np.float32) * gain
     if cfg.blur:
         s = rng.uniform(*cfg.blur_sigma)
         if s > 0.3:
             img = cv2.GaussianBlur(img, (0, 0), s)
     if cfg.rgb_noise:
         img += np.float32(rng.uniform(*cfg.rgb_noise_sigma)) * standard_noise(rng, img.shape)
-    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+    img += np.float32(0.5)
+    np.clip(img, 0, 255, out=img)
+    return img.astype(np.uint8)

@@ -143,13 +143,16 @@ def symmetry_transforms(symmetries_discrete, symmetries_continuous, max_step_rad
     """(S, 4, 4) float64 model-frame symmetry transforms, identity first, metres; continuous
     symmetries discretised as bop_toolkit does (ceil(pi / max_step) steps over 2 pi)."""
     discrete = [np.eye(4)] + [np.asarray(s, float).reshape(4, 4) for s in symmetries_discrete]
-    conts = [np.eye(4)]
+    conts = np.eye(4)[None]
     for c in symmetries_continuous[:1]:
         steps = int(np.ceil(np.pi / max_step_rad))
         axis, offset = np.asarray(c["axis"], float), np.asarray(c.get("offset", [0, 0, 0]), float)
-        conts = [rotation_about(axis, 2 * np.pi * i / steps, offset) for i in range(steps)]
-    out = [c @ d for d in discrete for c in conts]
-    return np.stack(out)
+        angles = 2 * np.pi * np.arange(steps) / steps
+        R = Rotation.from_rotvec(np.outer(angles, axis / np.linalg.norm(axis))).as_matrix()
+        conts = np.tile(np.eye(4), (steps, 1, 1))
+        conts[:, :3, :3] = R
+        conts[:, :3, 3] = offset - R @ offset
+    return np.concatenate([conts @ d for d in discrete])
 
 
 def symmetry_reduced_angle_deg(T_query_m2c: np.ndarray, T_ref_m2c: np.ndarray, symmetries: np.ndarray) -> float:

@@ -83,3 +83,24 @@ def run(args: argparse.Namespace) -> int:
         print(f"shard {shard[0]}/{shard[1]} done; when every shard is done: "
               f"regtool bench --merge --out {args.out}")
     return 0
+
+
+def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
+    """``regtool eval``: a trained cvsi checkpoint on validation pairs (a bench of one method)."""
+    parser.add_argument("--weights", required=True, help="cvsi checkpoint (model weights or a training checkpoint export)")
+    parser.add_argument("--data", default="view-pairs", help="a rendered directory or a protocol name (default view-pairs)")
+    parser.add_argument("--pairs", type=int, default=None, help="evaluate the first N pairs only")
+    parser.add_argument("--refine", default=None, help="refinement after cvsi, e.g. icp")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--learned-only", action="store_true", help="no training-free pose in the hypothesis pool")
+    parser.add_argument("--out", required=True, help="report directory")
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    options = {"weights": args.weights}
+    if args.learned_only:
+        options["pool"] = None
+    bench_args = argparse.Namespace(data=args.data, methods="cvsi", refine=args.refine, pairs=args.pairs,
+                                    seed=args.seed, shard=None, merge=False, out=args.out, gallery=8,
+                                    options=json.dumps({"cvsi": options}), overwrite=False, no_progress=False)
+    return run(bench_args)

@@ -43,6 +43,7 @@ class ModelConfig:
     coarse_knn: int = 0                     # self-attention neighbourhood (0: all points)
     fine_knn: int = 24
     angle_k: int = 3                        # neighbours for the triplet-angle embedding
+    geo_dim: int = 32                       # geometric structure embedding channels
     sigma_d_grf: float = 0.2                # distance sinusoid scale, GRF units
     sigma_a_deg: float = 15.0
     lrf_k: int = 16                         # neighbourhood of the fine-stage local reference frames
@@ -72,7 +73,7 @@ class ModelConfig:
 
     def __post_init__(self):
         for name in ("cvsi_dim", "dim", "n_coarse", "n_fine", "heads", "cvsi_heads", "n_triplets",
-                     "n_hypotheses", "crop_size"):
+                     "n_hypotheses", "crop_size", "geo_dim"):
             if int(getattr(self, name)) <= 0:
                 raise InputError(f"ModelConfig.{name}: expected a positive integer, got {getattr(self, name)}")
         if self.dim % self.heads or self.cvsi_dim % self.cvsi_heads:
@@ -104,9 +105,9 @@ class ModelConfig:
 
 PRESETS: dict[str, dict] = {
     "default": {},
-    "tiny": dict(cvsi_blocks=1, cvsi_heads=2, cvsi_dim=32, dim=32, heads=2, decoder_depth=2,
+    "tiny": dict(geo_dim=16, cvsi_blocks=1, cvsi_heads=2, cvsi_dim=32, dim=32, heads=2, decoder_depth=2,
                  fine_decoder_depth=1, n_coarse=48, n_fine=96, fine_knn=12, lrf_k=8, n_triplets=400,
                  n_hypotheses=64),
-    "paper": dict(n_coarse=196, n_fine=2048, dim=256, heads=8, cvsi_dim=256, decoder_depth=3,
+    "paper": dict(n_coarse=196, n_fine=2048, dim=256, geo_dim=256, heads=8, cvsi_dim=256, decoder_depth=3,
                   fine_decoder_depth=3, fine_knn=32, n_triplets=6000, n_hypotheses=300),
 }

@@ -92,11 +92,11 @@ class GeometricSelfAttention(nn.Module):
     (B, N, K, C). Computed as ``(W_r^T q_i) . r_ij`` per head (a bias of W_r would add a constant
     per row, which the softmax ignores), so no (pairs x C x C) projection is materialised."""
 
-    def __init__(self, dim: int, heads: int):
+    def __init__(self, dim: int, heads: int, geo_dim: int | None = None):
         super().__init__()
         self.heads = heads
         self.qkv = nn.Linear(dim, 3 * dim)
-        self.proj_r = nn.Linear(dim, dim, bias=False)
+        self.proj_r = nn.Linear(geo_dim or dim, dim, bias=False)
         self.out = nn.Linear(dim, dim)
 
     def forward(self, x, pair_idx, pair_emb):
@@ -146,9 +146,9 @@ class GeoTransformerBlock(nn.Module):
     Each view's tokens are (B, N + 1, C): N points then the background (dustbin) token, which
     skips self-attention (it has no position) and joins the cross-attention and FFNs."""
 
-    def __init__(self, dim: int, heads: int, ffn_mult: int):
+    def __init__(self, dim: int, heads: int, ffn_mult: int, geo_dim: int | None = None):
         super().__init__()
-        self.self_attn = GeometricSelfAttention(dim, heads)
+        self.self_attn = GeometricSelfAttention(dim, heads, geo_dim)
         self.norm_s = nn.LayerNorm(dim)
         self.ffn_s = FeedForward(dim, ffn_mult)
         self.norm_s2 = nn.LayerNorm(dim)

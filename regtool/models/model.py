@@ -48,7 +48,7 @@ class StageEncoder(nn.Module):
         self.knn = cfg.fine_knn if fine else cfg.coarse_knn
         self.lrf_k = cfg.lrf_k
         self.sem_proj = nn.Linear(cfg.cvsi_dim, d)
-        self.geo_embed = GeometricStructureEmbedding(d, cfg.sigma_d_grf, cfg.sigma_a_deg, cfg.angle_k)
+        self.geo_embed = GeometricStructureEmbedding(cfg.geo_dim, cfg.sigma_d_grf, cfg.sigma_a_deg, cfg.angle_k)
         if fine:
             self.lrf_net = mlp([3, d // 2, d])            # mini-PointNet on LRF neighbourhoods
             self.pos_net = mlp([3, d // 2, d])            # mini-PointNet on aligned positions
@@ -57,7 +57,7 @@ class StageEncoder(nn.Module):
             self.pos_net = mlp([3, d // 2, d])
         self.bg_token = nn.Parameter(torch.zeros(d))
         nn.init.normal_(self.bg_token, std=0.02)
-        self.blocks = nn.ModuleList(GeoTransformerBlock(d, cfg.heads, cfg.ffn_mult)
+        self.blocks = nn.ModuleList(GeoTransformerBlock(d, cfg.heads, cfg.ffn_mult, cfg.geo_dim)
                                     for _ in range(cfg.fine_decoder_depth if fine else cfg.decoder_depth))
         self.heads = StageHeads(d, cfg.temperature, cfg.use_ragc)
 

@@ -2,6 +2,7 @@
 
     regtool train --config tiny --max-steps 5 --out runs/tiny
     regtool train --config default --out runs/default --resume          # continue after a stop
+    regtool train --config default --out runs/b --resume-from runs/a/ckpt_best.pt
     regtool train --config my.yaml optim.lr=1e-4 model.dim=96          # dotted overrides
     torchrun --nproc_per_node 2 -m regtool train --config tiny --max-steps 5 --out runs/ddp
 """
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 
 from regtool.train.config import TrainConfig, apply_overrides, config_names, load_config
 
@@ -35,8 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a dotted override (repeatable), same as a positional KEY=VALUE")
     parser.add_argument("--out", help="run folder: checkpoints, logs, plots (default: the config's out)")
     parser.add_argument("--max-steps", type=int, help="total optimisation steps (the cosine schedule's length)")
-    parser.add_argument("--resume", nargs="?", const=True, default=None, metavar="CKPT",
-                        help="continue from OUT/ckpt_last.pt (or the given checkpoint); starts fresh if absent")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from OUT/ckpt_last.pt when it exists (else start fresh)")
+    parser.add_argument("--resume-from", metavar="CKPT", help="continue from this training checkpoint")
     parser.add_argument("--stop-at-step", type=int, help="stop (with a checkpoint) at this step of the schedule")
     parser.add_argument("--device", help="auto | cpu | cuda | cuda:N")
     parser.add_argument("--amp", choices=("off", "bf16", "fp16"), help="mixed precision")
@@ -47,6 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--val-every", type=int, help="validate every N steps (0: never)")
     parser.add_argument("--num-threads", type=int, help="torch CPU threads per process (0: torch's choice)")
     parser.add_argument("--print-config", action="store_true", help="print the resolved config as YAML and exit")
+    parser.add_argument("--export-weights", nargs=2, metavar=("TRAIN_CKPT", "OUT_PT"),
+                        help="write the model of a training checkpoint as inference weights and exit")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
 
 
@@ -57,19 +62,20 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.export_weights:
+        from regtool.train.task import export_weights
+
+        print(export_weights(*args.export_weights))
+        return 0
     config = config_from_args(args)
     if args.print_config:
         print(config.to_yaml(), end="")
         return 0
-    from regtool.train.distributed import cleanup_distributed, init_distributed
-    from regtool.train.trainer import Trainer
+    from regtool.train import train
+    from regtool.train.distributed import launched_by_torchrun
 
-    info = init_distributed(config.device)
-    try:
-        trainer = Trainer(config, dist_info=info, progress=not args.no_progress)
-        summary = trainer.fit(resume=args.resume, stop_at_step=args.stop_at_step)
-    finally:
-        cleanup_distributed()
-    if info.is_main:
+    resume = args.resume_from or args.resume
+    summary = train(config, resume=resume, stop_at_step=args.stop_at_step, progress=not args.no_progress)
+    if not launched_by_torchrun() or os.environ.get("RANK") == "0":
         print(json.dumps({k: summary[k] for k in ("step", "best", "wall_s", "out")}, default=float))
     return 0

@@ -32,10 +32,13 @@ class DataConfig:
     ``protocol_mix`` weights the training protocols of ``regtool.data.pairs``: ``mild`` are 0-90
     degree view pairs with mild (segmenter-like) query-mask noise, ``challenging`` are 60-90
     degree pairs with clutter and dilated query masks, ``view-pairs`` 0-90 degrees with clean
-    masks. ``source`` is ``"on-the-fly"`` (rendered by the loader workers) or a directory written
-    by ``regtool render`` (a rendered set, walked in a fresh order every epoch).
+    masks. ``source`` is ``"on-the-fly"`` (every pair freshly rendered by the loader workers),
+    ``"view-cache"`` (pairs drawn from per-object caches of rendered views, kept on disk in
+    ``view_cache_dir``) or a directory written by ``regtool render`` (a rendered set, walked in a
+    fresh order every epoch).
     """
-    source: str = "on-the-fly"
+    source: str = "on-the-fly"               # | "view-cache" | a `regtool render` directory
+    view_cache_dir: str | None = None        # disk cache of the "view-cache" source
     protocol_mix: dict[str, float] = field(default_factory=lambda: {"mild": 0.7, "challenging": 0.3})
     n_train_objects: int = 2000              # procedural training objects the targets come from
     n_distractor_objects: int = 8            # other training objects used as clutter
@@ -70,15 +73,15 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
-    max_steps: int = 20000
+    max_steps: int = 4000                    # the cosine schedule's length
     seed: int = 0
     device: str = "auto"                     # auto (cuda when available) | cpu | cuda | cuda:N
     amp: str = "off"                         # off | bf16 | fp16 (fp16 uses a GradScaler on CUDA)
     num_threads: int = 0                     # torch CPU threads per process; 0 keeps torch's choice
     ddp_find_unused_parameters: bool = True  # ablations switch whole branches off
-    val_every: int = 500                     # 0 disables validation
+    val_every: int = 250                     # 0 disables validation (else also at the last step)
     log_every: int = 10
-    ckpt_every: int = 100
+    ckpt_every: int = 25
     best_metric: str = "ar"                  # validation metric (higher is better) for ckpt_best.pt
     plot: bool = True
     out: str = "runs/default"
@@ -128,9 +131,20 @@ def _yaml_ready(value):
 # named configs
 
 NAMED_CONFIGS: dict[str, dict] = {
+    # The CPU-sized run behind the shipped weights (regtool/weights/MODEL_CARD.md): coarse stage
+    # only (ICP refines), dim 64, batch 4, pairs drawn from per-object view caches.
     "default": {
         "name": "default",
-        "model": ModelConfig.preset("default").to_dict(),
+        "model": ModelConfig.preset("default").replace(
+            dim=64, heads=4, cvsi_dim=64, cvsi_heads=4, cvsi_blocks=2, decoder_depth=2, geo_dim=16,
+            use_fine=False, n_triplets=1000, n_hypotheses=200).to_dict(),
+        "data": {"source": "view-cache", "n_train_objects": 240, "num_workers": 1,
+                 "protocol_mix": {"mild": 0.5, "view-pairs": 0.2, "challenging": 0.3},
+                 "val_pairs_per_protocol": 12},
+        "optim": {"batch_size": 4, "lr": 5e-4, "warmup_steps": 100},
+        "max_steps": 1400,
+        "val_every": 500,
+        "num_threads": 2,
     },
     "tiny": {
         "name": "tiny",

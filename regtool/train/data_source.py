@@ -5,7 +5,10 @@ Training (``training_pair_source``): stream sample ``i`` draws its protocol from
 then renders the pair with ``render_pair`` (deterministic in the seed and index alone), so any
 worker, rank or resumed run renders the same pair for the same ``i``. With ``data.pool_size > 0``
 the stream cycles over that many distinct pairs (render once, reuse; see ``samples_cache``).
-A ``data.source`` directory written by ``regtool render`` is read instead (a finite set).
+``data.source = "view-cache"`` draws pairs from per-object caches of rendered views instead
+(``regtool.data.dataset.RenderedPairDataset``: render once, pair many; on disk in
+``data.view_cache_dir`` when given). A ``data.source`` directory written by ``regtool render`` is
+read instead (a finite set, held in memory per process).
 
 Validation (``validation_pairs``): ``data.val_pairs_per_protocol`` pairs per protocol of
 ``data.val_protocols`` from the VALIDATION objects (never used in training).
@@ -21,6 +24,7 @@ from regtool.errors import InputError
 from regtool.train.config import DataConfig
 
 ON_THE_FLY = "on-the-fly"
+VIEW_CACHE = "view-cache"
 ATTEMPT_STRIDE = 16           # render index = position * ATTEMPT_STRIDE + attempt
 
 
@@ -44,12 +48,35 @@ def _distractor_pool(n_train_objects: int, n_distractors: int) -> list:
     return object_pool("train", range(n_train_objects, n_train_objects + n_distractors))
 
 
+def _view_cache_source(cfg: DataConfig):
+    """Pairs drawn from per-object caches of rendered views (``regtool.data.dataset``)."""
+    from regtool.data.dataset import RenderedPairDataset
+
+    length = 100_000
+    state = {}
+
+    def draw(position: int, attempt: int):
+        if "dataset" not in state:        # built lazily, once per worker process
+            state["dataset"] = RenderedPairDataset(
+                split="train", n_objects=cfg.n_train_objects, length=length, protocols=dict(cfg.protocol_mix),
+                seed=cfg.seed, cache_dir=cfg.view_cache_dir, scene_cfg=_scene_config(cfg),
+                n_distractor_objects=cfg.n_distractor_objects)
+        dataset = state["dataset"]
+        epoch, idx = divmod(position, length)
+        dataset.set_epoch(epoch + attempt * 1_000_003)
+        return dataset.get_pair(idx)
+
+    return draw, False, None
+
+
 def training_pair_source(cfg: DataConfig):
     """-> (draw_pair(position, attempt) -> Pair, finite: bool, length or None)."""
+    if cfg.source == VIEW_CACHE:
+        return _view_cache_source(cfg)
     if cfg.source != ON_THE_FLY:
         path = Path(cfg.source)
         if not path.is_dir():
-            raise InputError(f"data.source: expected {ON_THE_FLY!r} or a directory written by "
+            raise InputError(f"data.source: expected {ON_THE_FLY!r}, {VIEW_CACHE!r} or a directory written by "
                              f"`regtool render`, got {cfg.source!r}")
         n = len(_cached_pair_set(str(path)))
 

@@ -91,7 +91,8 @@ def plot_curves(train_log: CsvLog, val_log: CsvLog, path: str | Path, title: str
     import matplotlib.pyplot as plt
 
     fig, (ax_loss, ax_val) = plt.subplots(1, 2, figsize=(12, 4.5))
-    loss_keys = [k for k in train_log.columns if k not in ("step", "wall_s", "lr", "grad_norm")]
+    loss_keys = [k for k in train_log.columns
+                 if k not in ("step", "wall_s", "lr", "grad_norm", "skipped") and not k.startswith("stat_")]
     for key in loss_keys:
         steps, values = train_log.series(key)
         if steps:
@@ -105,7 +106,7 @@ def plot_curves(train_log: CsvLog, val_log: CsvLog, path: str | Path, title: str
     if loss_keys:
         ax_loss.legend(fontsize=7)
 
-    val_keys = [k for k in val_log.columns if k != "step" and "/" not in k and not k.startswith("loss")]
+    val_keys = [k for k in val_log.columns if k in ("ar", "ar_mssd", "ar_mspd", "add_s")]
     for key in val_keys:
         steps, values = val_log.series(key)
         if steps:

@@ -12,7 +12,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import torch
 from torch.utils.data import Dataset
 
 from regtool.errors import InputError
@@ -120,3 +119,17 @@ class CvsiTask:
     def predicted_poses(self, outputs, batch) -> list:
         poses = iter(outputs["T"].detach().double().cpu().numpy())
         return [next(poses) if ok else None for ok in batch["_valid"]]
+
+
+def export_weights(train_checkpoint: str | Path, out_path: str | Path) -> Path:
+    """A training checkpoint (e.g. ckpt_best.pt) -> an inference checkpoint of
+    ``regtool.models.model`` (config + weights only, what ``regtool/weights/`` ships)."""
+    from regtool.models.config import ModelConfig
+    from regtool.train.checkpoints import load_checkpoint
+
+    payload = load_checkpoint(train_checkpoint)
+    model = build_model(ModelConfig.from_dict(payload["model_config"]))
+    model.load_state_dict(payload["model"])
+    return save_checkpoint(out_path, model, step=payload["step"], metrics=payload.get("metrics") or {},
+                           train_config=payload["train_config"])
+

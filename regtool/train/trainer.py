@@ -17,7 +17,8 @@ import contextlib
 import math
 import random
 import time
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Protocol
 
@@ -26,6 +27,7 @@ import torch
 import torch.nn as nn
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from regtool.errors import InputError
 from regtool.train import checkpoints as ckpt
 from regtool.train.config import TrainConfig
 from regtool.train.distributed import (DistInfo, all_gather_objects, all_reduce_mean, barrier,
@@ -85,7 +87,6 @@ class StreamDataset(Dataset):
         self.seed = int(seed)
         self.finite = finite
         if finite and len(base) == 0:
-            from regtool.errors import InputError
             raise InputError("data: the training set is empty")
 
     def __len__(self) -> int:
@@ -147,8 +148,8 @@ def move_to_device(value, device: torch.device):
 class StepResult:
     losses: dict[str, float]
     outputs: Any = None
-    grad_norm: float | None = None
-    extras: dict = field(default_factory=dict)
+    grad_norm: float | None = None        # before clipping
+    skipped: bool = False                 # non-finite loss or gradient: no update was made
 
 
 class Trainer:
@@ -184,6 +185,8 @@ class Trainer:
         self.amp_dtype = {"off": None, "bf16": torch.bfloat16, "fp16": torch.float16}[config.amp]
         self.scaler = torch.amp.GradScaler("cuda") if (config.amp == "fp16" and self.dist.device.type == "cuda") else None
         self.step_count = 0
+        self.elapsed_before = 0.0          # training wall time of earlier sessions (s)
+        self._session_start = time.perf_counter()
         self.best: dict | None = None
         self.last_metrics: dict = {}
         ckpt.seed_everything(config.seed + 7919 * (self.dist.rank + 1))   # per-rank stochasticity
@@ -203,6 +206,7 @@ class Trainer:
             losses = self.task.compute_losses(outputs, batch)
         total = losses["total"]
         grad_norm = None
+        skipped = False
         if train:
             self.optimizer.zero_grad(set_to_none=True)
             if self.scaler is not None:
@@ -211,17 +215,23 @@ class Trainer:
             else:
                 total.backward()
             params = [p for p in self.model.parameters() if p.requires_grad]
-            if self.config.optim.grad_clip_norm > 0:
-                grad_norm = float(torch.nn.utils.clip_grad_norm_(params, self.config.optim.grad_clip_norm))
+            max_norm = self.config.optim.grad_clip_norm if self.config.optim.grad_clip_norm > 0 else float("inf")
+            norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+            grad_norm = float(norm)
             if self.scaler is not None:
-                self.scaler.step(self.optimizer)
+                self.scaler.step(self.optimizer)      # skips non-finite gradients itself
                 self.scaler.update()
-            else:
+            elif math.isfinite(grad_norm) and bool(torch.isfinite(total.detach())):
                 self.optimizer.step()
-            self.scheduler.step()
+            else:                                     # a NaN/inf loss must not poison a long run
+                skipped = True
+                self.optimizer.zero_grad(set_to_none=True)
+            with warnings.catch_warnings():           # a skipped update still advances the schedule
+                warnings.filterwarnings("ignore", message="Detected call of", category=UserWarning)
+                self.scheduler.step()
             self.step_count += 1
         values = {k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()}
-        return StepResult(losses=values, outputs=outputs, grad_norm=grad_norm)
+        return StepResult(losses=values, outputs=outputs, grad_norm=grad_norm, skipped=skipped)
 
     # -----------------------------------------------------------------------------------------
     def train_loader(self) -> DataLoader:
@@ -258,11 +268,11 @@ class Trainer:
                 n_batches += 1
                 poses = self.task.predicted_poses(result.outputs, batch)
                 rows.extend(pair_errors(T, pair) for T, pair in zip(poses, chunk))
-        all_rows = [r for part in all_gather_objects(rows, self.dist) for r in part]
-        metrics = summarize(all_rows)
-        keys = sorted(all_gather_objects(sorted(loss_sums), self.dist)[0])
-        mean_losses = {f"loss_{k}": loss_sums.get(k, 0.0) / max(1, n_batches) for k in keys}
-        metrics.update(all_reduce_mean(mean_losses, self.dist))
+        parts = all_gather_objects((rows, loss_sums, n_batches), self.dist)
+        metrics = summarize([r for part_rows, _, _ in parts for r in part_rows])
+        total_batches = max(1, sum(n for _, _, n in parts))
+        for key in sorted({k for _, sums, _ in parts for k in sums}):
+            metrics[f"loss_{key}"] = sum(sums.get(key, 0.0) for _, sums, _ in parts) / total_batches
         return metrics
 
     # -----------------------------------------------------------------------------------------
@@ -283,7 +293,12 @@ class Trainer:
                      "samples_per_rank": self.step_count * self.config.optim.batch_size},
             "best": self.best,
             "metrics": self.last_metrics,
+            "elapsed_s": self.elapsed_s(),
         }
+
+    def elapsed_s(self) -> float:
+        """Training wall time over all sessions of this run (s)."""
+        return self.elapsed_before + time.perf_counter() - self._session_start
 
     def save(self, name: str = ckpt.LAST_NAME) -> Path | None:
         payload = self.state_payload()
@@ -295,12 +310,21 @@ class Trainer:
 
     def load(self, path: str | Path) -> None:
         payload = ckpt.load_checkpoint(path)
+        saved, current = payload["model_config"], self.task.model_config_dict()
+        changed = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
+        if changed:
+            raise InputError(f"resume: the model config differs from the checkpoint's ({path}) in "
+                             f"{changed}; resume with the same model settings or start a new --out")
         self.model.load_state_dict(payload["model"])
         self.optimizer.load_state_dict(payload["optimizer"])
         self.scheduler.load_state_dict(payload["scheduler"])
         if self.scaler is not None and payload.get("scaler"):
             self.scaler.load_state_dict(payload["scaler"])
         self.step_count = int(payload["step"])
+        # this config's schedule at the resumed step (max_steps may have been changed)
+        for group, base_lr, fn in zip(self.optimizer.param_groups, self.scheduler.base_lrs, self.scheduler.lr_lambdas):
+            group["lr"] = base_lr * fn(self.scheduler.last_epoch)
+        self.elapsed_before = float(payload.get("elapsed_s", 0.0))
         self.best = payload.get("best")
         self.last_metrics = payload.get("metrics") or {}
         rng = payload["rng"]
@@ -325,7 +349,7 @@ class Trainer:
         train_log = CsvLog(self.out_dir / "train_log.csv", resume_step=self.step_count) if main else None
         val_log = CsvLog(self.out_dir / "val_log.csv", resume_step=self.step_count) if main else None
         tb = TensorBoardLog(self.out_dir / "tensorboard") if main else None
-        t0 = time.perf_counter()
+        t0 = self._session_start = time.perf_counter()
         bar = _progress_bar(cfg.max_steps, self.step_count, enabled=main and self.progress, desc=cfg.name)
         batches = iter(self.train_loader()) if self.step_count < end else iter(())
         window: dict[str, list[float]] = {}
@@ -339,12 +363,13 @@ class Trainer:
                     window.setdefault(k, []).append(v)
                 if result.grad_norm is not None:
                     window.setdefault("grad_norm", []).append(result.grad_norm)
+                window.setdefault("skipped", []).append(float(result.skipped))
                 step = self.step_count
                 if step % cfg.log_every == 0 or step == end:
                     means = all_reduce_mean({k: float(np.mean(v)) for k, v in window.items()}, self.dist)
                     window = {}
                     if main:
-                        row = {"step": step, "wall_s": round(time.perf_counter() - t0, 3), "lr": lr, **means}
+                        row = {"step": step, "wall_s": round(self.elapsed_s(), 3), "lr": lr, **means}
                         train_log.append(row)
                         tb.scalars("train", {"lr": lr, **means}, step)
                         bar.set_postfix(loss=f"{means.get('total', float('nan')):.4f}", lr=f"{lr:.2e}")
@@ -368,7 +393,7 @@ class Trainer:
             self.task_export_final()
         barrier(self.dist)
         return {"step": self.step_count, "best": self.best, "metrics": self.last_metrics,
-                "wall_s": time.perf_counter() - t0, "out": str(self.out_dir)}
+                "wall_s": time.perf_counter() - t0, "elapsed_s": self.elapsed_s(), "out": str(self.out_dir)}
 
     def _validate_and_keep_best(self, step: int, val_log: CsvLog | None, tb: TensorBoardLog | None) -> None:
         metrics = self.validate()

@@ -1,0 +1,35 @@
+import numpy as np
+import pytest
+
+from regtool.eval.calibration import IsotonicCalibration, fit_isotonic, pool_adjacent_violators
+
+
+def test_pava_pools_a_hand_worked_violation():
+    # 1, 3, 2 -> the violating pair (3, 2) pools to 2.5
+    assert np.allclose(pool_adjacent_violators(np.array([1.0, 3, 2]), np.ones(3)), [1, 2.5, 2.5])
+
+
+def test_isotonic_fit_is_monotone_and_matches_empirical_rates():
+    rng = np.random.default_rng(0)
+    conf = rng.uniform(size=2000)
+    success = rng.uniform(size=2000) < conf          # true probability = confidence
+    cal = fit_isotonic(conf, success)
+    grid = np.linspace(0, 1, 50)
+    assert np.all(np.diff(cal(grid)) >= -1e-12)
+    assert abs(cal(0.25) - 0.25) < 0.1 and abs(cal(0.75) - 0.75) < 0.1
+
+
+def test_calibration_round_trips_through_json(tmp_path):
+    cal = fit_isotonic([0.1, 0.2, 0.9, 0.95], [0, 1, 1, 1])
+    path = cal.save(tmp_path / "cal.json")
+    back = IsotonicCalibration.load(path)
+    assert np.allclose(back(np.linspace(0, 1, 11)), cal(np.linspace(0, 1, 11)))
+
+
+def test_calibration_rejects_bad_input():
+    from regtool.errors import InputError
+
+    with pytest.raises(InputError):
+        fit_isotonic([0.5], [1])
+    with pytest.raises(InputError):
+        IsotonicCalibration.from_dict({"x": [0, 1], "y": [1, 0]})
