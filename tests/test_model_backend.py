@@ -96,7 +96,7 @@ def test_reference_encoding_is_reused_and_batched_queries_match_single_ones(tiny
     assert len(batched) == 3
     for a, b in zip(batched, single):
         assert np.allclose(a.transformation, b.transformation, atol=1e-4)
-    via_api = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights)
+    via_api = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, pool=None)
     assert np.allclose(via_api.transformation, single[0].transformation, atol=1e-4)
 
 

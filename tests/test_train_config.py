@@ -15,9 +15,13 @@ def test_named_configs_tiny_and_default_exist_and_nest_the_model_presets():
     assert {"tiny", "default"} <= set(config_names())
     tiny, default = named_config("tiny"), named_config("default")
     assert tiny.model == ModelConfig.preset("tiny")
-    assert default.model == ModelConfig.preset("default")
+    # default = the CPU-sized run behind the shipped weights (coarse stage only, dim 64)
+    from regtool.train.config import SHIPPED_MODEL_CHANGES
+
+    assert default.model == ModelConfig.preset("default").replace(**SHIPPED_MODEL_CHANGES)
+    assert default.model.use_fine is False and default.model.dim == 64
     assert tiny.max_steps < default.max_steps
-    assert default.optim.lr == pytest.approx(3e-4)
+    assert default.optim.lr == pytest.approx(5e-4)
     assert default.model.lambda_ragc == 1.0 and default.model.lambda_ivsp == 1.0
 
 

@@ -85,7 +85,8 @@ def test_same_inputs_and_seed_give_the_same_pose_and_other_seeds_also_recover_th
     q_view, r_view = prepare_pair(query, ref)
     opts = make_options(VfmFpfhBackend, {"icp": "point_to_plane"})
     runs = [VfmFpfhBackend(opts).estimate(q_view, r_view, seed=3) for _ in range(2)]
-    assert np.array_equal(runs[0].transformation, runs[1].transformation)
+    # the seeded RANSAC is exact; Open3D's multi-threaded ICP may differ in the last bits
+    assert np.allclose(runs[0].transformation, runs[1].transformation, atol=1e-9)
     assert np.array_equal(runs[0].correspondences, runs[1].correspondences)
     other = VfmFpfhBackend(opts).estimate(q_view, r_view, seed=4)
     # RANSAC fits a 4%-voxel cloud, so seeds differ by a few degrees; the built-in ICP brings both to the truth

@@ -130,14 +130,15 @@ def _yaml_ready(value):
 # ---------------------------------------------------------------------------------------------
 # named configs
 
+SHIPPED_MODEL_CHANGES = dict(dim=64, heads=4, cvsi_dim=64, cvsi_heads=4, cvsi_blocks=2, decoder_depth=2,
+                             geo_dim=16, use_fine=False, n_triplets=1000, n_hypotheses=200)
+
 NAMED_CONFIGS: dict[str, dict] = {
     # The CPU-sized run behind the shipped weights (regtool/weights/MODEL_CARD.md): coarse stage
     # only (ICP refines), dim 64, batch 4, pairs drawn from per-object view caches.
     "default": {
         "name": "default",
-        "model": ModelConfig.preset("default").replace(
-            dim=64, heads=4, cvsi_dim=64, cvsi_heads=4, cvsi_blocks=2, decoder_depth=2, geo_dim=16,
-            use_fine=False, n_triplets=1000, n_hypotheses=200).to_dict(),
+        "model": ModelConfig.preset("default").replace(**SHIPPED_MODEL_CHANGES).to_dict(),
         "data": {"source": "view-cache", "n_train_objects": 240, "num_workers": 1,
                  "protocol_mix": {"mild": 0.5, "view-pairs": 0.2, "challenging": 0.3},
                  "val_pairs_per_protocol": 12},
