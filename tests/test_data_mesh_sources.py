@@ -48,7 +48,6 @@ def test_missing_or_empty_mesh_raises_a_clear_error(tmp_path):
 
 
 def test_pybullet_meshes_are_scaled_to_object_sizes_and_textured():
-    pytest.importorskip("pybullet_data")
     train = pybullet_meshes("train", n_random=1, textured=False, detect_symmetry=False)
     val = pybullet_meshes("val", n_random=1, textured=True, detect_symmetry=False)
     assert {a.obj_id for a in train}.isdisjoint({a.obj_id for a in val})

@@ -14,8 +14,6 @@ SAMPLES = Path(__file__).resolve().parents[1] / "data_samples"
 
 @pytest.fixture(scope="module")
 def pairs():
-    if not (SAMPLES / "pairs.json").exists():
-        pytest.skip("data_samples/ not generated")
     return load_pairs(SAMPLES)
 
 

@@ -20,6 +20,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import regtool
+from regtool.data.pairs import Pair
 from regtool.backends.registry import Backend, BackendOutput, register_backend
 from regtool.eval import bench
 from regtool.eval.bench import BenchSpec
@@ -34,28 +35,7 @@ ROTATIONS_DEG = [4.0, 12.0, 25.0, 38.0, 55.0, 80.0]
 EXPLODE_MARKER = 13          # a query whose pixel (0, 0) is this value makes "test_flaky" raise
 
 
-@dataclass
-class TestPair:
-    """The fields of regtool.data.pairs.Pair that the runner reads."""
-
-    __test__ = False
-    pair_id: str
-    query: regtool.Observation
-    ref: regtool.Observation
-    T_query_m2c: np.ndarray
-    T_ref_m2c: np.ndarray
-    obj_id: str
-    model_points: np.ndarray
-    diameter: float
-    symmetries: np.ndarray
-    mesh_path: str | None
-    protocol: str
-    rotation_deg: float
-    query_visib_mask: np.ndarray | None = None
-
-    @property
-    def T_ref_from_query(self):
-        return self.T_ref_m2c @ invert_transform(self.T_query_m2c)
+TestPair = Pair
 
 
 @register_backend("test_centroid")

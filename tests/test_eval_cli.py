@@ -53,10 +53,7 @@ def test_merge_of_an_empty_directory_says_what_is_missing(tmp_path):
 
 @pytest.mark.slow
 def test_bench_runs_real_methods_on_a_rendered_protocol(tmp_path):
-    pytest.importorskip("regtool.data.pairs")
-    methods = [m for m in ("fpfh_ransac", "ppf_icp") if m in regtool.methods()]
-    if not methods:
-        pytest.skip("no classical backend registered yet")
+    methods = ["fpfh_ransac", "ppf_icp"]
     args = parse(["--data", "challenging", "--methods", ",".join(methods), "--pairs", "3",
                   "--out", str(tmp_path), "--no-progress"])
     assert cli.run(args) == 0

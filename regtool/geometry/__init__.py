@@ -1,4 +1,9 @@
-"""Pure geometry functions: SE(3), weighted SVD, sampling, normals, reference frames."""
+"""Pure geometry functions: SE(3), weighted SVD, sampling, normals, reference frames.
+
+Re-exported here: ``se3`` and ``kabsch`` (numpy; torch only inside ``weighted_svd_torch``).
+Import the others from their modules: ``sampling`` (FPS, voxel, seeded random), ``normals``
+(camera-facing normals), ``frames`` (torch: GRF/LRF, k-NN, mean spacing).
+"""
 from regtool.geometry.kabsch import weighted_kabsch, weighted_svd_torch
 from regtool.geometry.se3 import (
     check_transform,
