@@ -3,10 +3,10 @@
 #
 #   examples/evaluate_weights.sh WEIGHTS.pt OUT_DIR [PAIRS]
 #
-# Renders (once) validation pairs of objects the training never sees, then benches on them:
-# cvsi (default: learned + training-free hypothesis pool), cvsi learned only, vfm_fpfh and
-# fpfh_ransac, each without and with ICP; and fits the calibration of method "auto" on the
-# separate "mild" set.
+# Renders (once) validation pairs of objects the training never sees (view-pairs, challenging, and
+# a separate "mild" set for calibration), then benches on them, each without and with ICP:
+# the baselines; cvsi (default: learned + training-free hypothesis pool); cvsi learned only.
+# Finally fits the calibration of method "auto" on the mild set. Every step resumes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 W="$1"; OUT="$2"; N="${3:-40}"
@@ -16,15 +16,18 @@ for spec in "vp view-pairs 100" "ch challenging 200" "mild mild 300"; do
   set -- $spec
   [ -f "$DATA/$1/pairs.json" ] || regtool render --out "$DATA/$1" --pairs "$N" --protocol "$2" --split val --objects 20 --seed "$3"
 done
-for set_name in vp ch; do
+bench() { regtool bench --no-progress "$@"; }
+for s in vp ch; do
+  bench --data "$DATA/$s" --methods vfm_fpfh,fpfh_ransac,fpfh_fgr,ppf,ppf_icp --out "$OUT/${s}_baselines"
+  bench --data "$DATA/$s" --methods vfm_fpfh,fpfh_ransac --refine icp --out "$OUT/${s}_baselines_icp"
   for refine in none icp; do
     R=(); [ "$refine" = icp ] && R=(--refine icp)
-    regtool bench --data "$DATA/$set_name" --methods cvsi,vfm_fpfh,fpfh_ransac "${R[@]}" --no-progress \
-      --options "{\"cvsi\": {\"weights\": \"$W\"}}" --out "$OUT/${set_name}_${refine}"
-    regtool bench --data "$DATA/$set_name" --methods cvsi "${R[@]}" --no-progress \
-      --options "{\"cvsi\": {\"weights\": \"$W\", \"pool\": null}}" --out "$OUT/${set_name}_${refine}_learned"
+    bench --data "$DATA/$s" --methods cvsi "${R[@]}" --options "{\"cvsi\": {\"weights\": \"$W\"}}" \
+      --out "$OUT/${s}_cvsi_${refine}"
+    bench --data "$DATA/$s" --methods cvsi "${R[@]}" --options "{\"cvsi\": {\"weights\": \"$W\", \"pool\": null}}" \
+      --out "$OUT/${s}_cvsi_learned_${refine}"
   done
 done
-regtool bench --data "$DATA/mild" --methods cvsi --no-progress --options "{\"cvsi\": {\"weights\": \"$W\", \"pool\": null}}" --out "$OUT/cal_cvsi"
-regtool bench --data "$DATA/mild" --methods vfm_fpfh --no-progress --out "$OUT/cal_vfm"
+bench --data "$DATA/mild" --methods cvsi --options "{\"cvsi\": {\"weights\": \"$W\", \"pool\": null}}" --out "$OUT/cal_cvsi"
+bench --data "$DATA/mild" --methods vfm_fpfh --out "$OUT/cal_vfm"
 python examples/calibrate_auto.py --cvsi "$OUT/cal_cvsi" --vfm "$OUT/cal_vfm" --out "$OUT/auto_calibration.json"
