@@ -30,13 +30,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="regtool_demo", help="folder for the overlay images")
 
 
-def run_demo(data=None, methods=DEFAULT_METHODS, refine=None, out="regtool_demo") -> list[dict]:
+def register_samples(data=None, methods=DEFAULT_METHODS, refine=None, out="regtool_demo") -> list[dict]:
     """Register every pair with every method; returns one row per (pair, method) and writes
-    ``out/<pair>_<method>.png`` overlays (green: ground truth, magenta: estimate)."""
+    ``out/<pair>_<method>.png`` overlays (green: ground truth, magenta: estimate) and
+    ``out/<pair>_<method>_matches.png`` correspondence lines (green: consistent with the pose)."""
     import regtool
     from regtool.data.pairs import load_pairs
     from regtool.eval.bench import pose_errors
-    from regtool.eval.gallery import write_overlay
+    import cv2
+
+    import matplotlib.pyplot as plt
+
+    from regtool.viz.figures import correspondence_figure
+    from regtool.viz.overlay import pose_overlay
     from regtool.eval.recalls import ar_mspd, ar_mssd
     from regtool.geometry import invert_transform
 
@@ -56,7 +62,11 @@ def run_demo(data=None, methods=DEFAULT_METHODS, refine=None, out="regtool_demo"
             T_est = invert_transform(res.transformation) @ pair.T_ref_m2c
             err = pose_errors(T_est, pair)
             ar = 0.5 * (ar_mssd([err["mssd"]], [pair.diameter]) + ar_mspd([err["mspd"]], [pair.query.width]))
-            write_overlay(out / f"{pair.pair_id}_{method}.png", pair, T_est)
+            img = pose_overlay(pair.query.rgb, pair.query.K, pair.model_points, T_est, pair.T_query_m2c)
+            cv2.imwrite(str(out / f"{pair.pair_id}_{method}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            fig = correspondence_figure(pair.query, pair.ref, res)
+            fig.savefig(out / f"{pair.pair_id}_{method}_matches.png", dpi=80)
+            plt.close(fig)
             rows.append({"pair": pair.pair_id, "method": method, "re_deg": err["re_deg"],
                          "te_mm": 1000 * err["te_m"], "ar": ar, "seconds": seconds,
                          "confidence": res.confidence})
@@ -78,7 +88,7 @@ def format_table(rows: list[dict]) -> str:
 
 def run(args) -> int:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    rows = run_demo(args.data, methods, args.refine, args.out)
+    rows = register_samples(args.data, methods, args.refine, args.out)
     print(format_table(rows))
     print(f"overlays (green: ground truth, magenta: estimate) in {Path(args.out).resolve()}")
     return 0

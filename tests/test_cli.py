@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from regtool.cli import main
-from regtool.demo import format_table, run_demo, sample_dir
+from regtool.demo import format_table, register_samples, sample_dir
 
 
 def _write_view(folder, name, obs):
@@ -55,8 +55,14 @@ def test_methods_command_lists_the_contract_methods():
 
 
 def test_demo_registers_the_samples_and_writes_overlays(tmp_path):
-    rows = run_demo(methods=["fpfh_ransac"], out=tmp_path)
+    rows = register_samples(methods=["fpfh_ransac"], out=tmp_path)
     assert len(rows) == 6
     assert all(np.isfinite(r["re_deg"]) and 0 <= r["ar"] <= 1 for r in rows)
     assert len(list(tmp_path.glob("*_fpfh_ransac.png"))) == 6
+    assert len(list(tmp_path.glob("*_fpfh_ransac_matches.png"))) == 6
     assert "fpfh_ransac" in format_table(rows)
+
+
+def test_demo_command_runs_through_the_cli(tmp_path, capsys):
+    assert main(["demo", "--methods", "fpfh_ransac", "--out", str(tmp_path)]) == 0
+    assert "| fpfh_ransac | 6 |" in capsys.readouterr().out
