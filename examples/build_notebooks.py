@@ -52,6 +52,13 @@ plt.figure(figsize=(5, 4)); plt.imshow(img); plt.xlabel("u (pixels)"); plt.ylabe
 plt.title("ground truth (green) vs estimate (magenta)"); plt.show()''',
         '''from regtool.viz.figures import correspondence_figure
 fig = correspondence_figure(pair.query, pair.ref, res); plt.show()''',
+        md("Depth error: the object model rendered at the estimated pose against the measured query depth (the paper's Fig. 5)."),
+        '''from regtool._o3d import o3d
+from regtool.data.render import render_depth
+from regtool.viz.figures import depth_error_figure
+mesh = o3d.io.read_triangle_mesh(pair.mesh_path)
+rendered = render_depth(mesh, T_query_est, pair.query.K, pair.query.width, pair.query.height)
+depth_error_figure(pair.query.depth_m * pair.query.mask, rendered, "measured query depth vs the model at the estimate"); plt.show()''',
     ],
     "02_compare_baselines": [
         md("# 02 Compare baselines\n\n`regtool bench` runs every method on the same pairs and writes a "

@@ -37,3 +37,14 @@ def test_correspondence_residuals_are_zero_for_the_true_pose():
     corr = np.stack([np.arange(10), np.arange(10)], 1)
     assert np.allclose(correspondence_residuals(q, r, corr, T), 0)
     assert correspondence_residuals(q, r, corr, np.eye(4)).max() > 0
+
+
+def test_depth_error_figure_shows_a_known_offset_in_millimetres():
+    from regtool.viz.figures import depth_error_figure
+
+    measured = np.full((20, 30), 0.800)
+    rendered = np.full((20, 30), 0.805)
+    rendered[:5] = 0                       # no model there: not part of the error map
+    fig = depth_error_figure(measured, rendered)
+    err = np.ma.filled(fig.axes[0].images[0].get_array(), np.nan)
+    assert np.allclose(err[5:], 5.0) and np.isnan(err[:5]).all()
