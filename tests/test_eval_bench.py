@@ -35,7 +35,7 @@ ROTATIONS_DEG = [4.0, 12.0, 25.0, 38.0, 55.0, 80.0]
 EXPLODE_MARKER = 13          # a query whose pixel (0, 0) is this value makes "test_flaky" raise
 
 
-TestPair = Pair
+
 
 
 @register_backend("test_centroid")
@@ -86,7 +86,7 @@ def observation(mesh, T, marker=False):
     return regtool.Observation(rgb=rgb, depth=depth, K=K, mask=depth > 0, depth_scale=1.0)
 
 
-def make_pairs(mesh_path: str | None, n: int = len(ROTATIONS_DEG), marked=(2,)) -> list[TestPair]:
+def make_pairs(mesh_path: str | None, n: int = len(ROTATIONS_DEG), marked=(2,)) -> list[Pair]:
     rng = np.random.default_rng(0)
     mesh = box_mesh()
     # Model points on the box surface: uniform in the box, one coordinate pushed onto a face.
@@ -102,7 +102,7 @@ def make_pairs(mesh_path: str | None, n: int = len(ROTATIONS_DEG), marked=(2,)) 
         axis /= np.linalg.norm(axis)
         T_r = T_q.copy()
         T_r[:3, :3] = Rotation.from_rotvec(np.radians(angle) * axis).as_matrix() @ T_q[:3, :3]
-        pairs.append(TestPair(
+        pairs.append(Pair(
             pair_id=f"box-{i:03d}", query=observation(mesh, T_q, marker=i in marked),
             ref=observation(mesh, T_r), T_query_m2c=T_q, T_ref_m2c=T_r, obj_id="box",
             model_points=pts, diameter=float(np.linalg.norm(BOX)), symmetries=np.eye(4)[None],
