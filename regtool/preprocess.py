@@ -109,24 +109,23 @@ def depth_edge_mask(depth_m: np.ndarray, threshold_rel: float) -> np.ndarray:
     return edge
 
 
-def _select(obs, options: PreprocessOptions) -> np.ndarray:
+def _select(obs, depth_m: np.ndarray, options: PreprocessOptions) -> np.ndarray:
     import cv2
 
-    mask = obs.mask & obs.valid_depth()
+    mask = obs.mask & (depth_m > 0)
     if options.erosion_px > 0:
         k = 2 * options.erosion_px + 1
         eroded = cv2.erode(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
         if eroded.sum() >= MIN_POINTS:
             mask = eroded
     if options.edge_threshold_rel > 0:
-        kept = mask & ~depth_edge_mask(obs.depth_m, options.edge_threshold_rel)
+        kept = mask & ~depth_edge_mask(depth_m, options.edge_threshold_rel)
         if kept.sum() >= MIN_POINTS:
             mask = kept
     return mask
 
 
-def _view_from_selection(obs, select: np.ndarray) -> PreparedView:
-    depth_m = obs.depth_m
+def _view_from_selection(obs, depth_m: np.ndarray, select: np.ndarray) -> PreparedView:
     points, pixels = backproject(depth_m, obs.K, select)
     colors = None
     if obs.rgb is not None:
@@ -165,7 +164,8 @@ def prepare_view(obs, options: PreprocessOptions | None = None, ref_extent: floa
     """Observation -> PreparedView. ``ref_extent`` (metres) sets the gates' scale; None (for the
     reference itself) uses this view's own robust extent."""
     options = options or PreprocessOptions()
-    view = _view_from_selection(obs, _select(obs, options))
+    depth_m = obs.depth_m
+    view = _view_from_selection(obs, depth_m, _select(obs, depth_m, options))
     scale = view.extent if ref_extent is None else ref_extent
     core = _mask_core(view)
     if options.median_gate_rel > 0 and scale > 0:
