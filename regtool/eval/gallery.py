@@ -6,19 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from regtool.geometry.se3 import transform_points
-from regtool.viz.overlay import EST_COLOUR, GT_COLOUR, draw_contours, grey_rgb, project_points, splat_mask
-
-
-def pose_mask(T_m2c: np.ndarray, K: np.ndarray, shape: tuple[int, int], model_points: np.ndarray,
-              mesh=None) -> np.ndarray:
-    """(H, W) bool silhouette of the object under the (4, 4) object-to-camera pose (metres): the
-    rendered mesh when given, else the splatted (M, 3) model points."""
-    if mesh is not None:
-        from regtool.data.render import render_depth
-
-        return render_depth(mesh, T_m2c, K, shape[1], shape[0]) > 0
-    return splat_mask(project_points(transform_points(T_m2c, model_points), K), shape)
+from regtool.viz.overlay import EST_COLOUR, GT_COLOUR, draw_contours, grey_rgb, pose_mask
 
 
 def overlay_image(pair, T_est: np.ndarray, mesh=None, margin_px: int = 24) -> np.ndarray:

@@ -47,20 +47,27 @@ def draw_contours(rgb: np.ndarray, masks: list[np.ndarray], colours: list[tuple[
     return out
 
 
+def pose_mask(T_m2c: np.ndarray, K: np.ndarray, shape: tuple[int, int], model_points: np.ndarray,
+              mesh=None) -> np.ndarray:
+    """(H, W) bool silhouette of the object under the (4, 4) object-to-camera pose (metres): the
+    rendered mesh when given, else the splatted (M, 3) model points (model frame)."""
+    from regtool.geometry.se3 import transform_points
+
+    if mesh is not None:
+        from regtool.data.render import render_depth
+
+        return render_depth(mesh, T_m2c, K, shape[1], shape[0]) > 0
+    return splat_mask(project_points(transform_points(T_m2c, model_points), K), shape)
+
+
 def pose_overlay(rgb: np.ndarray, K: np.ndarray, model_points: np.ndarray, T_est: np.ndarray,
                  T_gt: np.ndarray | None = None) -> np.ndarray:
     """Contours of model_points (M, 3) metres (model frame) under the estimated object-to-camera
     pose (magenta) and the ground truth (green) on rgb (H, W, 3) uint8."""
-    from regtool.geometry.se3 import transform_points
-
     shape = rgb.shape[:2]
-    masks, colours = [], []
-    if T_gt is not None:
-        masks.append(splat_mask(project_points(transform_points(T_gt, model_points), K), shape))
-        colours.append(GT_COLOUR)
-    masks.append(splat_mask(project_points(transform_points(T_est, model_points), K), shape))
-    colours.append(EST_COLOUR)
-    return draw_contours(rgb, masks, colours)
+    poses = ([(T_gt, GT_COLOUR)] if T_gt is not None else []) + [(T_est, EST_COLOUR)]
+    masks = [pose_mask(T, K, shape, model_points) for T, _ in poses]
+    return draw_contours(rgb, masks, [colour for _, colour in poses])
 
 
 def grey_rgb(obs) -> np.ndarray:
