@@ -58,16 +58,54 @@ def _failure_output(query_view, ref_view, reason: str) -> BackendOutput:
                          0.0, info={"failure": reason})
 
 
-def evaluate_fit(query_view, ref_view, T: np.ndarray, threshold: float) -> tuple[float, float]:
-    """Open3D fitness (inlier fraction of query points) and inlier RMSE (m) of T at ``threshold`` m,
-    on both clouds voxelised at 1% of the reference extent."""
-    from regtool._o3d import o3d
+class FitScorer:
+    """Fitness and inlier RMSE of many candidate poses of one pair, on both clouds voxelised at
+    1% of the reference extent once (a k-d tree on the reference, no ground truth).
 
-    voxel = FITNESS_VOXEL_REL * ref_view.extent
-    src = query_view.point_cloud().voxel_down_sample(voxel)
-    tgt = ref_view.point_cloud().voxel_down_sample(voxel)
-    ev = o3d.pipelines.registration.evaluate_registration(src, tgt, threshold, T)
-    return float(ev.fitness), float(ev.inlier_rmse)
+    scorer = FitScorer(query_view, ref_view, threshold)   # threshold: inlier distance, m
+    fitness, rmse = scorer(T)       # T (4, 4) T_ref_from_query; fitness = inlier fraction of the
+                                    # voxelised query points, rmse (m) over the inliers (0 if none)
+    fitnesses = scorer.fitness_many(Ts)                   # Ts (K, 4, 4) -> (K,)
+
+    max_points: score on at most this many of the voxelised query points (an evenly spaced,
+    deterministic subset; None: all of them).
+    """
+
+    def __init__(self, query_view, ref_view, threshold: float, max_points: int | None = None):
+        from scipy.spatial import cKDTree
+
+        voxel = FITNESS_VOXEL_REL * ref_view.extent
+        src = np.asarray(query_view.point_cloud().voxel_down_sample(voxel).points)
+        if max_points is not None and len(src) > max_points:
+            src = src[np.linspace(0, len(src) - 1, max_points).round().astype(int)]
+        self.src = src
+        self.tree = cKDTree(np.asarray(ref_view.point_cloud().voxel_down_sample(voxel).points))
+        self.threshold = float(threshold)
+
+    def fitness_many(self, Ts: np.ndarray) -> np.ndarray:
+        """Ts (K, 4, 4) -> (K,) fitness of each pose, in one k-d tree query."""
+        Ts = np.asarray(Ts, dtype=float)
+        if len(self.src) == 0:
+            return np.zeros(len(Ts))
+        moved = np.einsum("nj,kij->kni", self.src, Ts[:, :3, :3]) + Ts[:, None, :3, 3]
+        dist, _ = self.tree.query(moved.reshape(-1, 3), distance_upper_bound=self.threshold)
+        return (dist.reshape(len(Ts), -1) < self.threshold).mean(axis=1)
+
+    def __call__(self, T: np.ndarray) -> tuple[float, float]:
+        if len(self.src) == 0:
+            return 0.0, 0.0
+        moved = self.src @ T[:3, :3].T + T[:3, 3]
+        dist, _ = self.tree.query(moved, distance_upper_bound=self.threshold)
+        inl = dist < self.threshold
+        if not inl.any():
+            return 0.0, 0.0
+        return float(inl.mean()), float(np.sqrt(np.mean(dist[inl] ** 2)))
+
+
+def evaluate_fit(query_view, ref_view, T: np.ndarray, threshold: float) -> tuple[float, float]:
+    """Fitness (inlier fraction of query points) and inlier RMSE (m) of T at ``threshold`` m,
+    on both clouds voxelised at 1% of the reference extent (``FitScorer`` for many poses)."""
+    return FitScorer(query_view, ref_view, threshold)(T)
 
 
 def register(query, ref, method: str = "cvsi", refine: str | None = None, seed: int = 0,

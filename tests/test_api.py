@@ -140,3 +140,32 @@ def test_query_gate_drops_far_background_but_keeps_the_object():
     qv, rv = prepare_pair(q, r)
     assert qv.points[:, 2].max() < 0.75           # the plane at 0.9 m is gone
     assert np.linalg.norm(qv.centre - rv.centre) < 0.01
+
+
+def test_fit_scorer_agrees_with_open3d_evaluate_registration():
+    """Fitness and inlier RMSE against Open3D's own evaluation of the same voxelised clouds."""
+    from regtool._o3d import o3d
+    from regtool.api import FITNESS_VOXEL_REL, FitScorer
+    from regtool.geometry.se3 import make_transform, random_rotation
+    from regtool.preprocess import view_from_point_cloud
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.05, 0.05, (3000, 3))
+    T = make_transform(random_rotation(rng, 20, 10), [0.01, -0.02, 0.005])
+    moved = pts @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.002, pts.shape)
+    clouds = []
+    for p in (pts[:2000], moved[1000:]):                               # partial overlap
+        pc = o3d.geometry.PointCloud()
+        pc.points = o3d.utility.Vector3dVector(p)
+        clouds.append(pc)
+    q, r = view_from_point_cloud(clouds[0], "query"), view_from_point_cloud(clouds[1], "ref")
+    thr = 0.004
+    scorer = FitScorer(q, r, thr)
+    voxel = FITNESS_VOXEL_REL * r.extent
+    ev = o3d.pipelines.registration.evaluate_registration(
+        q.point_cloud().voxel_down_sample(voxel), r.point_cloud().voxel_down_sample(voxel), thr, T)
+    fitness, rmse = scorer(T)
+    assert 0.2 < fitness < 0.8
+    assert fitness == pytest.approx(ev.fitness, abs=1e-3) and rmse == pytest.approx(ev.inlier_rmse, rel=1e-3)
+    many = scorer.fitness_many(np.stack([T, np.eye(4), T]))
+    assert many[0] == pytest.approx(fitness) and many[2] == pytest.approx(fitness) and many[1] < fitness

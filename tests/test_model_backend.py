@@ -149,3 +149,39 @@ def test_auto_without_a_calibration_file_is_an_input_error(tiny_weights, box_pai
     with pytest.raises(regtool.InputError, match="calibration"):
         regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights,
                          calibration=str(tmp_path / "none.json"))
+
+
+def test_verification_keeps_the_candidate_of_highest_fitness(box_pair, tmp_path):
+    """verify=K scores K distinct learned hypotheses on the dense clouds and keeps the best
+    fitting one; verify=1 returns the model's own best hypothesis (a coarse-only model, as shipped)."""
+    from regtool.api import FitScorer
+    from regtool.preprocess import prepare_pair
+
+    torch.manual_seed(0)
+    coarse_only = build_model(ModelConfig.preset("tiny").replace(use_fine=False))
+    tiny_weights = str(save_checkpoint(tmp_path / "coarse.pt", coarse_only))
+
+    own = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, pool=None, verify=1)
+    assert np.allclose(own.transformation, own.info["T_coarse"])
+    verified = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, pool=None,
+                                verify=16)
+    fits = verified.info["candidate_fitness"]
+    assert len(fits) == 16 and verified.info["verified_candidate"] == int(np.argmax(fits))
+    q, r = prepare_pair(box_pair.query, box_pair.ref)
+    scorer = FitScorer(q, r, 0.03 * r.extent)
+    assert scorer(verified.transformation)[0] >= scorer(own.transformation)[0] - 0.02   # 1000-point subset
+    with pytest.raises(regtool.InputError, match="verify"):
+        regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, verify=0)
+
+
+def test_verification_finds_the_true_pose_among_wrong_candidates(tiny_weights, box_pair):
+    """Candidates: two wrong poses, then the ground-truth one: verification picks index 2."""
+    from regtool.geometry.se3 import invert_transform
+    from regtool.preprocess import prepare_pair
+
+    q, r = prepare_pair(box_pair.query, box_pair.ref)
+    T_true = box_pair.T_ref_m2c @ invert_transform(box_pair.T_query_m2c)
+    wrong = [make_transform(random_rotation(np.random.default_rng(k), 60, 50), T_true[:3, 3] + 0.02) for k in (1, 2)]
+    out = {"coarse_candidates": torch.tensor(np.stack(wrong + [T_true]))[None]}
+    pick, fits = CVSIRegistrar(tiny_weights, verify=3)._verify(0, out, q, r)
+    assert pick == 2 and fits[2] > 0.9

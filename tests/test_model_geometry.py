@@ -1,5 +1,6 @@
 """Geometry of the CVSI model: weighted SVD, pose hypotheses, invariant embeddings and frames."""
 import numpy as np
+import pytest
 import torch
 
 from regtool.geometry.frames import global_reference_frame, knn_indices, lrf_neighbourhood, to_frame
@@ -107,3 +108,42 @@ def test_tabulated_embedding_equals_the_direct_sinusoid_formula():
     direct = (direct + emb.proj_a(sinusoidal_embedding(angle / np.radians(15.0), 16)).amax(dim=3)).detach()
     got = emb(pts, idx).detach()
     assert torch.allclose(got, direct, atol=2e-3 * float(direct.abs().max()))
+
+
+def _pose_about_z(deg: float, shift: float) -> torch.Tensor:
+    a = np.deg2rad(deg)
+    T = torch.eye(4, dtype=torch.float64)
+    T[:2, :2] = torch.tensor([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    T[0, 3] = shift
+    return T
+
+
+def test_distinct_hypotheses_skips_near_duplicates_and_repeats_when_short():
+    from regtool.models.matcher import distinct_hypotheses
+
+    # scores best first: 0 (0 deg), 1 (3 deg: a duplicate of 0), 2 (40 deg), 3 (0 deg, 5 cm away), 4 (1 deg, 1 mm)
+    T = torch.stack([_pose_about_z(0, 0), _pose_about_z(3, 0), _pose_about_z(40, 0),
+                     _pose_about_z(0, 0.05), _pose_about_z(1, 0.001)])[None]
+    score = torch.tensor([[0.9, 0.8, 0.7, 0.6, 0.5]])
+    assert distinct_hypotheses(T, score, 3, torch.tensor([0.01])).tolist() == [[0, 2, 3]]
+    assert distinct_hypotheses(T, score, 5, torch.tensor([0.01])).tolist() == [[0, 2, 3, 3, 3]]
+    assert distinct_hypotheses(T, score, 1, torch.tensor([0.01])).tolist() == [[0]]
+
+
+def test_coarse_candidates_start_with_the_pose_and_each_is_refitted_on_its_inliers():
+    """Half the matches follow T, the other half a second rigid motion T2: the two best distinct
+    candidates recover T and T2 exactly (each refitted on its own inliers), best score first."""
+    rng = np.random.default_rng(3)
+    N = 80
+    pts_q = torch.tensor(asymmetric_cloud(N, rng))[None]
+    T, T2 = _rigid(rng), _rigid(rng)
+    first = torch.arange(N) < 48                                      # 60% follow T, 40% follow T2
+    pts_r = torch.where(first[:, None], transform(T, pts_q[0]), transform(T2, pts_q[0]))[None]
+    scores = torch.eye(N, dtype=torch.float64)[None]                  # query i <-> ref i
+    out = coarse_pose(scores, pts_q, pts_r, torch.tensor([0.002]), n_triplets=800, n_keep=400, seed=0,
+                      n_candidates=2)
+    cands = out["candidates"][0]
+    assert torch.equal(cands[0], out["T"][0])
+    assert torch.allclose(cands[0], T, atol=1e-8) and torch.allclose(cands[1], T2, atol=1e-8)
+    assert out["candidate_scores"][0].tolist() == pytest.approx([0.6, 0.4])
+    assert out["candidate_inliers"][0, 0].tolist() == first.tolist()

@@ -4,6 +4,9 @@
 
 Algorithm: masked crops -> frozen backbone tokens -> CVSI -> coarse decoder -> pose hypotheses
 from sampled triplets -> fine decoder on denser points after coarse alignment -> weighted SVD.
+A coarse-only model (as shipped) instead verifies its ``verify`` best distinct hypotheses on the
+whole query and reference clouds (fitness, no ground truth) and keeps the best fitting one; the
+``pool`` option adds a training-free backend's pose to that verification.
 Inference only: eval mode, ``torch.inference_mode()``, no ground truth anywhere. The model
 (and its weights) load once per (weights, device). For many queries against one reference
 (several instances in an image, a video), encode the reference once:
@@ -25,6 +28,7 @@ from regtool.backends.registry import Backend, BackendOutput, register_backend
 from regtool.errors import InputError
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "cvsi_default.pt"
+VERIFY_MAX_POINTS = 1000   # query points that verify the learned hypotheses (FitScorer)
 
 
 def resolve_weights(weights) -> Path:
@@ -67,12 +71,21 @@ class ReferenceEncoding:
 class CVSIRegistrar:
     """Loads a CVSI checkpoint once and registers queries against encoded references.
 
-    model: a checkpoint path or a CVSIRegistrationModel; device: "cpu" | "cuda".
+    model: a checkpoint path or a CVSIRegistrationModel; device: "cpu" | "cuda"; verify: how many
+    distinct coarse hypotheses of the model (best learned inlier scores first) are verified on the
+    whole query and reference clouds, keeping the one of highest fitness at ``score_rel`` x the
+    reference extent (1: the model's own best; models with a fine stage always refine the
+    model's own best).
     """
 
-    def __init__(self, model=None, device="cpu"):
+    def __init__(self, model=None, device="cpu", verify: int = 32, score_rel: float = 0.03):
         from regtool.models.model import CVSIRegistrationModel, load_checkpoint
 
+        if not isinstance(verify, int) or isinstance(verify, bool) or verify < 1:
+            raise InputError(f"verify: expected a positive integer, got {verify!r}")
+        if not 0 < score_rel < 1:
+            raise InputError(f"score_rel: expected a fraction in (0, 1), got {score_rel}")
+        self.verify, self.score_rel = verify, score_rel
         self.device = resolve_device(device)
         if isinstance(model, CVSIRegistrationModel):
             self.model = model.to(self.device).eval()
@@ -126,7 +139,8 @@ class CVSIRegistrar:
         batch = {k: v.to(self.device) for k, v in batch.items()}
         t_inputs = perf_counter() - t0
         with torch.inference_mode():
-            out = self.model.forward_query(batch, ref_enc.encoding, compute_poses=True, seed=seed)
+            out = self.model.forward_query(batch, ref_enc.encoding, compute_poses=True, seed=seed,
+                                           n_candidates=1 if self.model.fine is not None else self.verify)
         B = len(query_views)
         stage_t = {k: v / B for k, v in out["timings"].items()
                    if k in ("cvsi", "decoder", "hypotheses", "fine")}
@@ -135,24 +149,44 @@ class CVSIRegistrar:
         stage_t["encode_ref"] = ref_enc.timings.get("encode_ref", 0.0) / B
         results = []
         for b, (view, inp) in enumerate(zip(query_views, q_inputs)):
-            results.append(self._output(b, out, view, inp, ref_enc, stage_t))
+            t0 = perf_counter()
+            pick, fits = self._verify(b, out, view, ref_enc.view)
+            results.append(self._output(b, out, view, inp, ref_enc, {**stage_t, "verify": perf_counter() - t0},
+                                        pick, fits))
         return results
 
-    def _output(self, b, out, view, inp, ref_enc, timings) -> BackendOutput:
+    def _verify(self, b, out, view, ref_view):
+        """Index of the candidate of query ``b`` with the highest fitness (the earliest on ties)
+        and all candidates' fitnesses; (0, None) when there is only the model's own pose."""
+        from regtool.api import FitScorer
+
+        cands = out["coarse_candidates"][b]
+        if "fine_match" in out or len(cands) == 1:
+            return 0, None
+        scorer = FitScorer(view, ref_view, self.score_rel * ref_view.extent, max_points=VERIFY_MAX_POINTS)
+        fits = scorer.fitness_many(cands.double().cpu().numpy())
+        return int(np.argmax(fits)), fits
+
+    def _output(self, b, out, view, inp, ref_enc, timings, pick=0, fits=None) -> BackendOutput:
         stage = "f" if "fine_match" in out else "c"
         match = out["fine_match" if stage == "f" else "coarse_match"]
         q_idx, r_idx = inp[f"idx_{stage}"].numpy(), ref_enc.inputs[f"idx_{stage}"].numpy()
-        inl = match["inliers"][b].cpu().numpy()
+        if stage == "f":
+            T, inl, confidence = _pose(out["T"][b]), match["inliers"][b].cpu().numpy(), float(out["confidence"][b])
+        else:
+            T = _pose(out["coarse_candidates"][b, pick])
+            inl = out["coarse_candidate_inliers"][b, pick].cpu().numpy()
+            confidence = float(out["coarse_candidate_scores"][b, pick])
         pairs = np.stack([np.nonzero(inl)[0], match["match_idx"][b].cpu().numpy()[inl]], axis=1).astype(np.int64)
-        T = out["T"][b].double().cpu().numpy()
-        T[3] = [0, 0, 0, 1]
         info = {"n_coarse": self.config.n_coarse, "n_fine": self.config.n_fine if stage == "f" else 0,
                 "n_hypotheses": int(self.config.n_hypotheses),
-                "T_coarse": out["T_coarse"][b].double().cpu().numpy().tolist(),
-                "coarse_inlier_score": float(out["confidence"][b])}
+                "T_coarse": _pose(out["T_coarse"][b]).tolist(),
+                "coarse_inlier_score": float(out["confidence"][b]), "verified_candidate": int(pick)}
+        if fits is not None:
+            info["candidate_fitness"] = [float(f) for f in fits]
         return BackendOutput(transformation=T, query_points=view.points[q_idx],
                              ref_points=ref_enc.view.points[r_idx], correspondences=pairs,
-                             confidence=float(out["confidence"][b]), timings=dict(timings), info=info)
+                             confidence=confidence, timings=dict(timings), info=info)
 
     def register_many(self, queries: list, ref_enc: ReferenceEncoding, seed: int = 0,
                       batch_size: int = 8, threshold: float | None = None) -> list:
@@ -180,6 +214,13 @@ class CVSIRegistrar:
         return results
 
 
+def _pose(T: torch.Tensor) -> np.ndarray:
+    """A (4, 4) torch pose -> float64 numpy with an exact last row."""
+    T = T.double().cpu().numpy()
+    T[3] = [0, 0, 0, 1]
+    return T
+
+
 @register_backend("cvsi")
 class CVSIBackend(Backend):
     """The learned coarse-to-fine CVSI registration (see the module docstring)."""
@@ -191,17 +232,16 @@ class CVSIBackend(Backend):
         weights: str | None = None     # checkpoint path; None: the shipped cvsi_default.pt
         device: str = "cpu"            # "cpu" | "cuda"
         pool: str | None = "vfm_fpfh"  # a training-free backend whose pose joins the hypotheses; None: learned only
-        pool_score_rel: float = 0.03   # candidates are scored by fitness at this x reference extent
+        verify: int = 32               # distinct learned hypotheses verified by fitness (1: the model's pick)
+        score_rel: float = 0.03        # candidates are scored by fitness at this x reference extent
 
         def __post_init__(self):
             if self.pool is not None and self.pool not in ("vfm_fpfh", "fpfh_ransac"):
                 raise InputError(f"pool: expected None, 'vfm_fpfh' or 'fpfh_ransac', got {self.pool!r}")
-            if not 0 < self.pool_score_rel < 1:
-                raise InputError(f"pool_score_rel: expected a fraction in (0, 1), got {self.pool_score_rel}")
 
     def __init__(self, options):
         super().__init__(options)
-        self.registrar = CVSIRegistrar(options.weights, options.device)
+        self.registrar = CVSIRegistrar(options.weights, options.device, options.verify, options.score_rel)
 
     def estimate(self, query, ref, seed: int) -> BackendOutput:
         ref_enc = self.registrar.encode_reference(ref, seed)
@@ -212,20 +252,19 @@ class CVSIBackend(Backend):
 
     def _best_of_pool(self, learned: BackendOutput, query, ref, seed: int) -> BackendOutput:
         """The learned pose and the training-free backend's pose, scored alike: the fitness of
-        the whole query cloud against the reference at pool_score_rel x the reference extent
+        the whole query cloud against the reference at score_rel x the reference extent
         (no ground truth). info records both candidates and the winner."""
-        from regtool.api import evaluate_fit
+        from regtool.api import FitScorer
         from regtool.backends.registry import BackendFailure, get_backend
 
         t0 = perf_counter()
-        threshold = self.options.pool_score_rel * ref.extent
+        scorer = FitScorer(query, ref, self.options.score_rel * ref.extent)
         candidates = {"learned": learned}
         try:
             candidates[self.options.pool] = get_backend(self.options.pool, {}).estimate(query, ref, seed)
         except BackendFailure:
             pass
-        scores = {name: evaluate_fit(query, ref, out.transformation, threshold)[0]
-                  for name, out in candidates.items()}
+        scores = {name: scorer(out.transformation)[0] for name, out in candidates.items()}
         winner = max(scores, key=lambda name: (scores[name], name == "learned"))
         out = candidates[winner]
         info = {**learned.info, **{f"pool_{k}": v for k, v in out.info.items() if k != "failure"},

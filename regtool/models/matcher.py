@@ -84,13 +84,16 @@ def score_hypotheses(T: torch.Tensor, pts_q: torch.Tensor, matched_r: torch.Tens
 
 
 def coarse_pose(scores: torch.Tensor, pts_q: torch.Tensor, pts_r: torch.Tensor, threshold: torch.Tensor,
-                n_triplets: int, n_keep: int, seed: int = 0) -> dict:
+                n_triplets: int, n_keep: int, seed: int = 0, n_candidates: int = 1) -> dict:
     """The coarse stage's pose from the correlation A.
 
     scores (B, Nq, Nr), pts_q (B, Nq, 3), pts_r (B, Nr, 3) metres, threshold (B,) metres ->
     dict with T (B, 4, 4) (best hypothesis refitted on its inliers by weighted SVD), confidence
     (B,) = the winner's inlier score, inliers (B, Nq) bool, match_idx (B, Nq), weight (B, Nq),
-    n_hypotheses."""
+    n_hypotheses, and candidates (B, K, 4, 4) / candidate_scores (B, K) / candidate_inliers
+    (B, K, Nq): the ``n_candidates``
+    best-scoring hypotheses that differ from each other (``distinct_hypotheses``), each refitted
+    on its own inliers, best first (candidates[:, 0] == T); for verification on denser clouds."""
     T_all, residual = sample_triplet_hypotheses(scores, pts_q, pts_r, n_triplets, seed)
     n_keep = min(n_keep, n_triplets)
     keep = residual.topk(n_keep, dim=1, largest=False).indices             # residual ranking
@@ -98,15 +101,48 @@ def coarse_pose(scores: torch.Tensor, pts_q: torch.Tensor, pts_r: torch.Tensor, 
     match_idx, weight = best_matches(scores)
     matched_r = gather_points(pts_r, match_idx)
     score, inliers = score_hypotheses(T_kept, pts_q, matched_r, weight, threshold)
-    best = score.argmax(dim=1)
-    arange = torch.arange(len(best), device=best.device)
-    T_best, inl = T_kept[arange, best], inliers[arange, best]
-    w_fit = weight * inl
-    enough = inl.sum(dim=1) >= 3
-    T_refit = weighted_svd_torch(pts_q, matched_r, w_fit)
-    T = torch.where(enough[:, None, None], T_refit, T_best)
-    return {"T": T, "confidence": score[arange, best], "inliers": inl, "match_idx": match_idx,
-            "weight": weight, "n_hypotheses": n_keep}
+    pick = distinct_hypotheses(T_kept, score, max(int(n_candidates), 1), threshold)   # (B, K)
+    K = pick.shape[1]
+    T_pick = torch.gather(T_kept, 1, pick[..., None, None].expand(-1, -1, 4, 4))
+    inl = torch.gather(inliers, 1, pick[..., None].expand(-1, -1, inliers.shape[-1]))  # (B, K, Nq)
+    B, Nq = weight.shape
+    T_refit = weighted_svd_torch(pts_q[:, None].expand(-1, K, -1, -1).reshape(B * K, Nq, 3),
+                                 matched_r[:, None].expand(-1, K, -1, -1).reshape(B * K, Nq, 3),
+                                 (weight[:, None] * inl).reshape(B * K, Nq)).view(B, K, 4, 4)
+    enough = inl.sum(dim=-1) >= 3
+    candidates = torch.where(enough[..., None, None], T_refit, T_pick)
+    cand_scores = torch.gather(score, 1, pick)
+    return {"T": candidates[:, 0], "confidence": cand_scores[:, 0], "inliers": inl[:, 0],
+            "match_idx": match_idx, "weight": weight, "n_hypotheses": n_keep,
+            "candidates": candidates, "candidate_scores": cand_scores, "candidate_inliers": inl}
+
+
+def distinct_hypotheses(T: torch.Tensor, score: torch.Tensor, k: int, min_shift: torch.Tensor) -> torch.Tensor:
+    """Greedy non-maximum suppression over poses.
+
+    T (B, H, 4, 4), score (B, H), min_shift (B,) metres -> (B, k) indices into H, best first:
+    each next pick is the best-scoring hypothesis whose rotation differs by more than 10 degrees
+    or translation by more than ``min_shift`` from every earlier pick (repeats the last pick when
+    fewer than k differ)."""
+    B, H = score.shape
+    k = min(k, H)
+    order = score.argsort(dim=1, descending=True, stable=True)
+    picks = torch.zeros(B, k, dtype=torch.long, device=score.device)
+    cos_limit = float(torch.cos(torch.deg2rad(torch.tensor(10.0))))
+    for b in range(B):
+        chosen = [int(order[b, 0])]
+        for h in order[b, 1:].tolist():
+            if len(chosen) == k:
+                break
+            prev = T[b, chosen]
+            rel = prev[:, :3, :3].transpose(1, 2) @ T[b, h, :3, :3]
+            cos = ((rel.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2)
+            shift = (prev[:, :3, 3] - T[b, h, :3, 3]).norm(dim=-1)
+            if bool(((cos < cos_limit) | (shift > min_shift[b])).all()):
+                chosen.append(h)
+        chosen += [chosen[-1]] * (k - len(chosen))
+        picks[b] = torch.tensor(chosen, device=score.device)
+    return picks
 
 
 def fine_pose(scores: torch.Tensor, pts_q_aligned: torch.Tensor, pts_r: torch.Tensor,

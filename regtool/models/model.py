@@ -193,9 +193,12 @@ class CVSIRegistrationModel(nn.Module):
         ref = self.encode_reference(batch)
         return self.forward_query(batch, ref, compute_poses=compute_poses, seed=seed)
 
-    def forward_query(self, batch: dict, ref: dict, compute_poses: bool = True, seed: int = 0) -> dict:
+    def forward_query(self, batch: dict, ref: dict, compute_poses: bool = True, seed: int = 0,
+                      n_candidates: int = 1) -> dict:
         """The per-query part of ``forward``, against a (possibly expanded) reference encoding.
-        batch needs crop_q (or tokens_q), pts_c_q, uv_c_q, pts_f_q, uv_f_q [, T_fine_init]."""
+        batch needs crop_q (or tokens_q), pts_c_q, uv_c_q, pts_f_q, uv_f_q [, T_fine_init].
+        With compute_poses, out["coarse_candidates"] (B, K, 4, 4) holds the ``n_candidates``
+        distinct best coarse hypotheses (``matcher.coarse_pose``), out["T_coarse"] the first."""
         cfg = self.config
         timings = dict(ref.get("timings", {}))
         t = perf_counter()
@@ -238,8 +241,9 @@ class CVSIRegistrationModel(nn.Module):
             with torch.no_grad():
                 scores = self._scores(last)
                 cp = coarse_pose(scores.detach(), pts_c_q, ref["pts_c"], cfg.inlier_rel * ref["radius"],
-                                 cfg.n_triplets, cfg.n_hypotheses, seed)
-            out.update(T_coarse=cp["T"], confidence=cp["confidence"],
+                                 cfg.n_triplets, cfg.n_hypotheses, seed, n_candidates)
+            out.update(T_coarse=cp["T"], confidence=cp["confidence"], coarse_candidates=cp["candidates"],
+                       coarse_candidate_scores=cp["candidate_scores"], coarse_candidate_inliers=cp["candidate_inliers"],
                        coarse_match={k: cp[k] for k in ("match_idx", "weight", "inliers")})
             lap("hypotheses")
 
