@@ -122,8 +122,13 @@ def test_pool_keeps_the_better_fitting_candidate_and_learned_only_is_available(t
     assert pooled.info["pool_winner"] == max(scores, key=scores.get)
     assert np.allclose(pooled.info["T_learned"], learned.transformation)
     assert "pool_winner" not in learned.info
-    with pytest.raises(regtool.InputError, match="pool"):
-        regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, pool="magic")
+    several = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights,
+                               pool=["vfm_fpfh", "ppf"])
+    scores = several.info["pool_scores"]
+    assert set(scores) == {"learned", "vfm_fpfh", "ppf"} and several.info["pool_winner"] == max(scores, key=scores.get)
+    for bad in ("magic", ["ppf", "ppf"], ["icp"]):
+        with pytest.raises(regtool.InputError, match="pool"):
+            regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, pool=bad)
 
 
 def _write_calibration(path, p_cvsi, p_vfm):

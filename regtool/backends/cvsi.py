@@ -6,7 +6,7 @@ Algorithm: masked crops -> frozen backbone tokens -> CVSI -> coarse decoder -> p
 from sampled triplets -> fine decoder on denser points after coarse alignment -> weighted SVD.
 A coarse-only model (as shipped) instead verifies its ``verify`` best distinct hypotheses on the
 whole query and reference clouds (fitness, no ground truth) and keeps the best fitting one; the
-``pool`` option adds a training-free backend's pose to that verification.
+``pool`` option adds training-free backends' poses to that verification.
 Inference only: eval mode, ``torch.inference_mode()``, no ground truth anywhere. The model
 (and its weights) load once per (weights, device). For many queries against one reference
 (several instances in an image, a video), encode the reference once:
@@ -28,6 +28,7 @@ from regtool.backends.registry import Backend, BackendOutput, register_backend
 from regtool.errors import InputError
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "cvsi_default.pt"
+POOL_BACKENDS = ("vfm_fpfh", "fpfh_ransac", "fpfh_fgr", "ppf")
 VERIFY_MAX_POINTS = 1000   # query points that verify the learned hypotheses (FitScorer)
 
 
@@ -231,13 +232,18 @@ class CVSIBackend(Backend):
     class Options:
         weights: str | None = None     # checkpoint path; None: the shipped cvsi_default.pt
         device: str = "cpu"            # "cpu" | "cuda"
-        pool: str | None = "vfm_fpfh"  # a training-free backend whose pose joins the hypotheses; None: learned only
+        pool: str | list | None = ("vfm_fpfh", "ppf")  # training-free backend(s) whose poses join the
+                                                       # verification; None: learned only
         verify: int = 32               # distinct learned hypotheses verified by fitness (1: the model's pick)
         score_rel: float = 0.03        # candidates are scored by fitness at this x reference extent
 
         def __post_init__(self):
-            if self.pool is not None and self.pool not in ("vfm_fpfh", "fpfh_ransac"):
-                raise InputError(f"pool: expected None, 'vfm_fpfh' or 'fpfh_ransac', got {self.pool!r}")
+            names = [] if self.pool is None else [self.pool] if isinstance(self.pool, str) else self.pool
+            if not isinstance(names, (list, tuple)) or any(n not in POOL_BACKENDS for n in names) \
+                    or len(set(names)) != len(names):
+                raise InputError(f"pool: expected None, one of {POOL_BACKENDS} or a list of distinct ones, "
+                                 f"got {self.pool!r}")
+            self.pool = tuple(names)
 
     def __init__(self, options):
         super().__init__(options)
@@ -246,26 +252,28 @@ class CVSIBackend(Backend):
     def estimate(self, query, ref, seed: int) -> BackendOutput:
         ref_enc = self.registrar.encode_reference(ref, seed)
         learned = self.registrar.estimate_many([query], ref_enc, seed)[0]
-        if self.options.pool is None:
+        if not self.options.pool:
             return learned
         return self._best_of_pool(learned, query, ref, seed)
 
     def _best_of_pool(self, learned: BackendOutput, query, ref, seed: int) -> BackendOutput:
-        """The learned pose and the training-free backend's pose, scored alike: the fitness of
-        the whole query cloud against the reference at score_rel x the reference extent
-        (no ground truth). info records both candidates and the winner."""
+        """The learned pose and each pool backend's pose, scored alike: the fitness of the whole
+        query cloud against the reference at score_rel x the reference extent (no ground truth;
+        ties go to the learned pose, then to the pool's order). info records every candidate's
+        score and the winner."""
         from regtool.api import FitScorer
         from regtool.backends.registry import BackendFailure, get_backend
 
         t0 = perf_counter()
         scorer = FitScorer(query, ref, self.options.score_rel * ref.extent)
         candidates = {"learned": learned}
-        try:
-            candidates[self.options.pool] = get_backend(self.options.pool, {}).estimate(query, ref, seed)
-        except BackendFailure:
-            pass
+        for name in self.options.pool:
+            try:
+                candidates[name] = get_backend(name, {}).estimate(query, ref, seed)
+            except BackendFailure:
+                pass
         scores = {name: scorer(out.transformation)[0] for name, out in candidates.items()}
-        winner = max(scores, key=lambda name: (scores[name], name == "learned"))
+        winner = max(scores, key=scores.get)          # the first of equal maxima: learned, then pool order
         out = candidates[winner]
         info = {**learned.info, **{f"pool_{k}": v for k, v in out.info.items() if k != "failure"},
                 "pool_winner": winner, "pool_scores": {k: float(v) for k, v in scores.items()},

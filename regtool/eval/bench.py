@@ -225,7 +225,8 @@ def evaluate_pair(pair, index: int, method: str, spec: BenchSpec, meshes: MeshCa
 
     record = _pair_fields(pair, index)
     record.update(method=method, key=record_key(pair.pair_id, method), status="ok", error=None,
-                  failure=None, confidence=0.0, seconds=None, timings={}, T_est=None, errors=None)
+                  failure=None, confidence=0.0, fitness=None, inlier_rmse=None,
+                  seconds=None, timings={}, T_est=None, errors=None)
     try:
         res = regtool.register(pair.query, pair.ref, method=method, refine=spec.refine,
                                seed=spec.seed, **spec.options.get(method, {}))
@@ -235,7 +236,8 @@ def evaluate_pair(pair, index: int, method: str, spec: BenchSpec, meshes: MeshCa
         return record
     failure = res.info.get("failure")
     total = res.timings.get("total")
-    record.update(confidence=float(res.confidence), failure=None if failure is None else str(failure),
+    record.update(confidence=float(res.confidence), fitness=float(res.fitness), inlier_rmse=float(res.inlier_rmse),
+                  failure=None if failure is None else str(failure),
                   timings={k: float(v) for k, v in res.timings.items()},
                   seconds=None if total is None else float(total))
     try:

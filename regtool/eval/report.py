@@ -23,8 +23,8 @@ from regtool.eval.bench import CANDIDATE_DIR, gallery_candidates, is_success
 
 ROTATION_BIN_DEG = 10.0
 PER_PAIR_FIELDS = ("pair_index", "pair_id", "method", "group", "obj_id", "rotation_deg", "diameter",
-                   "image_width", "symmetric", "status", "error", "failure", "confidence", "errors",
-                   "seconds", "timings", "T_est", "T_gt")
+                   "image_width", "symmetric", "status", "error", "failure", "confidence", "fitness", "inlier_rmse",
+                   "errors", "seconds", "timings", "T_est", "T_gt")
 
 
 # ----------------------------------------------------------------------------- numbers
