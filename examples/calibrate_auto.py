@@ -5,16 +5,18 @@
     python examples/calibrate_auto.py --cvsi reports/cal_cvsi --vfm reports/cal_vfm \
         --out regtool/weights/auto_calibration.json
 
-Success = MSSD < 0.1 x diameter; the isotonic map of raw confidence to that success rate is
-fitted per method; the AUROC of the raw confidence is printed and stored.
+Success = MSSD < 0.1 x diameter. Per method, the raw score is whichever of the backend's
+confidence and the pose's fitness (at 2% of the reference extent, recorded by the bench) ranks
+successes better (AUROC) on these pairs; the isotonic map of that score to the success rate is
+fitted and stored with both AUROCs. Several folders per method (e.g. mild + challenging pairs)
+are pooled.
 """
 import argparse
 import json
 from pathlib import Path
 
 from regtool.eval.bench import is_success, load_records
-from regtool.eval.calibration import fit_isotonic
-from regtool.eval.recalls import auroc
+from regtool.eval.calibration import fit_feature_calibration
 
 
 def records_of(dirs, method):
@@ -33,12 +35,12 @@ def main():
     out = {"success": "MSSD < 0.1 x diameter", "fitted_on": {}}
     for name, dirs in (("cvsi", args.cvsi), ("vfm_fpfh", args.vfm)):
         rows = records_of(dirs, name)
-        conf = [r["confidence"] for r in rows]
-        ok = [is_success(r) for r in rows]
-        cal = fit_isotonic(conf, ok)
-        out[name] = {**cal.to_dict(), "auroc": auroc(conf, ok), "success_rate": sum(ok) / len(ok)}
+        out[name] = fit_feature_calibration([{f: r.get(f) for f in ("confidence", "fitness")} for r in rows],
+                                            [is_success(r) for r in rows])
         out["fitted_on"][name] = [str(d) for d in dirs]
-        print(f"{name}: {len(rows)} pairs, success {sum(ok) / len(ok):.3f}, AUROC {out[name]['auroc']:.3f}")
+        a = out[name]["auroc_by_feature"]
+        print(f"{name}: {len(rows)} pairs, success {out[name]['success_rate']:.3f}, AUROC confidence "
+              f"{a['confidence']:.3f}, fitness {a['fitness']:.3f}: calibrating {out[name]['feature']}")
     Path(args.out).write_text(json.dumps(out, indent=1))
     print("wrote", args.out)
 

@@ -1,7 +1,12 @@
 import numpy as np
 import pytest
 
-from regtool.eval.calibration import IsotonicCalibration, fit_isotonic, pool_adjacent_violators
+from regtool.eval.calibration import (
+    IsotonicCalibration,
+    fit_feature_calibration,
+    fit_isotonic,
+    pool_adjacent_violators,
+)
 
 
 def test_pava_pools_a_hand_worked_violation():
@@ -33,3 +38,15 @@ def test_calibration_rejects_bad_input():
         fit_isotonic([0.5], [1])
     with pytest.raises(InputError):
         IsotonicCalibration.from_dict({"x": [0, 1], "y": [1, 0]})
+
+
+def test_feature_calibration_takes_the_score_that_ranks_successes():
+    """Fitness separates successes perfectly, confidence is anti-correlated: fitness is chosen,
+    its AUROC is 1 and the isotonic map sends high fitness to 1 and low fitness to 0."""
+    ok = [True, True, True, False, False, False]
+    scores = [{"confidence": c, "fitness": f} for c, f in
+              zip([0.1, 0.2, 0.3, 0.6, 0.7, 0.8], [0.9, 0.8, 0.7, 0.3, 0.2, None])]
+    cal = fit_feature_calibration(scores, ok)
+    assert cal["feature"] == "fitness" and cal["auroc"] == 1.0 and cal["auroc_by_feature"]["confidence"] == 0.0
+    mapped = IsotonicCalibration.from_dict(cal)
+    assert mapped(0.95) == 1.0 and mapped(0.0) == 0.0 and cal["success_rate"] == 0.5

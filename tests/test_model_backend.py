@@ -150,6 +150,22 @@ def test_auto_falls_back_only_when_the_calibrated_cvsi_confidence_is_low(tiny_we
     assert ("p_vfm_fpfh" in res.info) == (p_cvsi < 0.5)
 
 
+def test_auto_calibrated_on_fitness_reads_the_fitness_of_the_pose(tiny_weights, box_pair, tmp_path):
+    """An identity calibration of the fitness feature: p_cvsi is the fitness of the learned pose
+    at 2% of the reference extent, as register() reports it when auto keeps that pose."""
+    import json
+
+    identity = {"feature": "fitness", "x": [0.0, 1.0], "y": [0.0, 1.0]}
+    path = tmp_path / "cal.json"
+    path.write_text(json.dumps({"cvsi": identity, "vfm_fpfh": identity}))
+    res = regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, calibration=str(path),
+                           fallback_below=0.0)
+    assert res.info["chosen"] == "cvsi" and res.info["p_cvsi"] == pytest.approx(res.fitness)
+    path.write_text(json.dumps({"cvsi": {**identity, "feature": "magic"}, "vfm_fpfh": identity}))
+    with pytest.raises(regtool.InputError, match="feature"):
+        regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, calibration=str(path))
+
+
 def test_auto_without_a_calibration_file_is_an_input_error(tiny_weights, box_pair, tmp_path):
     with pytest.raises(regtool.InputError, match="calibration"):
         regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights,

@@ -1,9 +1,11 @@
 """Backend "auto": the learned model with a calibrated confidence, and a training-free fallback.
 
-Algorithm: run ``cvsi`` (learned hypotheses only); map its raw confidence through the isotonic
-calibration fitted on validation pairs (probability that MSSD < 0.1 x diameter); when that
-probability is below ``fallback_below``, run ``vfm_fpfh`` too and keep whichever of the two has
-the higher calibrated probability. ``res.confidence`` is that calibrated probability.
+Algorithm: run ``cvsi`` (learned hypotheses only, verified); map its raw score through the
+isotonic calibration fitted on validation pairs (probability that MSSD < 0.1 x diameter); when
+that probability is below ``fallback_below``, run ``vfm_fpfh`` too and keep whichever of the two
+has the higher calibrated probability. ``res.confidence`` is that calibrated probability.
+Each method's raw score is the one its calibration names (``"feature"``): the backend's own
+confidence, or the fitness of its pose at 2% of the reference extent (``regtool.api.FitScorer``).
 The calibration ships as ``regtool/weights/auto_calibration.json`` (examples/calibrate_auto.py).
 """
 from __future__ import annotations
@@ -16,10 +18,11 @@ from regtool.backends.registry import Backend, BackendFailure, BackendOutput, ge
 from regtool.errors import InputError
 
 DEFAULT_CALIBRATION = Path(__file__).resolve().parents[1] / "weights" / "auto_calibration.json"
+FEATURES = ("confidence", "fitness")
 
 
 def load_calibrations(path) -> dict:
-    """JSON {"cvsi": {x, y}, "vfm_fpfh": {x, y}, ...} -> {name: IsotonicCalibration}."""
+    """JSON {"cvsi": {x, y[, feature]}, "vfm_fpfh": {...}, ...} -> {name: (feature, IsotonicCalibration)}."""
     from regtool.eval.calibration import IsotonicCalibration
 
     path = Path(path)
@@ -29,7 +32,13 @@ def load_calibrations(path) -> dict:
     missing = {"cvsi", "vfm_fpfh"} - set(data)
     if missing:
         raise InputError(f"calibration: {path} lacks {sorted(missing)}")
-    return {name: IsotonicCalibration.from_dict(data[name]) for name in ("cvsi", "vfm_fpfh")}
+    out = {}
+    for name in ("cvsi", "vfm_fpfh"):
+        feature = data[name].get("feature", "confidence")
+        if feature not in FEATURES:
+            raise InputError(f"calibration: {path} {name}.feature: expected one of {FEATURES}, got {feature!r}")
+        out[name] = (feature, IsotonicCalibration.from_dict(data[name]))
+    return out
 
 
 @register_backend("auto")
@@ -55,15 +64,25 @@ class AutoBackend(Backend):
         self.learned = get_backend("cvsi", {"weights": options.weights, "device": options.device, "pool": None})
         self.fallback = get_backend("vfm_fpfh", {"device": options.device})
 
+    def _probability(self, name: str, out: BackendOutput, query, ref) -> float:
+        from regtool.api import FITNESS_THRESHOLD_REL, FitScorer
+
+        feature, calibration = self.calibrations[name]
+        if feature == "fitness":
+            raw = FitScorer(query, ref, FITNESS_THRESHOLD_REL * ref.extent)(out.transformation)[0]
+        else:
+            raw = out.confidence
+        return float(calibration(raw))
+
     def estimate(self, query, ref, seed: int) -> BackendOutput:
         out = self.learned.estimate(query, ref, seed)
-        p_learned = float(self.calibrations["cvsi"](out.confidence))
+        p_learned = self._probability("cvsi", out, query, ref)
         info = {**out.info, "p_cvsi": p_learned, "chosen": "cvsi"}
         best, p_best = out, p_learned
         if p_learned < self.options.fallback_below:
             try:
                 alt = self.fallback.estimate(query, ref, seed)
-                p_alt = float(self.calibrations["vfm_fpfh"](alt.confidence))
+                p_alt = self._probability("vfm_fpfh", alt, query, ref)
                 info["p_vfm_fpfh"] = p_alt
                 if p_alt > p_learned:
                     best, p_best = alt, p_alt
