@@ -4,15 +4,17 @@
 #   examples/evaluate_weights.sh WEIGHTS.pt OUT_DIR [PAIRS]
 #
 # Renders (once) validation pairs of objects the training never sees (view-pairs, challenging, and
-# a separate "mild" set for calibration), then benches on them, each without and with ICP:
-# the baselines; cvsi (default: learned + training-free hypothesis pool); cvsi learned only.
-# Finally fits the calibration of method "auto" on the mild set. Every step resumes.
+# separate "mild" and challenging sets for calibration and tuning), then benches on them, each
+# without and with ICP: the baselines; cvsi (default: learned + training-free hypothesis pool);
+# cvsi learned only. Finally fits the calibration of method "auto" on the two separate sets and
+# benches auto, so calibrated, on the view-pairs and challenging sets.
+# Every step resumes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 W="$1"; OUT="$2"; N="${3:-40}"
 DATA="$OUT/data"
 mkdir -p "$DATA"
-for spec in "vp view-pairs 100" "ch challenging 200" "mild mild 300"; do
+for spec in "vp view-pairs 100" "ch challenging 200" "mild mild 300" "tune_ch challenging 400"; do
   set -- $spec
   [ -f "$DATA/$1/pairs.json" ] || regtool render --out "$DATA/$1" --pairs "$N" --protocol "$2" --split val --objects 20 --seed "$3"
 done
@@ -28,6 +30,13 @@ for s in vp ch; do
       --out "$OUT/${s}_cvsi_learned_${refine}"
   done
 done
-bench --data "$DATA/mild" --methods cvsi --options "{\"cvsi\": {\"weights\": \"$W\", \"pool\": null}}" --out "$OUT/cal_cvsi"
-bench --data "$DATA/mild" --methods vfm_fpfh --out "$OUT/cal_vfm"
-python examples/calibrate_auto.py --cvsi "$OUT/cal_cvsi" --vfm "$OUT/cal_vfm" --out "$OUT/auto_calibration.json"
+for s in mild tune_ch; do
+  bench --data "$DATA/$s" --methods cvsi --options "{\"cvsi\": {\"weights\": \"$W\", \"pool\": null}}" --out "$OUT/cal_cvsi_$s"
+  bench --data "$DATA/$s" --methods vfm_fpfh --out "$OUT/cal_vfm_$s"
+done
+python examples/calibrate_auto.py --cvsi "$OUT"/cal_cvsi_{mild,tune_ch} --vfm "$OUT"/cal_vfm_{mild,tune_ch} \
+  --out "$OUT/auto_calibration.json"
+for s in vp ch; do
+  bench --data "$DATA/$s" --methods auto \
+    --options "{\"auto\": {\"weights\": \"$W\", \"calibration\": \"$OUT/auto_calibration.json\"}}" --out "$OUT/${s}_auto"
+done
