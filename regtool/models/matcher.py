@@ -91,9 +91,9 @@ def coarse_pose(scores: torch.Tensor, pts_q: torch.Tensor, pts_r: torch.Tensor, 
     dict with T (B, 4, 4) (best hypothesis refitted on its inliers by weighted SVD), confidence
     (B,) = the winner's inlier score, inliers (B, Nq) bool, match_idx (B, Nq), weight (B, Nq),
     n_hypotheses, and candidates (B, K, 4, 4) / candidate_scores (B, K) / candidate_inliers
-    (B, K, Nq): the ``n_candidates``
-    best-scoring hypotheses that differ from each other (``distinct_hypotheses``), each refitted
-    on its own inliers, best first (candidates[:, 0] == T); for verification on denser clouds."""
+    (B, K, Nq): the ``n_candidates`` best-scoring hypotheses that differ from each other
+    (``distinct_hypotheses``, at least ``threshold`` or 10 degrees apart), each refitted on its own
+    inliers, best first (candidates[:, 0] == T); for verification on denser clouds."""
     T_all, residual = sample_triplet_hypotheses(scores, pts_q, pts_r, n_triplets, seed)
     n_keep = min(n_keep, n_triplets)
     keep = residual.topk(n_keep, dim=1, largest=False).indices             # residual ranking
