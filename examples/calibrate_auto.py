@@ -35,8 +35,7 @@ def main():
     out = {"success": "MSSD < 0.1 x diameter", "fitted_on": {}}
     for name, dirs in (("cvsi", args.cvsi), ("vfm_fpfh", args.vfm)):
         rows = records_of(dirs, name)
-        out[name] = fit_feature_calibration([{f: r.get(f) for f in ("confidence", "fitness")} for r in rows],
-                                            [is_success(r) for r in rows])
+        out[name] = fit_feature_calibration(rows, [is_success(r) for r in rows])
         out["fitted_on"][name] = [str(d) for d in dirs]
         a = out[name]["auroc_by_feature"]
         print(f"{name}: {len(rows)} pairs, success {out[name]['success_rate']:.3f}, AUROC confidence "

@@ -18,12 +18,11 @@ from regtool.backends.registry import Backend, BackendFailure, BackendOutput, ge
 from regtool.errors import InputError
 
 DEFAULT_CALIBRATION = Path(__file__).resolve().parents[1] / "weights" / "auto_calibration.json"
-FEATURES = ("confidence", "fitness")
 
 
 def load_calibrations(path) -> dict:
     """JSON {"cvsi": {x, y[, feature]}, "vfm_fpfh": {...}, ...} -> {name: (feature, IsotonicCalibration)}."""
-    from regtool.eval.calibration import IsotonicCalibration
+    from regtool.eval.calibration import CALIBRATION_FEATURES, IsotonicCalibration
 
     path = Path(path)
     if not path.is_file():
@@ -35,8 +34,9 @@ def load_calibrations(path) -> dict:
     out = {}
     for name in ("cvsi", "vfm_fpfh"):
         feature = data[name].get("feature", "confidence")
-        if feature not in FEATURES:
-            raise InputError(f"calibration: {path} {name}.feature: expected one of {FEATURES}, got {feature!r}")
+        if feature not in CALIBRATION_FEATURES:
+            raise InputError(f"calibration: {path} {name}.feature: expected one of {CALIBRATION_FEATURES}, "
+                             f"got {feature!r}")
         out[name] = (feature, IsotonicCalibration.from_dict(data[name]))
     return out
 

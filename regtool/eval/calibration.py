@@ -80,16 +80,20 @@ def fit_isotonic(confidences, successes) -> IsotonicCalibration:
     return IsotonicCalibration(xs, np.clip(fitted, 0.0, 1.0), n_pairs=len(c))
 
 
+CALIBRATION_FEATURES = ("confidence", "fitness")   # raw scores a calibration may map
+
+
 def fit_feature_calibration(scores: list[dict], successes) -> dict:
     """Calibration of the better-ranking raw score.
 
-    scores: per pair {"confidence": c, "fitness": f} (None counts as 0), successes (N,) bool ->
+    scores: per pair a dict (e.g. a bench record) with "confidence" and "fitness" (missing or None
+    counts as 0), successes (N,) bool ->
     JSON-ready {"feature": the score of higher AUROC (confidence on ties), x, y, n_pairs, "auroc",
     "auroc_by_feature", "success_rate"} (the isotonic map of that score to the success rate)."""
     from regtool.eval.recalls import auroc
 
     ok = np.asarray(successes, dtype=bool)
-    raw = {f: [float(s.get(f) or 0.0) for s in scores] for f in ("confidence", "fitness")}
+    raw = {f: [float(s.get(f) or 0.0) for s in scores] for f in CALIBRATION_FEATURES}
     aurocs = {f: auroc(v, ok) for f, v in raw.items()}
     feature = max(aurocs, key=lambda f: -1.0 if np.isnan(aurocs[f]) else aurocs[f])
     cal = fit_isotonic(raw[feature], ok)
