@@ -59,27 +59,27 @@ def _failure_output(query_view, ref_view, reason: str) -> BackendOutput:
 
 
 class FitScorer:
-    """Fitness and inlier RMSE of many candidate poses of one pair, on both clouds voxelised at
-    1% of the reference extent once (a k-d tree on the reference, no ground truth).
+    """Fitness, coverage and inlier RMSE of many candidate poses of one pair, on both clouds
+    voxelised at 1% of the reference extent once (a k-d tree on each, no ground truth).
 
     scorer = FitScorer(query_view, ref_view, threshold)   # threshold: inlier distance, m
     fitness, rmse = scorer(T)       # T (4, 4) T_ref_from_query; fitness = inlier fraction of the
                                     # voxelised query points, rmse (m) over the inliers (0 if none)
     fitnesses = scorer.fitness_many(Ts)                   # Ts (K, 4, 4) -> (K,)
+    coverages = scorer.coverage_many(Ts)                  # (K,) the same, from the reference side
 
-    max_points: score on at most this many of the voxelised query points (an evenly spaced,
-    deterministic subset; None: all of them).
+    max_points: score on at most this many of the voxelised query (and, for coverage, reference)
+    points (an evenly spaced, deterministic subset; None: all of them).
     """
 
     def __init__(self, query_view, ref_view, threshold: float, max_points: int | None = None):
         from scipy.spatial import cKDTree
 
         voxel = FITNESS_VOXEL_REL * ref_view.extent
-        src = np.asarray(query_view.point_cloud().voxel_down_sample(voxel).points)
-        if max_points is not None and len(src) > max_points:
-            src = src[np.linspace(0, len(src) - 1, max_points).round().astype(int)]
-        self.src = src
-        self.tree = cKDTree(np.asarray(ref_view.point_cloud().voxel_down_sample(voxel).points))
+        self.query_all = np.asarray(query_view.point_cloud().voxel_down_sample(voxel).points)
+        self.ref_all = np.asarray(ref_view.point_cloud().voxel_down_sample(voxel).points)
+        self.src, self.dst = (_even_subset(p, max_points) for p in (self.query_all, self.ref_all))
+        self.tree, self.query_tree = cKDTree(self.ref_all), cKDTree(self.query_all)
         self.threshold = float(threshold)
 
     def fitness_many(self, Ts: np.ndarray) -> np.ndarray:
@@ -91,6 +91,17 @@ class FitScorer:
         dist, _ = self.tree.query(moved.reshape(-1, 3), distance_upper_bound=self.threshold)
         return (dist.reshape(len(Ts), -1) < self.threshold).mean(axis=1)
 
+    def coverage_many(self, Ts: np.ndarray) -> np.ndarray:
+        """Ts (K, 4, 4) -> (K,) coverage of each pose: the fraction of the voxelised reference
+        points that lie within the threshold of a query point moved by the pose."""
+        Ts = np.asarray(Ts, dtype=float)
+        if len(self.dst) == 0 or len(self.query_all) == 0:
+            return np.zeros(len(Ts))
+        # reference points in the query frame: R^T (p - t), row-wise (p - t) @ R
+        in_query = np.einsum("kni,kij->knj", self.dst[None] - Ts[:, None, :3, 3], Ts[:, :3, :3])
+        dist, _ = self.query_tree.query(in_query.reshape(-1, 3), distance_upper_bound=self.threshold)
+        return (dist.reshape(len(Ts), -1) < self.threshold).mean(axis=1)
+
     def __call__(self, T: np.ndarray) -> tuple[float, float]:
         if len(self.src) == 0:
             return 0.0, 0.0
@@ -100,6 +111,13 @@ class FitScorer:
         if not inl.any():
             return 0.0, 0.0
         return float(inl.mean()), float(np.sqrt(np.mean(dist[inl] ** 2)))
+
+
+def _even_subset(points: np.ndarray, max_points: int | None) -> np.ndarray:
+    """At most max_points evenly spaced rows of points (all of them for None)."""
+    if max_points is None or len(points) <= max_points:
+        return points
+    return points[np.linspace(0, len(points) - 1, max_points).round().astype(int)]
 
 
 def evaluate_fit(query_view, ref_view, T: np.ndarray, threshold: float) -> tuple[float, float]:

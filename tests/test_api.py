@@ -169,3 +169,7 @@ def test_fit_scorer_agrees_with_open3d_evaluate_registration():
     assert fitness == pytest.approx(ev.fitness, abs=1e-3) and rmse == pytest.approx(ev.inlier_rmse, rel=1e-3)
     many = scorer.fitness_many(np.stack([T, np.eye(4), T]))
     assert many[0] == pytest.approx(fitness) and many[2] == pytest.approx(fitness) and many[1] < fitness
+    reverse = o3d.pipelines.registration.evaluate_registration(          # coverage: from the reference side
+        r.point_cloud().voxel_down_sample(voxel), q.point_cloud().voxel_down_sample(voxel), thr, np.linalg.inv(T))
+    coverage = scorer.coverage_many(np.stack([T, np.eye(4)]))
+    assert 0.2 < coverage[0] < 0.8 and coverage[0] == pytest.approx(reverse.fitness, abs=1e-3) and coverage[1] < coverage[0]

@@ -25,6 +25,14 @@ def tiny_weights(tmp_path_factory):
     return str(save_checkpoint(tmp_path_factory.mktemp("cvsi") / "tiny.pt", build_model("tiny")))
 
 
+@pytest.fixture(scope="module")
+def coarse_weights(tmp_path_factory):
+    """A coarse-only tiny model, as shipped: its distinct hypotheses compete in the selection."""
+    torch.manual_seed(0)
+    model = build_model(ModelConfig.preset("tiny").replace(use_fine=False))
+    return str(save_checkpoint(tmp_path_factory.mktemp("cvsi") / "coarse.pt", model))
+
+
 def _box_obs(T_m2c, seed):
     depth, mask, K = make_box_depth(T_m2c)
     rgb = np.random.default_rng(seed).integers(0, 255, depth.shape + (3,), dtype=np.uint8)
@@ -113,22 +121,26 @@ def test_bad_device_is_an_input_error(tiny_weights, box_pair):
         regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, device="tpu")
 
 
-def test_pool_keeps_the_better_fitting_candidate_and_learned_only_is_available(tiny_weights, box_pair):
-    """With an untrained tiny model the training-free candidate fits better and wins; with
-    pool=None the learned pose is returned alone (its value recorded as T_learned otherwise)."""
-    pooled = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights)
-    learned = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, pool=None)
-    scores = pooled.info["pool_scores"]
-    assert pooled.info["pool_winner"] == max(scores, key=scores.get)
-    assert np.allclose(pooled.info["T_learned"], learned.transformation)
-    assert "pool_winner" not in learned.info
-    several = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights,
-                               pool=["vfm_fpfh", "ppf"])
-    scores = several.info["pool_scores"]
-    assert set(scores) == {"learned", "vfm_fpfh", "ppf"} and several.info["pool_winner"] == max(scores, key=scores.get)
+def test_pool_poses_join_the_selection_and_learned_only_is_available(coarse_weights, box_pair):
+    """The pool backends' poses compete with the learned candidates by one selection score; with
+    pool=None only the learned candidates compete, scored alike (the same numbers)."""
+    pooled = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights)
+    learned = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=None)
+    names, total = pooled.info["selection_candidates"], pooled.info["selection_scores"]["total"]
+    assert names[-2:] == ["vfm_fpfh", "ppf"] and pooled.info["selected"] == names[int(np.argmax(total))]
+    assert all(n.startswith("learned_") for n in learned.info["selection_candidates"])
+    n_learned = len(learned.info["selection_candidates"])
+    assert np.allclose(total[:n_learned], learned.info["selection_scores"]["total"])
+    assert max(total) >= max(learned.info["selection_scores"]["total"])
+    if pooled.info["selected"].startswith("learned_"):
+        assert np.allclose(pooled.transformation, learned.transformation)
+    else:
+        assert np.allclose(pooled.info["T_learned"], learned.transformation)
+    several = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool="ppf")
+    assert several.info["selection_candidates"][-1] == "ppf"
     for bad in ("magic", ["ppf", "ppf"], ["icp"]):
         with pytest.raises(regtool.InputError, match="pool"):
-            regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, pool=bad)
+            regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=bad)
 
 
 def _write_calibration(path, p_cvsi, p_vfm):
@@ -172,37 +184,43 @@ def test_auto_without_a_calibration_file_is_an_input_error(tiny_weights, box_pai
                          calibration=str(tmp_path / "none.json"))
 
 
-def test_verification_keeps_the_candidate_of_highest_fitness(box_pair, tmp_path):
-    """verify=K scores K distinct learned hypotheses on the dense clouds and keeps the best
-    fitting one; verify=1 returns the model's own best hypothesis (a coarse-only model, as shipped)."""
-    from regtool.api import FitScorer
-    from regtool.preprocess import prepare_pair
-
-    torch.manual_seed(0)
-    coarse_only = build_model(ModelConfig.preset("tiny").replace(use_fine=False))
-    tiny_weights = str(save_checkpoint(tmp_path / "coarse.pt", coarse_only))
-
-    own = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, pool=None, verify=1)
-    assert np.allclose(own.transformation, own.info["T_coarse"])
-    verified = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, pool=None,
+def test_selection_keeps_the_learned_candidate_of_highest_score(coarse_weights, box_pair):
+    """verify=K scores K distinct learned hypotheses and keeps the best; the total is the sum of
+    fitness, coverage and agreement, each in [0, 1], and a third of it is the confidence;
+    verify=1 returns the model's own best hypothesis (a coarse-only model, as shipped)."""
+    own = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=None, verify=1)
+    assert np.allclose(own.transformation, own.info["T_coarse"]) and "selected" not in own.info
+    verified = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=None,
                                 verify=16)
-    fits = verified.info["candidate_fitness"]
-    assert len(fits) == 16 and verified.info["verified_candidate"] == int(np.argmax(fits))
-    q, r = prepare_pair(box_pair.query, box_pair.ref)
-    scorer = FitScorer(q, r, 0.03 * r.extent)
-    assert scorer(verified.transformation)[0] >= scorer(own.transformation)[0] - 0.02   # 1000-point subset
+    scores = {k: np.array(v) for k, v in verified.info["selection_scores"].items()}
+    assert len(scores["total"]) == 16
+    assert verified.info["selected"] == f"learned_{int(np.argmax(scores['total']))}"
+    assert verified.info["learned_candidate"] == int(np.argmax(scores["total"]))
+    assert np.allclose(scores["total"], scores["fitness"] + scores["coverage"] + scores["agreement"])
+    assert all(((v >= 0) & (v <= 1)).all() for k, v in scores.items() if k != "total")
+    assert verified.confidence == pytest.approx(scores["total"].max() / 3)
     with pytest.raises(regtool.InputError, match="verify"):
-        regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=tiny_weights, verify=0)
+        regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, verify=0)
 
 
-def test_verification_finds_the_true_pose_among_wrong_candidates(tiny_weights, box_pair):
-    """Candidates: two wrong poses, then the ground-truth one: verification picks index 2."""
+def test_selection_scores_rank_the_true_pose_first(tiny_weights, box_pair):
+    """Candidates: two wrong poses, then the ground-truth one. Fitness and coverage on the clouds,
+    and agreement with correspondences that are right under the true pose, all rank it first."""
+    from scipy.spatial import cKDTree
+
     from regtool.geometry.se3 import invert_transform
     from regtool.preprocess import prepare_pair
 
     q, r = prepare_pair(box_pair.query, box_pair.ref)
     T_true = box_pair.T_ref_m2c @ invert_transform(box_pair.T_query_m2c)
     wrong = [make_transform(random_rotation(np.random.default_rng(k), 60, 50), T_true[:3, 3] + 0.02) for k in (1, 2)]
-    out = {"coarse_candidates": torch.tensor(np.stack(wrong + [T_true]))[None]}
-    pick, fits = CVSIRegistrar(tiny_weights, verify=3)._verify(0, out, q, r)
-    assert pick == 2 and fits[2] > 0.9
+    registrar = CVSIRegistrar(tiny_weights, verify=3)
+    ref_enc = registrar.encode_reference(r)
+    pts_q = registrar._inputs(q, 0)["pts_c"][None]
+    moved = pts_q[0].double().numpy() @ T_true[:3, :3].T + T_true[:3, 3]
+    dist, idx = cKDTree(ref_enc.encoding["pts_c"][0].double().numpy()).query(moved)
+    matches = {"match_idx": torch.as_tensor(idx)[None], "weight": torch.as_tensor(dist < 0.004).float()[None]}
+    scores = registrar.selection_scores(np.stack(wrong + [T_true]), q, ref_enc, pts_q, matches)
+    for name in ("fitness", "coverage", "agreement", "total"):
+        assert int(np.argmax(scores[name])) == 2, name
+    assert scores["fitness"][2] > 0.9 and scores["coverage"][2] > 0.5 and scores["agreement"][2] == pytest.approx(1.0)

@@ -4,9 +4,10 @@
 
 Algorithm: masked crops -> frozen backbone tokens -> CVSI -> coarse decoder -> pose hypotheses
 from sampled triplets -> fine decoder on denser points after coarse alignment -> weighted SVD.
-A coarse-only model (as shipped) instead verifies its ``verify`` best distinct hypotheses on the
-whole query and reference clouds (fitness, no ground truth) and keeps the best fitting one; the
-``pool`` option adds training-free backends' poses to that verification.
+A coarse-only model (as shipped) instead keeps the best of its ``verify`` best distinct
+hypotheses and the ``pool`` backends' poses by a selection score that needs no ground truth:
+fitness + coverage of the whole query and reference clouds + the model's agreement (the weighted
+fraction of its own coarse correspondences that the pose maps onto each other), each in [0, 1].
 Inference only: eval mode, ``torch.inference_mode()``, no ground truth anywhere. The model
 (and its weights) load once per (weights, device). For many queries against one reference
 (several instances in an image, a video), encode the reference once:
@@ -29,7 +30,7 @@ from regtool.errors import InputError
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "cvsi_default.pt"
 POOL_BACKENDS = ("vfm_fpfh", "fpfh_ransac", "fpfh_fgr", "ppf")
-VERIFY_MAX_POINTS = 1000   # query points that verify the learned hypotheses (FitScorer)
+SELECT_MAX_POINTS = 1000   # points of each cloud that score the candidates (FitScorer)
 
 
 def resolve_weights(weights) -> Path:
@@ -73,10 +74,10 @@ class CVSIRegistrar:
     """Loads a CVSI checkpoint once and registers queries against encoded references.
 
     model: a checkpoint path or a CVSIRegistrationModel; device: "cpu" | "cuda"; verify: how many
-    distinct coarse hypotheses of the model (best learned inlier scores first) are verified on the
-    whole query and reference clouds, keeping the one of highest fitness at ``score_rel`` x the
-    reference extent (1: the model's own best; models with a fine stage always refine the
-    model's own best).
+    distinct coarse hypotheses of the model (best learned inlier scores first) compete in the
+    selection (``selection_scores``; 1: the model's own best; models with a fine stage always
+    refine the model's own best); score_rel: the inlier distance of fitness and coverage, x the
+    reference extent.
     """
 
     def __init__(self, model=None, device="cpu", verify: int = 32, score_rel: float = 0.03):
@@ -130,8 +131,10 @@ class CVSIRegistrar:
         timings = {"inputs_ref": t1 - t0, **enc["timings"]}
         return ReferenceEncoding(view, inputs, enc, seed, timings)
 
-    def estimate_many(self, query_views: list, ref_enc: ReferenceEncoding, seed: int = 0) -> list[BackendOutput]:
-        """PreparedViews of B queries (one batch) -> B BackendOutputs against ``ref_enc``."""
+    def estimate_many(self, query_views: list, ref_enc: ReferenceEncoding, seed: int = 0,
+                      pools: list | None = None) -> list[BackendOutput]:
+        """PreparedViews of B queries (one batch) -> B BackendOutputs against ``ref_enc``.
+        pools: per query, {name: BackendOutput} of other backends' poses that join the selection."""
         from regtool.models.inputs import collate
 
         t0 = perf_counter()
@@ -151,24 +154,59 @@ class CVSIRegistrar:
         results = []
         for b, (view, inp) in enumerate(zip(query_views, q_inputs)):
             t0 = perf_counter()
-            pick, fits = self._verify(b, out, view, ref_enc.view)
-            results.append(self._output(b, out, view, inp, ref_enc, {**stage_t, "verify": perf_counter() - t0},
-                                        pick, fits))
+            pool = (pools[b] if pools else None) or {}
+            learned = self._learned_poses(b, out)
+            names = [f"learned_{k}" for k in range(len(learned))] + list(pool)
+            Ts = np.concatenate([learned, np.stack([o.transformation for o in pool.values()])]) if pool else learned
+            matches = {k: v[b:b + 1] for k, v in out["coarse_match"].items()}
+            scores = self.selection_scores(Ts, view, ref_enc, batch["pts_c_q"][b:b + 1], matches) \
+                if len(Ts) > 1 else None
+            pick = 0 if scores is None else int(np.argmax(scores["total"]))     # the first of equal maxima
+            best_learned = 0 if scores is None else int(np.argmax(scores["total"][:len(learned)]))
+            output = self._output(b, out, view, inp, ref_enc, best_learned)
+            if pick >= len(learned):
+                output = _pool_output(pool[names[pick]], names[pick], output)
+            if scores is not None:
+                output.confidence = float(scores["total"][pick]) / 3
+                output.info.update(selected=names[pick],
+                                   selection_scores={k: [float(x) for x in v] for k, v in scores.items()},
+                                   selection_candidates=names)
+            output.timings = {**stage_t, **output.timings, "select": perf_counter() - t0}
+            results.append(output)
         return results
 
-    def _verify(self, b, out, view, ref_view):
-        """Index of the candidate of query ``b`` with the highest fitness (the earliest on ties)
-        and all candidates' fitnesses; (0, None) when there is only the model's own pose."""
+    def _learned_poses(self, b, out) -> np.ndarray:
+        """(K, 4, 4) float64 learned candidates of query b: the coarse stage's distinct
+        hypotheses, or the fine stage's one pose."""
+        if "fine_match" in out:
+            return _pose(out["T"][b])[None]
+        return np.stack([_pose(T) for T in out["coarse_candidates"][b]])
+
+    def selection_scores(self, Ts: np.ndarray, view, ref_enc: ReferenceEncoding, pts_c_q: torch.Tensor,
+                         matches: dict) -> dict:
+        """Ts (K, 4, 4) candidate T_ref_from_query poses of one query (PreparedView ``view``, coarse
+        points pts_c_q (1, N, 3) with the model's best matches ``matches`` {match_idx, weight: (1, N)})
+        -> dict of (K,) arrays in [0, 1]:
+        fitness (query points near a reference point) and coverage (reference points near a moved
+        query point) at score_rel x the reference extent on both clouds (``FitScorer``), agreement
+        (the weighted fraction of the model's coarse best matches that the pose maps within the
+        model's inlier distance of each other), and total = their sum. No ground truth."""
         from regtool.api import FitScorer
+        from regtool.models.matcher import gather_points, score_hypotheses
 
-        cands = out["coarse_candidates"][b]
-        if "fine_match" in out or len(cands) == 1:
-            return 0, None
-        scorer = FitScorer(view, ref_view, self.score_rel * ref_view.extent, max_points=VERIFY_MAX_POINTS)
-        fits = scorer.fitness_many(cands.double().cpu().numpy())
-        return int(np.argmax(fits)), fits
+        scorer = FitScorer(view, ref_enc.view, self.score_rel * ref_enc.view.extent, max_points=SELECT_MAX_POINTS)
+        enc = ref_enc.encoding
+        matched_r = gather_points(enc["pts_c"][:1], matches["match_idx"])
+        T = torch.as_tensor(Ts, dtype=pts_c_q.dtype, device=pts_c_q.device)[None]
+        agreement, _ = score_hypotheses(T, pts_c_q, matched_r, matches["weight"],
+                                        self.config.inlier_rel * enc["radius"][:1])
+        scores = {"fitness": scorer.fitness_many(Ts), "coverage": scorer.coverage_many(Ts),
+                  "agreement": agreement[0].double().cpu().numpy()}
+        scores["total"] = scores["fitness"] + scores["coverage"] + scores["agreement"]
+        return scores
 
-    def _output(self, b, out, view, inp, ref_enc, timings, pick=0, fits=None) -> BackendOutput:
+    def _output(self, b, out, view, inp, ref_enc, pick=0) -> BackendOutput:
+        """BackendOutput of learned candidate ``pick`` of query b (the fine pose for fine models)."""
         stage = "f" if "fine_match" in out else "c"
         match = out["fine_match" if stage == "f" else "coarse_match"]
         q_idx, r_idx = inp[f"idx_{stage}"].numpy(), ref_enc.inputs[f"idx_{stage}"].numpy()
@@ -182,12 +220,10 @@ class CVSIRegistrar:
         info = {"n_coarse": self.config.n_coarse, "n_fine": self.config.n_fine if stage == "f" else 0,
                 "n_hypotheses": int(self.config.n_hypotheses),
                 "T_coarse": _pose(out["T_coarse"][b]).tolist(),
-                "coarse_inlier_score": float(out["confidence"][b]), "verified_candidate": int(pick)}
-        if fits is not None:
-            info["candidate_fitness"] = [float(f) for f in fits]
+                "coarse_inlier_score": float(out["confidence"][b]), "learned_candidate": int(pick)}
         return BackendOutput(transformation=T, query_points=view.points[q_idx],
                              ref_points=ref_enc.view.points[r_idx], correspondences=pairs,
-                             confidence=confidence, timings=dict(timings), info=info)
+                             confidence=confidence, info=info)
 
     def register_many(self, queries: list, ref_enc: ReferenceEncoding, seed: int = 0,
                       batch_size: int = 8, threshold: float | None = None) -> list:
@@ -233,9 +269,10 @@ class CVSIBackend(Backend):
         weights: str | None = None     # checkpoint path; None: the shipped cvsi_default.pt
         device: str = "cpu"            # "cpu" | "cuda"
         pool: str | list | None = ("vfm_fpfh", "ppf")  # training-free backend(s) whose poses join the
-                                                       # verification; None: learned only
-        verify: int = 32               # distinct learned hypotheses verified by fitness (1: the model's pick)
-        score_rel: float = 0.03        # candidates are scored by fitness at this x reference extent
+                                                       # selection; None: learned only
+        verify: int = 32               # distinct learned hypotheses in the selection (1: the model's pick)
+        score_rel: float = 0.03        # inlier distance of the selection's fitness and coverage,
+                                       # x the reference extent
 
         def __post_init__(self):
             names = [] if self.pool is None else [self.pool] if isinstance(self.pool, str) else self.pool
@@ -250,36 +287,27 @@ class CVSIBackend(Backend):
         self.registrar = CVSIRegistrar(options.weights, options.device, options.verify, options.score_rel)
 
     def estimate(self, query, ref, seed: int) -> BackendOutput:
-        ref_enc = self.registrar.encode_reference(ref, seed)
-        learned = self.registrar.estimate_many([query], ref_enc, seed)[0]
-        if not self.options.pool:
-            return learned
-        return self._best_of_pool(learned, query, ref, seed)
-
-    def _best_of_pool(self, learned: BackendOutput, query, ref, seed: int) -> BackendOutput:
-        """The learned pose and each pool backend's pose, scored alike: the fitness of the whole
-        query cloud against the reference at score_rel x the reference extent (no ground truth;
-        ties go to the learned pose, then to the pool's order). info records every candidate's
-        score and the winner."""
-        from regtool.api import FitScorer
         from regtool.backends.registry import BackendFailure, get_backend
 
+        ref_enc = self.registrar.encode_reference(ref, seed)
         t0 = perf_counter()
-        scorer = FitScorer(query, ref, self.options.score_rel * ref.extent)
-        candidates = {"learned": learned}
+        pool = {}
         for name in self.options.pool:
             try:
-                candidates[name] = get_backend(name, {}).estimate(query, ref, seed)
+                pool[name] = get_backend(name, {}).estimate(query, ref, seed)
             except BackendFailure:
                 pass
-        scores = {name: scorer(out.transformation)[0] for name, out in candidates.items()}
-        winner = max(scores, key=scores.get)          # the first of equal maxima: learned, then pool order
-        out = candidates[winner]
-        info = {**learned.info, **{f"pool_{k}": v for k, v in out.info.items() if k != "failure"},
-                "pool_winner": winner, "pool_scores": {k: float(v) for k, v in scores.items()},
-                "T_learned": learned.transformation.tolist()}
-        timings = dict(learned.timings)
-        timings["pool"] = perf_counter() - t0
-        confidence = learned.confidence if winner == "learned" else min(out.confidence, scores[winner])
-        return BackendOutput(out.transformation, out.query_points, out.ref_points, out.correspondences,
-                             float(confidence), timings=timings, info=info)
+        t_pool = perf_counter() - t0
+        out = self.registrar.estimate_many([query], ref_enc, seed, pools=[pool])[0]
+        if self.options.pool:
+            out.timings["pool"] = t_pool
+        return out
+
+
+def _pool_output(pooled: BackendOutput, name: str, learned: BackendOutput) -> BackendOutput:
+    """A pool backend's pose, points and correspondences, with the best learned candidate's info
+    (its pose as T_learned) and the pool backend's own info prefixed "pool_"."""
+    info = {**learned.info, **{f"pool_{k}": v for k, v in pooled.info.items() if k != "failure"},
+            "T_learned": learned.transformation.tolist()}
+    return BackendOutput(pooled.transformation, pooled.query_points, pooled.ref_points, pooled.correspondences,
+                         pooled.confidence, timings=dict(learned.timings), info=info)
