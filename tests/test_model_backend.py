@@ -197,6 +197,8 @@ def test_selection_keeps_the_learned_candidate_of_highest_score(coarse_weights, 
     assert verified.info["selected"] == f"learned_{int(np.argmax(scores['total']))}"
     assert verified.info["learned_candidate"] == int(np.argmax(scores["total"]))
     assert np.allclose(scores["total"], scores["fitness"] + scores["coverage"] + scores["agreement"])
+    poses = np.array(verified.info["selection_poses"])
+    assert poses.shape == (16, 4, 4) and np.allclose(poses[verified.info["learned_candidate"]], verified.transformation)
     assert all(((v >= 0) & (v <= 1)).all() for k, v in scores.items() if k != "total")
     assert verified.confidence == pytest.approx(scores["total"].max() / 3)
     with pytest.raises(regtool.InputError, match="verify"):

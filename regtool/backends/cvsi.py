@@ -168,9 +168,9 @@ class CVSIRegistrar:
                 output = _pool_output(pool[names[pick]], names[pick], output)
             if scores is not None:
                 output.confidence = float(scores["total"][pick]) / 3
-                output.info.update(selected=names[pick],
+                output.info.update(selected=names[pick], selection_candidates=names,
                                    selection_scores={k: [float(x) for x in v] for k, v in scores.items()},
-                                   selection_candidates=names)
+                                   selection_poses=Ts.tolist())
             output.timings = {**stage_t, **output.timings, "select": perf_counter() - t0}
             results.append(output)
         return results
