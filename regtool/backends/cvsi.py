@@ -154,26 +154,29 @@ class CVSIRegistrar:
         results = []
         for b, (view, inp) in enumerate(zip(query_views, q_inputs)):
             t0 = perf_counter()
-            pool = (pools[b] if pools else None) or {}
-            learned = self._learned_poses(b, out)
-            names = [f"learned_{k}" for k in range(len(learned))] + list(pool)
-            Ts = np.concatenate([learned, np.stack([o.transformation for o in pool.values()])]) if pool else learned
-            matches = {k: v[b:b + 1] for k, v in out["coarse_match"].items()}
-            scores = self.selection_scores(Ts, view, ref_enc, batch["pts_c_q"][b:b + 1], matches) \
-                if len(Ts) > 1 else None
-            pick = 0 if scores is None else int(np.argmax(scores["total"]))     # the first of equal maxima
-            best_learned = 0 if scores is None else int(np.argmax(scores["total"][:len(learned)]))
-            output = self._output(b, out, view, inp, ref_enc, best_learned)
-            if pick >= len(learned):
-                output = _pool_output(pool[names[pick]], names[pick], output)
-            if scores is not None:
-                output.confidence = float(scores["total"][pick]) / 3
-                output.info.update(selected=names[pick], selection_candidates=names,
-                                   selection_scores={k: [float(x) for x in v] for k, v in scores.items()},
-                                   selection_poses=Ts.tolist())
-            output.timings = {**stage_t, **output.timings, "select": perf_counter() - t0}
+            output = self._select(b, out, batch, view, inp, ref_enc, (pools[b] if pools else None) or {})
+            output.timings = {**stage_t, "select": perf_counter() - t0}
             results.append(output)
         return results
+
+    def _select(self, b, out, batch, view, inp, ref_enc, pool: dict) -> BackendOutput:
+        """Query b's output: the best by ``selection_scores`` of its learned candidates and the
+        ``pool`` backends' outputs (the first of equal maxima; no scoring for a single candidate)."""
+        learned = self._learned_poses(b, out)
+        names = [f"learned_{k}" for k in range(len(learned))] + list(pool)
+        Ts = np.concatenate([learned, np.stack([o.transformation for o in pool.values()])]) if pool else learned
+        if len(Ts) == 1:
+            return self._output(b, out, view, inp, ref_enc, 0)
+        matches = {k: v[b:b + 1] for k, v in out["coarse_match"].items()}
+        scores = self.selection_scores(Ts, view, ref_enc, batch["pts_c_q"][b:b + 1], matches)
+        pick = int(np.argmax(scores["total"]))
+        output = self._output(b, out, view, inp, ref_enc, int(np.argmax(scores["total"][:len(learned)])))
+        if pick >= len(learned):
+            output = _pool_output(pool[names[pick]], output)
+        output.confidence = float(scores["total"][pick]) / 3
+        output.info.update(selected=names[pick], selection_candidates=names, selection_poses=Ts.tolist(),
+                           selection_scores={k: [float(x) for x in v] for k, v in scores.items()})
+        return output
 
     def _learned_poses(self, b, out) -> np.ndarray:
         """(K, 4, 4) float64 learned candidates of query b: the coarse stage's distinct
@@ -304,10 +307,10 @@ class CVSIBackend(Backend):
         return out
 
 
-def _pool_output(pooled: BackendOutput, name: str, learned: BackendOutput) -> BackendOutput:
+def _pool_output(pooled: BackendOutput, learned: BackendOutput) -> BackendOutput:
     """A pool backend's pose, points and correspondences, with the best learned candidate's info
     (its pose as T_learned) and the pool backend's own info prefixed "pool_"."""
     info = {**learned.info, **{f"pool_{k}": v for k, v in pooled.info.items() if k != "failure"},
             "T_learned": learned.transformation.tolist()}
     return BackendOutput(pooled.transformation, pooled.query_points, pooled.ref_points, pooled.correspondences,
-                         pooled.confidence, timings=dict(learned.timings), info=info)
+                         pooled.confidence, info=info)
