@@ -70,7 +70,7 @@ class StandInTask:
         return {"x": torch.tensor(np.stack([p.x for p in pairs])),
                 "target": torch.tensor(np.stack([p.target for p in pairs]), dtype=torch.float32)}
 
-    def predicted_poses(self, outputs, batch):
+    def predicted_poses(self, model, outputs, batch, pairs):
         poses = []
         for t in outputs["translation"].detach().cpu().numpy():
             T = np.eye(4)

@@ -226,3 +226,17 @@ def test_selection_scores_rank_the_true_pose_first(tiny_weights, box_pair):
     for name in ("fitness", "coverage", "agreement", "total"):
         assert int(np.argmax(scores[name])) == 2, name
     assert scores["fitness"][2] > 0.9 and scores["coverage"][2] > 0.5 and scores["agreement"][2] == pytest.approx(1.0)
+
+
+def test_training_validation_poses_are_those_of_method_cvsi(coarse_weights, box_pair):
+    """A coarse-only model's in-training validation pose is the one cvsi (pool=None) returns."""
+    from regtool.models.model import load_checkpoint
+    from regtool.train.config import apply_overrides, load_config
+    from regtool.train.task import CvsiTask
+
+    model = load_checkpoint(coarse_weights)
+    task = CvsiTask(apply_overrides(load_config("tiny"), {"model.use_fine": False}))
+    batch = task.pairs_to_batch([box_pair])
+    T_val = task.predicted_poses(model, None, batch, [box_pair])[0]
+    res = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=None)
+    assert np.allclose(T_val, res.transformation)

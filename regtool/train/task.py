@@ -5,7 +5,8 @@ mix (rendered on the fly, or read from a ``regtool render`` cache) and then into
 ground truth (``regtool.train.samples.pair_sample``). Training forward: the fine stage starts
 from the ground truth perturbed by coarse-size errors (``fine_init_from_gt``) and no pose
 hypotheses are computed. Validation forward: the model alone (coarse hypotheses seed the fine
-stage), on pairs of VALIDATION objects (``regtool.data.pairs.load_pairs``).
+stage), on pairs of VALIDATION objects (``regtool.data.pairs.load_pairs``); a coarse-only model's
+validation poses are those of method cvsi (its selection among the candidates, learned only).
 """
 from __future__ import annotations
 
@@ -116,9 +117,26 @@ class CvsiTask:
         batch["_valid"] = valid
         return batch
 
-    def predicted_poses(self, outputs, batch) -> list:
-        poses = iter(outputs["T"].detach().double().cpu().numpy())
-        return [next(poses) if ok else None for ok in batch["_valid"]]
+    def predicted_poses(self, model, outputs, batch, pairs) -> list:
+        """Validation poses as method cvsi gives them (``CVSIRegistrar``, learned only, its default
+        selection among the coarse candidates) on the pairs' observations; None where unusable.
+        A model with a fine stage gives its forward's pose."""
+        if model.fine is not None:
+            poses = iter(outputs["T"].detach().double().cpu().numpy())
+            return [next(poses) if ok else None for ok in batch["_valid"]]
+        from regtool.backends.cvsi import CVSIRegistrar
+        from regtool.preprocess import prepare_pair
+
+        registrar = CVSIRegistrar(model, device=str(next(model.parameters()).device))
+        poses = []
+        for pair, ok in zip(pairs, batch["_valid"]):
+            try:
+                query, ref = prepare_pair(pair.query, pair.ref)
+                poses.append(registrar.estimate_many([query], registrar.encode_reference(ref))[0].transformation
+                             if ok else None)
+            except InputError:
+                poses.append(None)
+        return poses
 
 
 def export_weights(train_checkpoint: str | Path, out_path: str | Path) -> Path:

@@ -48,7 +48,7 @@ class TrainTask(Protocol):
     def compute_losses(self, outputs, batch) -> dict[str, torch.Tensor]: ...   # "total" included
     def validation_pairs(self) -> list: ...                        # Pair-like ground truth
     def pairs_to_batch(self, pairs: list) -> Any: ...                # None: no usable pair
-    def predicted_poses(self, outputs, batch) -> list: ...         # (4, 4) T_ref_from_query or None
+    def predicted_poses(self, model, outputs, batch, pairs) -> list: ...   # (4, 4) T_ref_from_query or None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -266,7 +266,7 @@ class Trainer:
                 for k, v in result.losses.items():
                     loss_sums[k] = loss_sums.get(k, 0.0) + v
                 n_batches += 1
-                poses = self.task.predicted_poses(result.outputs, batch)
+                poses = self.task.predicted_poses(self.model, result.outputs, batch, chunk)
                 rows.extend(pair_errors(T, pair) for T, pair in zip(poses, chunk))
         parts = all_gather_objects((rows, loss_sums, n_batches), self.dist)
         metrics = summarize([r for part_rows, _, _ in parts for r in part_rows])
