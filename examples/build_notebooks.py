@@ -45,6 +45,15 @@ T_query_est = regtool.absolute_pose(res, pair.T_ref_m2c)   # query object pose f
 from regtool.geometry import rotation_error_deg, translation_error
 print("rotation error (deg):", round(rotation_error_deg(T_query_est, pair.T_query_m2c), 2),
       " translation error (mm):", round(1000 * translation_error(T_query_est, pair.T_query_m2c), 2))''',
+        md("How `cvsi` chose this pose: its 32 distinct learned hypotheses and the poses of the "
+        "`vfm_fpfh` and `ppf` backends compete by fitness (query points near the reference) + "
+        "coverage (reference points near the moved query) + agreement with the model's own "
+        "correspondences, each in [0, 1]; no ground truth. The six best candidates:"),
+        '''if "selection_scores" in res.info:
+    scores, names = res.info["selection_scores"], res.info["selection_candidates"]
+    print("selected:", res.info["selected"])
+    for k in np.argsort(scores["total"])[::-1][:6]:
+        print(f"{names[k]:12s}", "  ".join(f"{name} {scores[name][k]:.2f}" for name in ("fitness", "coverage", "agreement", "total")))''',
         md("Green: the ground-truth outline of the object in the query; magenta: the outline under the estimated pose."),
         '''from regtool.viz.overlay import pose_overlay
 img = pose_overlay(pair.query.rgb, pair.query.K, pair.model_points, T_query_est, pair.T_query_m2c)
@@ -178,6 +187,8 @@ def build(names=None):
         nb = new_notebook()
         nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
         nb.cells = [new_markdown_cell(c) if isinstance(c, md) else new_code_cell(c) for c in cells]
+        for i, cell in enumerate(nb.cells):      # stable ids: a rebuild changes only edited cells
+            cell["id"] = f"{name[:2]}-{i:02d}"
         path = HERE / "notebooks" / f"{name}.ipynb"
         nbformat.write(nb, path)
         print("wrote", path)
