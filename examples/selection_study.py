@@ -18,7 +18,7 @@ import numpy as np
 import regtool
 from regtool.api import FitScorer
 from regtool.data.pairs import load_pairs
-from regtool.eval.bench import _pair_fields, group_of, pose_errors
+from regtool.eval.bench import group_of, pose_errors
 from regtool.eval.compare import pair_ar
 from regtool.geometry.se3 import invert_transform
 from regtool.preprocess import prepare_pair
@@ -27,7 +27,7 @@ POOL = ["vfm_fpfh", "ppf", "fpfh_ransac", "fpfh_fgr"]
 POOLS = [[], ["vfm_fpfh"], ["ppf"], ["vfm_fpfh", "ppf"], POOL]
 
 
-def candidates_of(pair, index, weights, verify):
+def candidates_of(pair, weights, verify):
     """One pair -> dict of (K,) arrays (names, ar, fitness/coverage at several distances, agreement)."""
     res = regtool.register(pair.query, pair.ref, method="cvsi", weights=weights, verify=verify, pool=POOL)
     names, Ts = res.info["selection_candidates"], np.array(res.info["selection_poses"])
@@ -36,8 +36,8 @@ def candidates_of(pair, index, weights, verify):
     for rel in (0.01, 0.02, 0.05):
         scorer = FitScorer(q, r, rel * r.extent, max_points=1000)
         scores[f"fitness@{rel:g}"], scores[f"coverage@{rel:g}"] = scorer.fitness_many(Ts), scorer.coverage_many(Ts)
-    fields = _pair_fields(pair, index)
-    ar = [pair_ar({**fields, "errors": pose_errors(invert_transform(T) @ pair.T_ref_m2c, pair)}) for T in Ts]
+    record = {"diameter": pair.diameter, "image_width": pair.query.width}
+    ar = [pair_ar({**record, "errors": pose_errors(invert_transform(T) @ pair.T_ref_m2c, pair)}) for T in Ts]
     return {"names": names, "ar": np.array(ar), "group": group_of(pair), **scores}
 
 
@@ -80,8 +80,8 @@ def main():
     args = ap.parse_args()
     cands = []
     for data in args.data:
-        for i, pair in enumerate(load_pairs(data)):
-            cands.append(candidates_of(pair, i, args.weights, args.verify))
+        for pair in load_pairs(data):
+            cands.append(candidates_of(pair, args.weights, args.verify))
     for pool in POOLS:
         print(table(cands, pool), end="\n\n")
 

@@ -76,10 +76,10 @@ class FitScorer:
         from scipy.spatial import cKDTree
 
         voxel = FITNESS_VOXEL_REL * ref_view.extent
-        self.query_all = np.asarray(query_view.point_cloud().voxel_down_sample(voxel).points)
-        self.ref_all = np.asarray(ref_view.point_cloud().voxel_down_sample(voxel).points)
-        self.src, self.dst = (_even_subset(p, max_points) for p in (self.query_all, self.ref_all))
-        self.tree, self.query_tree = cKDTree(self.ref_all), cKDTree(self.query_all)
+        query_all = np.asarray(query_view.point_cloud().voxel_down_sample(voxel).points)
+        ref_all = np.asarray(ref_view.point_cloud().voxel_down_sample(voxel).points)
+        self.src, self.dst = _even_subset(query_all, max_points), _even_subset(ref_all, max_points)
+        self.tree, self.query_tree = cKDTree(ref_all), cKDTree(query_all)
         self.threshold = float(threshold)
 
     def fitness_many(self, Ts: np.ndarray) -> np.ndarray:
@@ -88,19 +88,22 @@ class FitScorer:
         if len(self.src) == 0:
             return np.zeros(len(Ts))
         moved = np.einsum("nj,kij->kni", self.src, Ts[:, :3, :3]) + Ts[:, None, :3, 3]
-        dist, _ = self.tree.query(moved.reshape(-1, 3), distance_upper_bound=self.threshold)
-        return (dist.reshape(len(Ts), -1) < self.threshold).mean(axis=1)
+        return self._inlier_fraction(self.tree, moved)
 
     def coverage_many(self, Ts: np.ndarray) -> np.ndarray:
         """Ts (K, 4, 4) -> (K,) coverage of each pose: the fraction of the voxelised reference
         points that lie within the threshold of a query point moved by the pose."""
         Ts = np.asarray(Ts, dtype=float)
-        if len(self.dst) == 0 or len(self.query_all) == 0:
+        if len(self.dst) == 0 or self.query_tree.n == 0:
             return np.zeros(len(Ts))
         # reference points in the query frame: R^T (p - t), row-wise (p - t) @ R
         in_query = np.einsum("kni,kij->knj", self.dst[None] - Ts[:, None, :3, 3], Ts[:, :3, :3])
-        dist, _ = self.query_tree.query(in_query.reshape(-1, 3), distance_upper_bound=self.threshold)
-        return (dist.reshape(len(Ts), -1) < self.threshold).mean(axis=1)
+        return self._inlier_fraction(self.query_tree, in_query)
+
+    def _inlier_fraction(self, tree, points: np.ndarray) -> np.ndarray:
+        """points (K, N, 3) -> (K,) fraction of each row's points within the threshold of ``tree``."""
+        dist, _ = tree.query(points.reshape(-1, 3), distance_upper_bound=self.threshold)
+        return (dist.reshape(len(points), -1) < self.threshold).mean(axis=1)
 
     def __call__(self, T: np.ndarray) -> tuple[float, float]:
         if len(self.src) == 0:

@@ -78,7 +78,8 @@ class CvsiTask:
             cfg = self.model_config
             batch = {**batch, "T_fine_init": fine_init_from_gt(batch, cfg.fine_init_rot_deg, cfg.fine_init_trans_rel)}
             return model(batch, compute_poses=False)
-        return model(batch, compute_poses=True, seed=0)
+        # a coarse-only model's validation poses come from CVSIRegistrar (predicted_poses)
+        return model(batch, compute_poses=model.fine is not None, seed=0)
 
     def compute_losses(self, outputs, batch):
         return compute_losses(outputs, batch, self.model_config)
@@ -130,12 +131,14 @@ class CvsiTask:
         registrar = CVSIRegistrar(model, device=str(next(model.parameters()).device))
         poses = []
         for pair, ok in zip(pairs, batch["_valid"]):
-            try:
-                query, ref = prepare_pair(pair.query, pair.ref)
-                poses.append(registrar.estimate_many([query], registrar.encode_reference(ref))[0].transformation
-                             if ok else None)
-            except InputError:
-                poses.append(None)
+            T = None
+            if ok:
+                try:
+                    query, ref = prepare_pair(pair.query, pair.ref)
+                    T = registrar.estimate_many([query], registrar.encode_reference(ref))[0].transformation
+                except InputError:
+                    pass
+            poses.append(T)
         return poses
 
 
