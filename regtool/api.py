@@ -47,6 +47,8 @@ def _prepare(query, ref, needs_image: bool, method: str, preprocess):
             raise InputError(f"{name}: expected a regtool.Observation or open3d PointCloud, got {type(obs).__name__}")
         if needs_image and obs.rgb is None:
             raise InputError(f"{name}.rgb: method {method!r} needs an RGB image (rgb is None)")
+    if preprocess is None:   # a backend may bring its own defaults (open3d_reference: none at all)
+        preprocess = getattr(get_backend_class(method), "preprocess_defaults", None)
     return prepare_pair(query, ref, PreprocessOptions.from_any(preprocess))
 
 

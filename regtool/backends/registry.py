@@ -71,7 +71,7 @@ def _load_builtin():
     # Importing the modules registers their backends.
     import importlib
 
-    for module in ("fpfh", "ppf", "icp", "vfm_fpfh", "cvsi", "auto"):
+    for module in ("fpfh", "ppf", "icp", "vfm_fpfh", "cvsi", "auto", "open3d_reference"):
         try:
             importlib.import_module(f"regtool.backends.{module}")
         except ModuleNotFoundError as exc:

@@ -1,0 +1,62 @@
+"""open3d_reference: the plain Open3D script as a bench method. It sees the plain back-projection
+of the masked valid depth (no regtool preprocessing), scales its voxel from the reference's
+bounding-box diagonal and recovers known motions of a rendered shape (not deterministic, so
+only success is asserted)."""
+import numpy as np
+import pytest
+
+import regtool
+from regtool.backends.open3d_reference import PREPROCESS, bbox_diagonal
+from regtool.geometry.se3 import invert_transform, random_rotation
+from regtool.preprocess import PreprocessOptions, prepare_view
+from tests._classical_shapes import K_TEST, asymmetric_mesh, cloud, object_pose, pose_errors, render_view
+
+
+def _views(rng, angle_deg):
+    mesh = asymmetric_mesh()
+    T_q = object_pose(random_rotation(rng), 0.5)
+    T_r = object_pose(random_rotation(rng, angle_deg, angle_deg - 5.0) @ T_q[:3, :3], 0.53)
+    views = []
+    for T in (T_q, T_r):
+        depth, rgb, mask = render_view(mesh, T, noise=0.0005, rng=rng)
+        views.append(regtool.Observation(rgb=rgb, depth=depth, K=K_TEST, mask=mask, depth_scale=1.0))
+    return views, T_r @ invert_transform(T_q)
+
+
+def test_both_reference_methods_are_listed():
+    assert {"open3d_reference", "open3d_reference_icp"} <= set(regtool.methods())
+
+
+def test_reference_preprocessing_is_the_plain_back_projection_of_masked_valid_depth():
+    views, _ = _views(np.random.default_rng(0), 20.0)
+    obs = views[0]
+    view = prepare_view(obs, PreprocessOptions(**PREPROCESS), ref_extent=0.15)
+    assert len(view.points) == int((obs.mask & (obs.depth_m > 0)).sum())
+    # regtool's own preprocessing drops edge pixels: strictly fewer points
+    assert len(prepare_view(obs, ref_extent=0.15).points) < len(view.points)
+
+
+def test_bbox_diagonal_of_a_unit_cube_is_root_three():
+    pts = np.array([[0, 0, 0], [1, 1, 1], [0.5, 0.2, 0.1]], dtype=float)
+    assert bbox_diagonal(cloud(pts)) == pytest.approx(np.sqrt(3.0))
+
+
+# raw RANSAC at a 4% voxel is coarse; its ICP variant must be accurate
+@pytest.mark.parametrize("method,rot_deg,disp_m", [("open3d_reference", 20.0, 0.015),
+                                                   ("open3d_reference_icp", 3.0, 0.003)])
+def test_reference_recovers_moderate_view_changes_of_a_rendered_shape(method, rot_deg, disp_m):
+    rng = np.random.default_rng(3)
+    ok = 0
+    for _ in range(3):
+        (q, r), T_gt = _views(rng, 25.0)
+        res = regtool.register(q, r, method=method)
+        assert res.info["deterministic"] is False and res.info["voxel"] > 0
+        rot, disp = pose_errors(res.transformation, T_gt, prepare_view(q).points)
+        ok += rot < rot_deg and disp < disp_m
+    assert ok >= 2
+
+
+def test_reference_icp_variant_moves_the_ransac_pose_and_reports_icp_fitness():
+    (q, r), _ = _views(np.random.default_rng(4), 20.0)
+    res = regtool.register(q, r, method="open3d_reference_icp")
+    assert "icp" in res.timings and 0.0 <= res.info["icp_fitness"] <= 1.0
