@@ -51,12 +51,12 @@ def test_ivsp_on_three_tokens_matches_hand_value_and_gradient():
     a_d = torch.tensor([[1, 0, c], [0, 1, c], [c, c, 1]])
     a_d_c = a_d - a_d.mean()
     a_s = torch.tensor([[1.0, 1, 0], [1, 1, 0], [0, 0, 1]])            # max(cos, 0)
-    loss = ivsp_view_loss(teacher, student)
+    loss = ivsp_view_loss(teacher, student, form="paper")
     assert float(loss.detach()) == pytest.approx(float(-(a_d_c * a_s).mean()), abs=1e-6)
     # linear in A_S: dL/dA_S = -A_D_centred / M^2, and no gradient reaches the teacher affinity
     a_s_leaf = a_s.clone()[None].requires_grad_(True)
     a_d_leaf = a_d.clone()[None].requires_grad_(True)
-    ivsp_affinity_loss(a_d_leaf, a_s_leaf).backward()
+    ivsp_affinity_loss(a_d_leaf, a_s_leaf, form="paper").backward()
     assert torch.allclose(a_s_leaf.grad[0], -a_d_c / 9)
     assert a_d_leaf.grad is None
     loss.backward()
@@ -64,11 +64,11 @@ def test_ivsp_on_three_tokens_matches_hand_value_and_gradient():
     assert student.grad is not None
 
 
-def test_ivsp_is_not_minimal_at_a_copy_of_the_teacher():
+def test_paper_ivsp_is_not_minimal_at_a_copy_of_the_teacher():
     torch.manual_seed(0)
     teacher = torch.randn(1, 6, 4)
     copy = teacher.clone().requires_grad_(True)
-    loss = ivsp_view_loss(teacher, copy)
+    loss = ivsp_view_loss(teacher, copy, form="paper")
     loss.backward()
     assert copy.grad.abs().max() > 1e-4                                 # still a descent direction
 
@@ -124,3 +124,74 @@ def test_visible_at_pixels_reads_the_mask_at_rounded_pixels():
     mask = np.zeros((4, 5), bool)
     mask[1, 2] = True
     assert visible_at_pixels(np.array([[2.2, 0.9], [0, 0], [10, 10]]), mask).tolist() == [True, False, False]
+
+
+def test_mse_ivsp_matches_hand_value_and_is_minimal_at_the_teacher():
+    from regtool.losses.ivsp import teacher_copy_value
+
+    teacher = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]])
+    student = torch.tensor([[[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]])
+    c = 1 / math.sqrt(2)
+    a_d = torch.tensor([[1, 0, c], [0, 1, c], [c, c, 1]])
+    a_s = torch.tensor([[1.0, 1, 0], [1, 1, 0], [0, 0, 1]])
+    assert float(ivsp_view_loss(teacher, student, form="mse")) == pytest.approx(float(((a_s - a_d) ** 2).mean()), abs=1e-6)
+    copy = teacher.clone().requires_grad_(True)
+    loss = ivsp_view_loss(teacher, copy, form="mse")
+    loss.backward()
+    assert float(loss.detach()) == pytest.approx(0.0, abs=1e-7)
+    assert float(copy.grad.abs().max()) < 1e-6                           # a stationary point
+    assert float(teacher_copy_value(teacher, form="mse")) == pytest.approx(0.0, abs=1e-7)
+    assert float(teacher_copy_value(teacher, form="paper")) < 0.0
+
+
+def test_foreground_ivsp_ignores_background_tokens_and_centres_over_foreground_pairs():
+    torch.manual_seed(1)
+    teacher, student = torch.randn(1, 5, 4), torch.randn(1, 5, 3)
+    fg = torch.tensor([[True, True, True, False, False]])
+    for form in ("mse", "paper"):
+        loss = ivsp_view_loss(teacher, student, fg, form)
+        # changing background tokens (teacher or student) changes nothing
+        t2, s2 = teacher.clone(), student.clone()
+        t2[:, 3:], s2[:, 3:] = torch.randn(1, 2, 4), torch.randn(1, 2, 3)
+        assert float(ivsp_view_loss(t2, s2, fg, form)) == pytest.approx(float(loss), abs=1e-6)
+        # and it equals the loss over the three foreground tokens alone
+        assert float(ivsp_view_loss(teacher[:, :3], student[:, :3], None, form)) == pytest.approx(float(loss), abs=1e-6)
+
+
+def test_effective_rank_of_hand_made_token_sets():
+    from regtool.losses.ivsp import effective_rank
+
+    t = torch.linspace(-1, 1, 20)
+    line = torch.stack([t, 2 * t, torch.zeros(20)], dim=1)[None]            # one direction
+    assert float(effective_rank(line)) == pytest.approx(1.0, abs=1e-4)
+    square = torch.tensor([[1.0, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]])[None]   # two equal ones
+    assert float(effective_rank(square)) == pytest.approx(2.0, abs=1e-4)
+    fg = torch.tensor([[True, True, False, False]])                          # only the x pair: rank 1
+    assert float(effective_rank(square, fg)) == pytest.approx(1.0, abs=1e-4)
+
+
+def test_grf_ragc_targets_do_not_depend_on_the_reference_camera_orientation():
+    """Moving the whole scene rigidly (another reference camera) leaves the GRF-frame targets
+    unchanged; the camera-frame targets rotate with it."""
+    from regtool.geometry.frames import global_reference_frame
+
+    rng = np.random.default_rng(3)
+    p_r = torch.tensor(rng.normal(size=(1, 80, 3)) * [0.06, 0.03, 0.015] + [0.0, 0.0, 0.6])
+    T = torch.tensor(make_transform(random_rotation(rng), [0.05, -0.02, 0.1]))[None]
+    p_q = (p_r - T[:, :3, 3]) @ T[0, :3, :3]
+    M = torch.tensor(make_transform(random_rotation(rng), [0.1, 0.0, 0.2]))    # new reference camera
+    p_r2 = p_r @ M[:3, :3].T + M[:3, 3]
+    T2 = M[None] @ T
+
+    def targets(pr, Tr, axes_on):
+        centre, scale = rac_normalisation(pr[0].numpy())
+        axes = global_reference_frame(pr)[1] if axes_on else None
+        return ragc_targets(p_q, pr, Tr, torch.tensor(centre)[None], torch.tensor([scale]), axes)
+
+    uq1, ur1 = targets(p_r, T, True)
+    uq2, ur2 = targets(p_r2, T2, True)
+    assert torch.allclose(ur1, ur2, atol=1e-9) and torch.allclose(uq1, uq2, atol=1e-9)
+    assert torch.allclose(uq1, ur1, atol=1e-9)                              # aligned query = reference
+    cq1, _ = targets(p_r, T, False)
+    cq2, _ = targets(p_r2, T2, False)
+    assert not torch.allclose(cq1, cq2, atol=1e-3)

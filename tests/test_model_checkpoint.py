@@ -62,3 +62,36 @@ def test_ablation_switches_build_and_run(switches):
     assert ("fine" in out) == cfg.use_fine
     assert ("ragc_coarse" in losses) == cfg.use_ragc
     assert ("ivsp" in losses) == (cfg.use_ivsp and cfg.use_cvsi and cfg.cvsi_blocks > 0)
+
+
+class _RunsCode:
+    """A pickle payload that would run a command when unpickled."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        import pathlib
+        return (pathlib.Path.touch, (pathlib.Path(self.marker),))
+
+
+def test_checkpoints_load_as_data_and_a_malicious_pickle_is_refused(tmp_path):
+    import numpy as np
+    import pytest
+
+    from regtool.errors import InputError
+    from regtool.models.model import CHECKPOINT_FORMAT, load_checkpoint
+    from regtool.train.checkpoints import FORMAT, load_checkpoint as load_train_checkpoint
+
+    marker = tmp_path / "pwned"
+    for name, fmt, loader in (("w.pt", CHECKPOINT_FORMAT, load_checkpoint), ("t.pt", FORMAT, load_train_checkpoint)):
+        path = tmp_path / name
+        torch.save({"format": fmt, "config": {}, "state_dict": {}, "evil": _RunsCode(marker)}, path)
+        with pytest.raises(InputError, match="weights_only"):
+            loader(path)
+        assert not marker.exists()
+    # numpy arrays (the RNG state of training checkpoints) still load
+    path = tmp_path / "rng.pt"
+    torch.save({"format": FORMAT, "version": 1, "rng": [{"numpy": np.random.get_state()}]}, path)
+    state = load_train_checkpoint(path)["rng"][0]["numpy"]
+    assert np.array_equal(state[1], np.random.get_state()[1])

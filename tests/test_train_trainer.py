@@ -190,3 +190,25 @@ def test_resuming_with_a_different_model_config_is_an_input_error(tmp_path):
     other = Trainer(standin_config(tmp_path, max_steps=2), task=StandInTask(dropout=0.5), progress=False)
     with pytest.raises(InputError, match="dropout"):
         other.fit(resume=True)
+
+
+def test_loss_gradient_norms_match_hand_computed_gradients():
+    import math
+
+    import torch
+
+    from regtool.train.trainer import loss_gradient_norms
+
+    a = torch.nn.Parameter(torch.tensor([1.0, 2.0]))
+    b = torch.nn.Parameter(torch.tensor([3.0]))
+    losses = {"match_x": (a ** 2).sum(), "ragc_y": 2 * (a * b).sum(), "stat_acc": torch.tensor(0.5)}
+    norms = loss_gradient_norms(losses, {"pa": [a], "pb": [b]},
+                                {"match": ["match_x"], "ragc": ["ragc_y"], "ivsp": ["ivsp"]})
+    # d/da sum a^2 = 2a = (2, 4); no gradient on b; d/da 2ab = 2b = (6, 6); d/db = 2 sum a = 6
+    assert norms["stat_grad_match_pa"] == pytest.approx(math.sqrt(20))
+    assert norms["stat_grad_match_pb"] == 0.0
+    assert norms["stat_grad_ragc_pa"] == pytest.approx(math.sqrt(72))
+    assert norms["stat_grad_ragc_pb"] == pytest.approx(6.0)
+    assert not any("ivsp" in k for k in norms)                      # absent losses are skipped
+    (losses["match_x"] + losses["ragc_y"]).backward()               # the graph is still there
+    assert a.grad is not None

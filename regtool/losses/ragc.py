@@ -2,7 +2,8 @@
 
 RAC space from the ORIGINAL unsampled (outlier-filtered) reference cloud in the reference camera
 frame: c = its centroid, w = its maximum pairwise distance, s = 1 / (1.1 w),
-T_rac(p) = s p - s c. Every reference point then has |u| <= w / (1.1 w) < 0.91.
+T_rac(p) = s A (p - c) with A the reference's GRF axes (rows; ``ragc_targets``). Every reference
+point then has |u| <= w / (1.1 w) < 0.91.
 Targets: u_r = T_rac(p_r), u_q = T_rac(R* p_q + t*) with p_q in the query camera frame.
 """
 from __future__ import annotations
@@ -31,13 +32,22 @@ def rac_normalisation(ref_points: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def ragc_targets(pts_q: torch.Tensor, pts_r: torch.Tensor, T_ref_from_query: torch.Tensor,
-                 centre: torch.Tensor, scale: torch.Tensor):
+                 centre: torch.Tensor, scale: torch.Tensor, axes: torch.Tensor | None = None):
     """pts_q (B, Nq, 3) query camera, pts_r (B, Nr, 3) reference camera (metres),
-    T_ref_from_query (B, 4, 4), centre (B, 3), scale (B,) -> (u_q (B, Nq, 3), u_r (B, Nr, 3))."""
+    T_ref_from_query (B, 4, 4), centre (B, 3), scale (B,), axes (B, 3, 3) rows or None ->
+    (u_q (B, Nq, 3), u_r (B, Nr, 3)) = s axes (p - c) of the points in the reference camera.
+
+    ``axes``: the reference's GRF axes (``geometry.frames.global_reference_frame`` of the coarse
+    reference points, the orientation the decoder sees its points in), so the targets are
+    predictable from what the network sees. None: the reference camera's axes (first release),
+    which no input reveals."""
     R, t = T_ref_from_query[:, :3, :3], T_ref_from_query[:, None, :3, 3]
     s = scale[:, None, None]
     u_q = s * (pts_q @ R.transpose(1, 2) + t - centre[:, None])
     u_r = s * (pts_r - centre[:, None])
+    if axes is not None:
+        rot = axes.to(u_q.dtype).transpose(1, 2)
+        u_q, u_r = u_q @ rot, u_r @ rot
     return u_q, u_r
 
 

@@ -19,7 +19,7 @@ import math
 import numpy as np
 import torch
 
-from regtool.losses.ivsp import ivsp_loss
+from regtool.losses.ivsp import effective_rank, ivsp_loss, teacher_copy_value
 from regtool.losses.matching import infonce_matching_loss, overlap_wbce_loss
 from regtool.losses.ragc import ragc_loss, ragc_targets
 from regtool.geometry.frames import mean_spacing
@@ -118,7 +118,7 @@ def _choose_symmetry(outputs: dict, batch: dict, cfg) -> torch.Tensor:
     return T_sym[torch.arange(len(best), device=best.device), best]
 
 
-def _stage_losses(blocks: list[dict], batch: dict, stage: str, T_gt, cfg, losses: dict):
+def _stage_losses(blocks: list[dict], batch: dict, stage: str, T_gt, cfg, losses: dict, grf_axes_ref=None):
     pts_q, pts_r = batch[f"pts_{stage}_q"], batch[f"pts_{stage}_r"]
     radius = cfg.match_radius_factor * mean_spacing(pts_r)
     vis_q, vis_r = batch.get(f"visible_{stage}_q"), batch.get(f"visible_{stage}_r")
@@ -134,11 +134,33 @@ def _stage_losses(blocks: list[dict], batch: dict, stage: str, T_gt, cfg, losses
         losses[f"stat_{name}_match_acc"] = ((pred == tq) & pos).sum() / pos.sum().clamp_min(1)
         losses[f"stat_{name}_pos_frac"] = pos.float().mean()
     if cfg.use_ragc and blocks[-1]["rac_q"] is not None and "rac_centre" in batch:
+        axes = grf_axes_ref if cfg.ragc_frame == "grf" else None
         u_q, u_r = ragc_targets(pts_q, pts_r, T_gt.to(pts_q.dtype), batch["rac_centre"].to(pts_q.dtype),
-                                batch["rac_scale"].to(pts_q.dtype))
+                                batch["rac_scale"].to(pts_q.dtype), axes)
         mask_q = torch.ones_like(tq, dtype=torch.bool) if vis_q is None else vis_q.bool()
+        mask_r = None if vis_r is None else vis_r.bool()
         losses[f"ragc_{name}"] = ragc_loss(blocks[-1]["rac_q"], blocks[-1]["rac_r"], u_q, u_r, mask_q,
-                                           None if vis_r is None else vis_r.bool(), cfg.ragc_beta)
+                                           mask_r, cfg.ragc_beta)
+        with torch.no_grad():      # the floor a constant zero prediction scores
+            losses[f"stat_ragc_{name}_zero_floor"] = ragc_loss(torch.zeros_like(u_q), torch.zeros_like(u_r),
+                                                               u_q, u_r, mask_q, mask_r, cfg.ragc_beta)
+
+
+def token_statistics(outputs: dict) -> dict:
+    """Detached diagnostics of the CVSI tokens on the views' object tokens (``token_fg_*``):
+    stat_cvsi_rel_update = |x_L - x_0| / |x_0| (mean over object tokens of both views), and the
+    effective rank of the object tokens before (stat_rank_in) and after (stat_rank_out) CVSI."""
+    with torch.no_grad():
+        rel, rank_in, rank_out = [], [], []
+        for side in ("q", "r"):
+            fg = outputs[f"token_fg_{side}"]
+            x0, xl = outputs[f"cvsi_in_{side}"].detach(), outputs[f"cvsi_{side}"].detach()
+            ratio = (xl - x0).norm(dim=-1) / x0.norm(dim=-1).clamp_min(1e-12)
+            rel.append(ratio[fg].mean())
+            rank_in.append(effective_rank(x0, fg))
+            rank_out.append(effective_rank(xl, fg))
+        return {"stat_cvsi_rel_update": torch.stack(rel).mean(), "stat_rank_in": torch.stack(rank_in).mean(),
+                "stat_rank_out": torch.stack(rank_out).mean()}
 
 
 def compute_losses(outputs: dict, batch: dict, config) -> dict:
@@ -156,11 +178,21 @@ def compute_losses(outputs: dict, batch: dict, config) -> dict:
     cfg = config
     T_gt = _choose_symmetry(outputs, batch, cfg)
     losses: dict = {}
-    _stage_losses(outputs["coarse"], batch, "c", T_gt, cfg, losses)
+    axes = outputs.get("grf_axes_ref")
+    _stage_losses(outputs["coarse"], batch, "c", T_gt, cfg, losses, axes)
     if outputs.get("fine") is not None:
-        _stage_losses(outputs["fine"], batch, "f", T_gt, cfg, losses)
-    if cfg.use_ivsp and cfg.use_cvsi and cfg.cvsi_blocks > 0:
-        losses["ivsp"] = ivsp_loss(outputs["tokens_q"], outputs["cvsi_q"], outputs["tokens_r"], outputs["cvsi_r"])
+        _stage_losses(outputs["fine"], batch, "f", T_gt, cfg, losses, axes)
+    cvsi_active = cfg.use_cvsi and cfg.cvsi_blocks > 0
+    fg_q = outputs.get("token_fg_q") if cfg.ivsp_foreground_only else None
+    fg_r = outputs.get("token_fg_r") if cfg.ivsp_foreground_only else None
+    if cfg.use_ivsp and cvsi_active:
+        losses["ivsp"] = ivsp_loss(outputs["tokens_q"], outputs.get("ivsp_student_q", outputs["cvsi_q"]),
+                                   outputs["tokens_r"], outputs.get("ivsp_student_r", outputs["cvsi_r"]),
+                                   fg_q, fg_r, cfg.ivsp_form)
+        losses["stat_ivsp_teacher_copy"] = 0.5 * (teacher_copy_value(outputs["tokens_q"], fg_q, cfg.ivsp_form)
+                                                  + teacher_copy_value(outputs["tokens_r"], fg_r, cfg.ivsp_form))
+    if "token_fg_q" in outputs:
+        losses.update(token_statistics(outputs))
     total = sum(v for k, v in losses.items() if k.startswith(("match_", "overlap_")))
     ragc = [v for k, v in losses.items() if k.startswith("ragc_")]
     if ragc:

@@ -28,6 +28,8 @@ class ModelConfig:
     cvsi_heads: int = 8
     cvsi_dim: int = 128                     # low-dimensional token space
     cvsi_ffn_mult: int = 2
+    cvsi_gate_init: float | None = 0.0      # LayerScale gates' initial value (None: no gates)
+    cvsi_input_norm: bool = True            # LayerNorm after the token projection (B0 too)
 
     # points
     n_coarse: int = 128                     # N_c
@@ -66,6 +68,12 @@ class ModelConfig:
     lambda_ragc: float = 1.0
     lambda_ivsp: float = 1.0
     ragc_beta: float = 0.05                 # SmoothL1 beta in RAC units (coordinates |u| <= 0.91)
+    ragc_frame: str = "grf"                 # RAC axes: "grf" (the reference's GRF, which the
+                                            #   decoder can see) or "camera" (first release)
+    ivsp_form: str = "mse"                  # "mse": squared error of clipped affinities (minimal
+                                            #   at the teacher); "paper": -centred teacher x student
+    ivsp_foreground_only: bool = True       # only tokens that the view's points sample
+    ivsp_detach_input: bool = True          # IVSP trains the CVSI blocks only, not the projection
     match_radius_factor: float = 1.25       # positive radius = this x mean spacing of the stage
     overlap_pos_weight: float | None = None  # None: balance positives/negatives per batch
     fine_init_rot_deg: float = 15.0         # training: GT perturbed by this rotation (max, deg)
@@ -80,17 +88,23 @@ class ModelConfig:
             raise InputError("ModelConfig: dim must be divisible by heads and cvsi_dim by cvsi_heads")
         if self.cvsi_blocks < 0 or self.decoder_depth < 1 or self.fine_decoder_depth < 1:
             raise InputError("ModelConfig: cvsi_blocks >= 0, decoder depths >= 1 expected")
+        if self.ragc_frame not in ("grf", "camera"):
+            raise InputError(f"ModelConfig.ragc_frame: expected 'grf' or 'camera', got {self.ragc_frame!r}")
+        if self.ivsp_form not in ("mse", "paper"):
+            raise InputError(f"ModelConfig.ivsp_form: expected 'mse' or 'paper', got {self.ivsp_form!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, values: dict) -> "ModelConfig":
+        """Fields missing from ``values`` take their default, except the fields added after the
+        first release (``LEGACY_VALUES``): a config written before them rebuilds the old model."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - names)
         if unknown:
             raise InputError(f"ModelConfig: unknown field(s) {unknown}")
-        return cls(**values)
+        return cls(**{**LEGACY_VALUES, **values})
 
     def replace(self, **changes) -> "ModelConfig":
         return dataclasses.replace(self, **changes)
@@ -102,6 +116,11 @@ class ModelConfig:
             raise InputError(f"ModelConfig preset: unknown {name!r}; available: {sorted(PRESETS)}")
         return cls(**PRESETS[name])
 
+
+# What the first release's models were, for configs (checkpoints, YAML files) written before
+# these fields existed.
+LEGACY_VALUES: dict[str, object] = dict(cvsi_gate_init=None, cvsi_input_norm=False, ragc_frame="camera",
+                                        ivsp_form="paper", ivsp_foreground_only=False, ivsp_detach_input=False)
 
 PRESETS: dict[str, dict] = {
     "default": {},

@@ -129,3 +129,17 @@ def sample_point_features(tokens: torch.Tensor, uv_crop: torch.Tensor, crop_size
     grid = ((uv + 0.5) * scale - 1.0).unsqueeze(1)                          # (B, 1, N, 2)
     sampled = F.grid_sample(tokens, grid, mode="bilinear", padding_mode="border", align_corners=False)
     return sampled[:, :, 0].transpose(1, 2)                                 # (B, N, C)
+
+
+def sampled_token_mask(uv_crop: torch.Tensor, grid_hw: tuple[int, int], crop_size=CROP_SIZE) -> torch.Tensor:
+    """uv_crop (B, N, 2) crop pixels (u, v) of a view's points, grid_hw (h, w) token grid ->
+    (B, h * w) bool, row-major: the tokens whose cell holds at least one point (the object's
+    tokens; the cells of ``sample_point_features``: token (i, j) covers [j s, (j+1) s))."""
+    h, w = int(grid_hw[0]), int(grid_hw[1])
+    width, height = (crop_size, crop_size) if np.isscalar(crop_size) else crop_size
+    uv = uv_crop.detach().float()
+    col = (uv[..., 0] * (w / width)).floor().long().clamp(0, w - 1)
+    row = (uv[..., 1] * (h / height)).floor().long().clamp(0, h - 1)
+    mask = torch.zeros(uv.shape[0], h * w, dtype=torch.bool, device=uv.device)
+    mask.scatter_(1, row * w + col, True)
+    return mask

@@ -23,7 +23,7 @@ from torch import nn
 from regtool.errors import InputError
 from regtool.geometry.frames import global_reference_frame, knn_indices, lrf_neighbourhood, mean_spacing, to_frame
 from regtool.models.config import ModelConfig
-from regtool.models.crops import sample_point_features
+from regtool.models.crops import sample_point_features, sampled_token_mask
 from regtool.models.cvsi import CVSI
 from regtool.models.geo_transformer import GeometricStructureEmbedding, GeoTransformerBlock, all_pairs_index
 from regtool.models.heads import StageHeads, mlp
@@ -118,7 +118,8 @@ class CVSIRegistrationModel(nn.Module):
         self.config = config
         cfg = config
         self.cvsi = CVSI(cfg.backbone_dim, cfg.cvsi_dim, cfg.cvsi_blocks, cfg.cvsi_heads, cfg.cvsi_ffn_mult,
-                         shared=cfg.cvsi_shared, enabled=cfg.use_cvsi)
+                         shared=cfg.cvsi_shared, enabled=cfg.use_cvsi, gate_init=cfg.cvsi_gate_init,
+                         input_norm=cfg.cvsi_input_norm)
         self.coarse = StageEncoder(cfg, fine=False)
         self.fine = StageEncoder(cfg, fine=True) if cfg.use_fine else None
 
@@ -219,7 +220,8 @@ class CVSIRegistrationModel(nn.Module):
         lap("backbone")
         h, w = tokens_q.shape[-2:]
         tq_seq = tokens_q.flatten(2).transpose(1, 2)
-        x_q, x_r = self.cvsi.interact(self.cvsi.project(tq_seq), ref["x"])
+        x0_q = self.cvsi.project(tq_seq)
+        x_q, x_r = self.cvsi.interact(x0_q, ref["x"])
         grid_q = x_q.transpose(1, 2).reshape(B, -1, h, w)
         grid_r = x_r.transpose(1, 2).reshape(B, -1, *ref["tokens"].shape[-2:])
         crop = cfg.crop_size
@@ -234,7 +236,10 @@ class CVSIRegistrationModel(nn.Module):
         lap("decoder")
 
         out = {"coarse": coarse_out, "tokens_q": tq_seq, "tokens_r": ref["tokens"].flatten(2).transpose(1, 2),
-               "cvsi_q": x_q, "cvsi_r": x_r, "radius_ref": ref["radius"]}
+               "cvsi_in_q": x0_q, "cvsi_in_r": ref["x"], "cvsi_q": x_q, "cvsi_r": x_r,
+               "radius_ref": ref["radius"], "grf_axes_ref": ref["grf_axes"]}
+        if self.training:
+            out.update(self._ivsp_outputs(batch, ref, x0_q, x_q, x_r, (h, w)))
         last = coarse_out[-1]
         need_coarse_pose = compute_poses or (self.fine is not None and "T_fine_init" not in batch)
         if need_coarse_pose:
@@ -271,6 +276,24 @@ class CVSIRegistrationModel(nn.Module):
         out["timings"] = timings
         return out
 
+    def _ivsp_outputs(self, batch: dict, ref: dict, x0_q, x_q, x_r, grid_q) -> dict:
+        """Training only: the object tokens of each view (``token_fg_q/r`` (B, M) bool, the cells
+        that the view's points sample) and IVSP's student tokens ``ivsp_student_q/r`` (B, M, d):
+        with ``ivsp_detach_input`` the blocks re-run on the DETACHED projection, so IVSP's
+        gradient trains the CVSI blocks only and never the projection B0 shares."""
+        cfg = self.config
+        grid_r = ref["tokens"].shape[-2:]
+        with_fine = self.fine is not None
+        uv_q = [batch["uv_c_q"]] + ([batch["uv_f_q"]] if with_fine else [])
+        uv_r = [ref["uv_c"]] + ([ref["uv_f"]] if with_fine else [])
+        out = {"token_fg_q": sampled_token_mask(torch.cat(uv_q, dim=1), grid_q, cfg.crop_size),
+               "token_fg_r": sampled_token_mask(torch.cat(uv_r, dim=1), grid_r, cfg.crop_size)}
+        if cfg.use_ivsp and cfg.ivsp_detach_input and len(self.cvsi.blocks_q):
+            out["ivsp_student_q"], out["ivsp_student_r"] = self.cvsi.interact(x0_q.detach(), ref["x"].detach())
+        else:
+            out["ivsp_student_q"], out["ivsp_student_r"] = x_q, x_r
+        return out
+
     def _scores(self, block_out: dict) -> torch.Tensor:
         """Overlap-aware dual-softmax correlation A (B, Nq, Nr) of one decoder block's output."""
         if self.config.use_overlap_in_correlation:
@@ -300,16 +323,38 @@ def save_checkpoint(path, model: CVSIRegistrationModel, **extra) -> Path:
     return path
 
 
+def _numpy_globals() -> list:
+    """What numpy arrays inside a payload (numpy's RNG state) need to unpickle: numpy's own array
+    reconstructor and its numeric dtypes, nothing that can run other code."""
+    import numpy as np
+
+    try:
+        from numpy._core.multiarray import _reconstruct
+    except ImportError:           # numpy < 2
+        from numpy.core.multiarray import _reconstruct
+    dtypes = [getattr(np.dtypes, name) for name in dir(np.dtypes) if name.endswith("DType")
+              and not name.startswith(("Object", "Void", "String", "Str", "Bytes"))]
+    return [_reconstruct, np.ndarray, np.dtype, *dtypes]
+
+
+def load_payload(path, what: str = "checkpoint") -> dict:
+    """torch.load of a regtool checkpoint as DATA: ``weights_only=True`` with numpy arrays allowed,
+    so a file from someone else cannot run code on load -> the payload; InputError otherwise."""
+    try:
+        with torch.serialization.safe_globals(_numpy_globals()):
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise InputError(f"{what}: cannot read {str(path)!r} as a regtool checkpoint (loaded as data only, "
+                         f"weights_only=True): {str(exc).splitlines()[0][:300]}") from exc
+
+
 def load_checkpoint(path, device: str | torch.device = "cpu", backbone: nn.Module | None = None,
                     return_payload: bool = False):
     """Rebuild the model from a checkpoint alone -> model (eval mode) [, the full payload]."""
     path = Path(path).expanduser()
     if not path.is_file():
         raise InputError(f"weights: checkpoint file {str(path)!r} does not exist")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:
-        raise InputError(f"weights: cannot read {str(path)!r} as a torch checkpoint: {exc}") from exc
+    payload = load_payload(path, "weights")
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"weights: {str(path)!r} is not a regtool CVSI checkpoint ({CHECKPOINT_FORMAT})")
     model = CVSIRegistrationModel(ModelConfig.from_dict(payload["config"]), backbone)

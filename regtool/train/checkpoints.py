@@ -76,7 +76,9 @@ def load_checkpoint(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"checkpoint: {path} does not exist")
-    payload = torch.load(path, map_location="cpu", weights_only=False)
+    from regtool.models.model import load_payload
+
+    payload = load_payload(path, "checkpoint")
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise InputError(f"checkpoint: {path} is not a regtool training checkpoint")
     if payload.get("version", 0) > VERSION:

@@ -81,6 +81,8 @@ class TrainConfig:
     ddp_find_unused_parameters: bool = True  # ablations switch whole branches off
     val_every: int = 250                     # 0 disables validation (else also at the last step)
     log_every: int = 10
+    diag_every: int = 50                     # per-loss gradient norms every N steps (0: never;
+                                             #   single-process runs only)
     ckpt_every: int = 25
     best_metric: str = "ar"                  # validation metric (higher is better) for ckpt_best.pt
     plot: bool = True

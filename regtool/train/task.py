@@ -84,6 +84,23 @@ class CvsiTask:
     def compute_losses(self, outputs, batch):
         return compute_losses(outputs, batch, self.model_config)
 
+    @staticmethod
+    def parameter_groups(model) -> dict[str, list]:
+        """Gradient diagnostics: the token projection (shared by B0), the CVSI blocks, the decoder."""
+        proj = list(model.cvsi.input_proj.parameters())
+        if model.cvsi.input_norm is not None:
+            proj += list(model.cvsi.input_norm.parameters())
+        blocks = list({id(p): p for p in [*model.cvsi.blocks_q.parameters(), *model.cvsi.blocks_r.parameters()]}.values())
+        decoder = list(model.coarse.parameters()) + (list(model.fine.parameters()) if model.fine is not None else [])
+        return {"proj": proj, "cvsi": blocks, "decoder": decoder}
+
+    @staticmethod
+    def loss_groups(losses: dict) -> dict[str, list[str]]:
+        """Gradient diagnostics: matching (InfoNCE + overlap), RAGC and IVSP terms of ``losses``."""
+        return {"match": [k for k in losses if k.startswith(("match_", "overlap_"))],
+                "ragc": [k for k in losses if k.startswith("ragc_")],
+                "ivsp": [k for k in losses if k == "ivsp"]}
+
     def export_model(self, model, path: Path) -> None:
         save_checkpoint(path, model, train_config=self.config.to_dict())
 

@@ -207,6 +207,10 @@ class Trainer:
         total = losses["total"]
         grad_norm = None
         skipped = False
+        diagnostics = {}
+        if train and self._diagnostics_due():
+            diagnostics = loss_gradient_norms(losses, self.task.parameter_groups(self.model),
+                                              self.task.loss_groups(losses))
         if train:
             self.optimizer.zero_grad(set_to_none=True)
             if self.scaler is not None:
@@ -231,7 +235,15 @@ class Trainer:
                 self.scheduler.step()
             self.step_count += 1
         values = {k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()}
+        values.update(diagnostics)
         return StepResult(losses=values, outputs=outputs, grad_norm=grad_norm, skipped=skipped)
+
+    def _diagnostics_due(self) -> bool:
+        """Gradient diagnostics need extra backward passes outside DDP's reducer: single process
+        only, every ``diag_every`` steps, for tasks that name their parameter and loss groups."""
+        every = self.config.diag_every
+        return (every > 0 and self.step_count % every == 0 and not self.dist.is_distributed
+                and hasattr(self.task, "parameter_groups") and hasattr(self.task, "loss_groups"))
 
     # -----------------------------------------------------------------------------------------
     def train_loader(self) -> DataLoader:
@@ -411,6 +423,28 @@ class Trainer:
         export = getattr(self.task, "export_model", None)
         if export is not None:
             export(self.model, self.out_dir / "model_final.pt")
+
+
+def loss_gradient_norms(losses: dict, parameter_groups: dict, loss_groups: dict) -> dict[str, float]:
+    """The L2 norm of each loss group's gradient on each parameter group, before clipping.
+
+    losses: the step's loss tensors (graph kept); parameter_groups: name -> list of parameters;
+    loss_groups: name -> list of loss keys summed into that group -> {"stat_grad_<loss>_<params>":
+    norm}. The graph is retained for the step's own backward pass."""
+    out = {}
+    for loss_name, keys in loss_groups.items():
+        terms = [losses[k] for k in keys if k in losses and torch.is_tensor(losses[k]) and losses[k].requires_grad]
+        if not terms:
+            continue
+        loss = sum(terms)
+        for group, params in parameter_groups.items():
+            params = [p for p in params if p.requires_grad]
+            if not params:
+                continue
+            grads = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
+            sq = sum(float(g.detach().pow(2).sum()) for g in grads if g is not None)
+            out[f"stat_grad_{loss_name}_{group}"] = math.sqrt(sq)
+    return out
 
 
 def _worker_init(worker_id: int) -> None:
