@@ -20,11 +20,18 @@ SUBCOMMANDS = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``regtool`` parser. Only ``command``'s module is imported to add its arguments (the
+    others' imports would cost start-up time); None imports every subcommand's module."""
+    from regtool._version import __version__
+
     parser = argparse.ArgumentParser(prog="regtool", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"regtool {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (module_name, help_text) in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=help_text)
+        if command is not None and name != command:
+            continue
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:
@@ -38,10 +45,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_of(argv: list[str]) -> str:
+    """The subcommand named in argv ("" when there is none: top-level help, --version, a typo)."""
+    first = next((a for a in argv if not a.startswith("-")), "")
+    return first if first in SUBCOMMANDS else ""
+
+
 def main(argv: list[str] | None = None) -> int:
     from regtool.errors import InputError
 
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(_command_of(argv)).parse_args(argv)
     if getattr(args, "_missing", None):
         print(f"regtool {args.command}: not available ({args._missing} is missing)", file=sys.stderr)
         return 2

@@ -1,32 +1,51 @@
-"""``regtool demo``: register the bundled sample pairs with the default model and the classical
-baselines, print a table and write overlay images. Offline, CPU, well under a minute."""
+"""``regtool demo``: register the sample pairs with the default model and the classical
+baselines, print a table and write overlay images. Offline, CPU, well under a minute.
+
+The pairs: the checkout's ``data_samples/`` (six pairs) when regtool runs from a checkout, else
+the two pairs that ship inside the package (``regtool/samples/``). ``--quick`` registers the
+packaged pairs with ``cvsi`` and ``fpfh_ransac`` only (about 15 s on a 2-core CPU)."""
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from time import perf_counter
 
 import numpy as np
 
 DEFAULT_METHODS = ("cvsi", "vfm_fpfh", "fpfh_ransac", "ppf_icp")
+QUICK_METHODS = ("cvsi", "fpfh_ransac")
+
+
+def bundled_samples() -> Path:
+    """The sample pairs inside the installed package (regtool/samples/: 2 pairs, BOP layout)."""
+    path = Path(__file__).resolve().parent / "samples"
+    if not (path / "pairs.json").exists():
+        from regtool.errors import InputError
+
+        raise InputError(f"samples: {path / 'pairs.json'} is missing; the regtool installation is incomplete "
+                         "(reinstall it: the wheel ships regtool/samples/)")
+    return path
 
 
 def sample_dir() -> Path:
-    """The repository's data_samples/ folder (rendered pairs with ground truth)."""
-    here = Path(__file__).resolve().parent
-    for cand in (here.parent / "data_samples", here / "data_samples"):
-        if (cand / "pairs.json").exists():
-            return cand
-    from regtool.errors import InputError
-
-    raise InputError("data_samples/: the sample pairs are missing (run from a regtool checkout)")
+    """The checkout's data_samples/ (6 rendered pairs with ground truth) when regtool runs from
+    a checkout, else the pairs inside the package (``bundled_samples()``)."""
+    checkout = Path(__file__).resolve().parent.parent / "data_samples"
+    if (checkout / "pairs.json").exists():
+        return checkout
+    return bundled_samples()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--methods", default=",".join(DEFAULT_METHODS),
-                        help="comma-separated methods (default: %(default)s)")
+    parser.add_argument("--methods", default=None,
+                        help=f"comma-separated methods (default: {','.join(DEFAULT_METHODS)}; "
+                             f"with --quick: {','.join(QUICK_METHODS)})")
     parser.add_argument("--refine", default=None, help="ICP variant applied after every method")
-    parser.add_argument("--data", default=None, help="pairs folder (default: the bundled data_samples/)")
+    parser.add_argument("--data", default=None,
+                        help="pairs folder (default: the checkout's data_samples/, else the packaged samples)")
+    parser.add_argument("--quick", action="store_true",
+                        help="the packaged pairs (2) with the default model and fpfh_ransac only")
     parser.add_argument("--out", default="regtool_demo", help="folder for the overlay images")
 
 
@@ -87,8 +106,13 @@ def format_table(rows: list[dict]) -> str:
 
 
 def run(args) -> int:
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    rows = register_samples(args.data, methods, args.refine, args.out)
+    methods = args.methods or ",".join(QUICK_METHODS if args.quick else DEFAULT_METHODS)
+    methods = [m.strip() for m in methods.split(",") if m.strip()]
+    data = args.data or (bundled_samples() if args.quick else None)
+    rows = register_samples(data, methods, args.refine, args.out)
+    if not rows:
+        print("regtool demo: no method ran", file=sys.stderr)
+        return 1
     print(format_table(rows))
     print(f"overlays (green: ground truth, magenta: estimate) in {Path(args.out).resolve()}")
     return 0

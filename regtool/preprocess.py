@@ -17,13 +17,25 @@ MIN_POINTS = 30
 
 @dataclass
 class PreprocessOptions:
-    """Point preprocessing options (pixels, metres, fractions)."""
+    """Point preprocessing options (pixels, metres, fractions). The two gates' lengths are
+    fractions of the reference extent (``*_rel``) unless given in metres (``median_gate``,
+    ``gate_radius``), which win (regtool.scales)."""
 
     erosion_px: int = 1                 # erode the mask by this many pixels (0: off)
     edge_threshold_rel: float = 0.03    # reject pixels whose depth jumps by > this x depth to a neighbour
     median_gate_rel: float = 1.5        # keep |z - median z| < this x reference extent
+    median_gate: float | None = None    # the same in metres
     gate_query_to_ref: bool = True      # keep query points within gate_radius_rel x ref extent of its centre
     gate_radius_rel: float = 1.0
+    gate_radius: float | None = None    # the same in metres
+
+    def __post_init__(self):
+        from regtool.scales import check_metric_options
+
+        try:
+            check_metric_options(self, ("median_gate", "gate_radius"))
+        except ValueError as exc:
+            raise InputError(f"preprocess: {exc}") from exc
 
     @classmethod
     def from_any(cls, value) -> "PreprocessOptions":
@@ -166,15 +178,18 @@ def prepare_view(obs, options: PreprocessOptions | None = None, ref_extent: floa
     options = options or PreprocessOptions()
     depth_m = obs.depth_m
     view = _view_from_selection(obs, depth_m, _select(obs, depth_m, options))
+    from regtool.scales import resolve_lengths
+
     scale = view.extent if ref_extent is None else ref_extent
+    gates = resolve_lengths(options, scale, ("median_gate", "gate_radius"))[0]
     core = _mask_core(view)
-    if options.median_gate_rel > 0 and scale > 0:
+    if gates["median_gate"] > 0:
         z = view.points[:, 2]
-        view = _gate(view, np.abs(z - np.median(z[core])) < options.median_gate_rel * scale)
+        view = _gate(view, np.abs(z - np.median(z[core])) < gates["median_gate"])
         core = _mask_core(view)
-    if ref_extent is not None and options.gate_query_to_ref and options.gate_radius_rel > 0:
+    if ref_extent is not None and options.gate_query_to_ref and gates["gate_radius"] > 0:
         dist = np.linalg.norm(view.points - np.median(view.points[core], axis=0), axis=1)
-        view = _gate(view, dist < options.gate_radius_rel * ref_extent)
+        view = _gate(view, dist < gates["gate_radius"])
     if len(view.points) < MIN_POINTS:
         raise InputError(f"{name}: only {len(view.points)} points left after preprocessing (need {MIN_POINTS})")
     if view.extent <= 0:

@@ -257,7 +257,7 @@ def test_degenerate_collinear_and_planar_clouds_never_crash(method):
 
 @pytest.mark.parametrize("method,option", [("fpfh_ransac", {"voxel_rel": -0.1}), ("fpfh_fgr", {"feature_max_nn": 0}),
                                            ("ppf", {"angle_bins": 0}), ("ppf_icp", {"refine_method": "nope"}),
-                                           ("icp", {"refine_method": "nope"}), ("ppf", {"voxel": 0.01})])
+                                           ("icp", {"refine_method": "nope"}), ("ppf", {"voxel_size": 0.01})])
 def test_invalid_or_unknown_backend_options_are_input_errors(method, option):
     q, r = _pair_for_determinism()
     with pytest.raises(InputError):

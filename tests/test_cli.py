@@ -66,3 +66,25 @@ def test_demo_registers_the_samples_and_writes_overlays(tmp_path):
 def test_demo_command_runs_through_the_cli(tmp_path, capsys):
     assert main(["demo", "--methods", "fpfh_ransac", "--out", str(tmp_path)]) == 0
     assert "| fpfh_ransac | 6 |" in capsys.readouterr().out
+
+
+def test_version_flag_prints_the_package_version(capsys):
+    import regtool
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"regtool {regtool.__version__}"
+
+
+def test_demo_quick_registers_the_packaged_pairs_with_two_methods(tmp_path, capsys):
+    assert main(["demo", "--quick", "--methods", "fpfh_ransac", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "| fpfh_ransac | 2 |" in out
+    assert len(list(tmp_path.glob("*_fpfh_ransac.png"))) == 2
+
+
+def test_demo_quick_defaults_to_the_model_and_fpfh_ransac():
+    from regtool.demo import QUICK_METHODS
+
+    assert QUICK_METHODS == ("cvsi", "fpfh_ransac")

@@ -24,3 +24,111 @@ def test_public_names_match_the_contract():
 
     for name in ("Observation", "register", "methods", "absolute_pose", "InputError", "RegistrationResult"):
         assert hasattr(regtool, name)
+
+
+def test_the_version_has_one_source_for_the_package_the_command_and_setup_cfg():
+    import configparser
+    from pathlib import Path
+
+    import regtool
+    from regtool._version import __version__
+
+    assert regtool.__version__ == __version__ and __version__.count(".") >= 2
+    out = subprocess.run([sys.executable, "-m", "regtool", "--version"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == f"regtool {__version__}"
+    setup_cfg = Path(__file__).resolve().parents[1] / "setup.cfg"
+    cfg = configparser.ConfigParser()
+    cfg.read(setup_cfg)
+    assert cfg["metadata"]["version"] == "attr: regtool._version.__version__"
+
+
+def _run_python(code: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+
+
+def test_import_regtool_loads_neither_torch_nor_numpy():
+    out = _run_python("import sys, regtool; regtool.__version__; "
+                      "print(sorted(m for m in ('torch', 'timm', 'numpy', 'open3d') if m in sys.modules))")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+
+
+def test_the_classical_methods_and_the_register_command_never_import_torch_or_timm(tmp_path):
+    """register() with every classical method on a packaged sample pair, methods(), and the
+    ``regtool register`` command, all in one fresh interpreter: torch and timm stay unloaded."""
+    code = f"""
+import sys, json
+import cv2, numpy as np
+import regtool
+from regtool.data.pairs import load_pairs
+from regtool.demo import bundled_samples
+from regtool.cli import main
+pair = load_pairs(bundled_samples())[0]
+assert 'cvsi' in regtool.methods()
+for method in ("fpfh_ransac", "fpfh_fgr", "ppf", "ppf_icp", "icp"):
+    res = regtool.register(pair.query, pair.ref, method=method)
+    assert np.all(np.isfinite(res.transformation)), method
+args = ["register", "--method", "fpfh_ransac", "--out", r"{tmp_path}/res.json"]
+for side, obs in (("query", pair.query), ("ref", pair.ref)):
+    cv2.imwrite(r"{tmp_path}/" + side + "_depth.png", np.round(obs.depth_m * 1000).astype(np.uint16))
+    cv2.imwrite(r"{tmp_path}/" + side + "_mask.png", obs.mask.astype(np.uint8) * 255)
+    args += ["--" + side + "-depth", r"{tmp_path}/" + side + "_depth.png", "--" + side + "-mask",
+             r"{tmp_path}/" + side + "_mask.png", "--" + side + "-K", ",".join(map(str, obs.K.ravel()))]
+assert main(args) == 0
+print(sorted(m for m in ("torch", "timm") if m in sys.modules))
+"""
+    out = _run_python(code)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_the_learned_backend_still_loads_on_demand():
+    from regtool.backends.registry import get_backend_class
+
+    assert get_backend_class("cvsi").name == "cvsi"
+
+
+def test_a_backend_registered_before_first_use_keeps_its_name():
+    """Loading a built-in module lazily never displaces a class registered earlier under its name."""
+    code = """
+from dataclasses import dataclass
+from regtool.backends.registry import Backend, get_backend_class, register_backend
+@register_backend("fpfh_ransac")
+class Mine(Backend):
+    @dataclass
+    class Options:
+        pass
+assert get_backend_class("fpfh_fgr").name == "fpfh_fgr"     # imports regtool.backends.fpfh
+assert get_backend_class("fpfh_ransac") is Mine
+print("ok")
+"""
+    out = _run_python(code)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_the_packaged_samples_are_data_samples_pairs_with_jpeg_colour():
+    """regtool/samples (shipped in the wheel) holds pairs of the checkout's data_samples/:
+    identical depth, masks, intrinsics and poses; RGB within JPEG quality-95 error."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from regtool.data.pairs import load_pairs
+    from regtool.demo import bundled_samples
+
+    checkout = Path(__file__).resolve().parents[1] / "data_samples"
+    full = {p.pair_id: p for p in load_pairs(checkout)}
+    packaged = load_pairs(bundled_samples())
+    assert len(packaged) == 2 and {p.protocol for p in packaged} == {"view-pairs", "challenging"}
+    for pair in packaged:
+        original = full[pair.pair_id]
+        for a, b in ((pair.query, original.query), (pair.ref, original.ref)):
+            np.testing.assert_array_equal(a.depth, b.depth)
+            np.testing.assert_array_equal(a.mask, b.mask)
+            np.testing.assert_array_equal(a.K, b.K)
+            assert np.abs(a.rgb.astype(int) - b.rgb.astype(int)).mean() < 6.0   # of 255 (measured 4.1)
+        np.testing.assert_array_equal(pair.T_query_m2c, original.T_query_m2c)
+        np.testing.assert_array_equal(pair.T_ref_m2c, original.T_ref_m2c)
+        assert pair.diameter == original.diameter
+    size = sum(f.stat().st_size for f in bundled_samples().rglob("*") if f.is_file())
+    assert size < 800_000

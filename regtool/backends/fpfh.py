@@ -1,6 +1,6 @@
 """FPFH features + RANSAC or FGR (Open3D), with a deterministic hypothesis loop.
 
-Both backends voxelise query and reference at ``voxel_rel`` x the REFERENCE extent, estimate
+Both backends voxelise query and reference at ``voxel_rel`` x the REFERENCE extent (or ``voxel`` m), estimate
 normals towards the camera, compute Open3D FPFH features and match them by nearest neighbour in
 feature space (optionally mutual). ``fpfh_ransac`` then runs RANSAC over those correspondences
 with the same minimal sample, edge-length and distance checks and stopping rule as Open3D's
@@ -20,6 +20,7 @@ from regtool._o3d import o3d
 from regtool.backends.registry import Backend, BackendFailure, BackendOutput, register_backend
 from regtool.geometry.normals import downsample_with_normals
 from regtool.geometry.se3 import transform_points
+from regtool.scales import check_metric_options, resolve_lengths
 
 MIN_POINTS = 10            # fewer voxelised points than this: no features worth matching
 MIN_CORRESPONDENCES = 6
@@ -32,6 +33,7 @@ class FpfhOptions:
     """Scales are fractions of the REFERENCE extent (voxel) or multiples of the voxel."""
 
     voxel_rel: float = 0.04          # voxel = voxel_rel x reference extent (m)
+    voxel: float | None = None       # metric voxel (m); wins over voxel_rel when given (scenes)
     normal_radius_mult: float = 2.0  # normal radius = this x voxel
     feature_radius_mult: float = 5.0  # FPFH radius = this x voxel
     feature_max_nn: int = 100
@@ -43,6 +45,7 @@ class FpfhOptions:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a positive number, got {value!r}")
+        check_metric_options(self, ("voxel",))
         if int(self.feature_max_nn) < 1:
             raise ValueError(f"feature_max_nn: expected a positive integer, got {self.feature_max_nn!r}")
 
@@ -175,7 +178,7 @@ class _FpfhBackend(Backend):
 
     def _features(self, query, ref):
         opts = self.options
-        voxel = opts.voxel_rel * ref.extent
+        voxel = resolve_lengths(opts, ref.extent, ("voxel",))[0]["voxel"]
         t0 = perf_counter()
         query_down, feat_query = fpfh_cloud(query, voxel, opts)
         ref_down, feat_ref = fpfh_cloud(ref, voxel, opts)
@@ -214,7 +217,8 @@ class FpfhRansac(_FpfhBackend):
             raise BackendFailure(f"RANSAC found no consistent triplet among {len(corr)} correspondences")
 
         confidence, fitness = fit_confidence(query_down, ref_down, T, threshold, n_inliers)
-        info = {"voxel": voxel, "num_correspondences": int(len(corr)), "mutual_filter": mutual_used,
+        info = {"voxel": voxel, "scale": resolve_lengths(opts, ref.extent, ("voxel",))[1],
+                "num_correspondences": int(len(corr)), "mutual_filter": mutual_used,
                 "num_inliers": n_inliers, "inlier_ratio": n_inliers / len(corr), "hypotheses": int(drawn),
                 "fitness_voxel": fitness, "distance_threshold": threshold}
         return BackendOutput(T, pts_query, pts_ref, corr[inliers], confidence, timings, info)
@@ -253,7 +257,8 @@ class FpfhFgr(_FpfhBackend):
         inliers = residual < threshold
         n_inliers = int(inliers.sum())
         confidence, fitness = fit_confidence(query_down, ref_down, T, threshold, n_inliers)
-        info = {"voxel": voxel, "num_correspondences": int(len(corr)), "mutual_filter": mutual_used,
+        info = {"voxel": voxel, "scale": resolve_lengths(opts, ref.extent, ("voxel",))[1],
+                "num_correspondences": int(len(corr)), "mutual_filter": mutual_used,
                 "num_inliers": n_inliers, "inlier_ratio": n_inliers / len(corr),
                 "fitness_voxel": fitness, "distance_threshold": threshold}
         return BackendOutput(T, pts_query, pts_ref, corr[inliers], confidence, timings, info)

@@ -25,24 +25,30 @@ from scipy.spatial import cKDTree
 from regtool.backends.registry import Backend, BackendFailure, BackendOutput, register_backend
 from regtool.geometry.normals import downsample_with_normals, estimate_normals_towards_camera
 from regtool.geometry.se3 import transform_points
+from regtool.scales import check_metric_options, resolve_lengths
 
 MIN_POINTS = 10
+METRIC_LENGTHS = ("voxel", "normal_radius", "cluster_translation")   # each also as <name>_rel
 COARSE_ICP_LEVELS = ((0.03, 0.1),)   # ppf_icp's quick ICP of each candidate (x reference extent)
 FULL_CONFIDENCE_CLUSTER = 3   # winning cluster size (poses) at which size stops limiting confidence
 
 
 @dataclass
 class PpfOptions:
-    """Scales are fractions of the REFERENCE extent; angles in bins or degrees."""
+    """Scales are fractions of the REFERENCE extent (``*_rel``) unless given in metres (``voxel``,
+    ``normal_radius``, ``cluster_translation``: a metric value wins); angles in bins or degrees."""
 
     voxel_rel: float = 0.05          # sampling and distance step (Drost: 0.05 x diameter)
+    voxel: float | None = None       # the same in metres
     normal_radius_rel: float = 0.04  # normals on the full cloud, radius = this x extent
+    normal_radius: float | None = None
     angle_bins: int = 30             # feature angle step pi / 30 = 6 deg
     alpha_bins: int = 30             # rotation angle step 2 pi / 30 = 12 deg
     scene_ref_step: int = 5          # every 5th scene point is a reference point
     peaks_per_ref: int = 3           # accumulator peaks kept per scene reference point
     cluster_rotation_deg: float = 20.0
     cluster_translation_rel: float = 0.1
+    cluster_translation: float | None = None
     fitness_distance_mult: float = 1.5   # confidence's inlier distance = this x voxel
     max_model_points: int = 600      # model points kept (farthest-point) if voxelising leaves more
     max_pairs_per_key: int = 40      # model pairs kept per feature key (frequent keys thinned)
@@ -53,6 +59,7 @@ class PpfOptions:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a positive number, got {value!r}")
+        check_metric_options(self, METRIC_LENGTHS)
         for name in ("angle_bins", "alpha_bins", "scene_ref_step", "peaks_per_ref", "max_model_points",
                      "max_pairs_per_key"):
             if int(getattr(self, name)) < 1:
@@ -254,8 +261,8 @@ class Ppf(Backend):
 
     def estimate(self, query, ref, seed: int) -> BackendOutput:
         opts = self.options
-        voxel = opts.voxel_rel * ref.extent
-        normal_radius = opts.normal_radius_rel * ref.extent
+        lengths, scale_info = resolve_lengths(opts, ref.extent, METRIC_LENGTHS)
+        voxel, normal_radius = lengths["voxel"], lengths["normal_radius"]
         t0 = perf_counter()
         ref_pts, ref_nrm = ppf_cloud(ref, voxel, normal_radius)
         if len(ref_pts) > opts.max_model_points:
@@ -273,8 +280,8 @@ class Ppf(Backend):
         if len(poses) == 0:
             raise BackendFailure("no model pair matched any scene pair feature")
         t2 = perf_counter()
-        clusters = cluster_poses(poses, votes, opts.cluster_rotation_deg,
-                                 opts.cluster_translation_rel * ref.extent, query_pts.mean(axis=0))
+        clusters = cluster_poses(poses, votes, opts.cluster_rotation_deg, lengths["cluster_translation"],
+                                 query_pts.mean(axis=0))
         timings = {"model": t1 - t0, "voting": t2 - t1, "clustering": perf_counter() - t2}
 
         threshold = opts.fitness_distance_mult * voxel
@@ -282,7 +289,7 @@ class Ppf(Backend):
         best = self._choose(clusters, query, ref, query_pts, ref_tree, threshold, timings)
         T, fitness, corr = best["pose"], best["fitness"], best["corr"]
         confidence = fitness * min(1.0, best["size"] / FULL_CONFIDENCE_CLUSTER)
-        info = {"voxel": voxel, "model_points": int(len(ref_pts)), "model_pairs": int(len(model.keys)),
+        info = {"voxel": voxel, "scale": scale_info, "model_points": int(len(ref_pts)), "model_pairs": int(len(model.keys)),
                 "scene_points": int(len(query_pts)), "scene_reference_points": int(len(scene_refs)),
                 "votes": best["votes"], "cluster_size": best["size"], "num_clusters": len(clusters),
                 "second_votes": clusters[1]["votes"] if len(clusters) > 1 else 0.0,

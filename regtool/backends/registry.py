@@ -67,27 +67,55 @@ def register_backend(name: str):
     return wrap
 
 
-def _load_builtin():
-    # Importing the modules registers their backends.
+# built-in backend name -> module (in regtool.backends) that defines it. Modules load on first
+# use of one of their names, so the classical methods never import torch (cvsi, vfm_fpfh do).
+BUILTIN_BACKENDS = {
+    "fpfh_ransac": "fpfh",
+    "fpfh_fgr": "fpfh",
+    "ppf": "ppf",
+    "ppf_icp": "ppf",
+    "icp": "icp",
+    "vfm_fpfh": "vfm_fpfh",
+    "cvsi": "cvsi",
+    "auto": "auto",
+    "open3d_reference": "open3d_reference",
+    "open3d_reference_icp": "open3d_reference",
+}
+
+
+def _module_exists(module: str) -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec(f"regtool.backends.{module}") is not None
+
+
+def _load_module(module: str) -> None:
+    """Import regtool.backends.<module> (which registers its backends) without displacing a
+    backend registered earlier under the same name (a user's own class wins)."""
     import importlib
 
-    for module in ("fpfh", "ppf", "icp", "vfm_fpfh", "cvsi", "auto", "open3d_reference"):
-        try:
-            importlib.import_module(f"regtool.backends.{module}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"regtool.backends.{module}":
-                raise
+    before = dict(_REGISTRY)
+    importlib.import_module(f"regtool.backends.{module}")
+    for name, cls in before.items():
+        if _REGISTRY.get(name) is not cls:
+            _REGISTRY[name] = cls
+            _INSTANCES.clear()
 
 
 def available_backends() -> list[str]:
-    _load_builtin()
-    return sorted(_REGISTRY)
+    """Names of the registered backends and of the built-in ones that can load (nothing is imported)."""
+    builtin = {name for name, module in BUILTIN_BACKENDS.items() if _module_exists(module)}
+    return sorted(set(_REGISTRY) | builtin)
 
 
 def get_backend_class(name: str) -> type:
-    _load_builtin()
+    """The backend class registered as ``name``; a built-in one's module is imported on first use."""
+    if isinstance(name, str) and name not in _REGISTRY and name in BUILTIN_BACKENDS:
+        module = BUILTIN_BACKENDS[name]
+        if _module_exists(module):
+            _load_module(module)
     if not isinstance(name, str) or name not in _REGISTRY:
-        raise InputError(f"method: unknown method {name!r}; available: {sorted(_REGISTRY)}")
+        raise InputError(f"method: unknown method {name!r}; available: {available_backends()}")
     return _REGISTRY[name]
 
 

@@ -36,6 +36,7 @@ import numpy as np
 from regtool.backends.fpfh import FpfhOptions, fit_confidence, fpfh_cloud, ransac_correspondences
 from regtool.backends.registry import Backend, BackendFailure, BackendOutput, register_backend
 from regtool.errors import InputError
+from regtool.scales import check_metric_options, resolve_lengths
 
 MATCHING = ("mutual", "ratio", "nn")
 EFFNET_STAGES = ("s8", "s16", "s32")
@@ -44,8 +45,9 @@ MIN_CORRESPONDENCES = 3
 
 @dataclass
 class VfmFpfhOptions:
-    """Options of vfm_fpfh. voxel = ``voxel_rel`` x the reference extent (m); radii and the RANSAC
-    inlier distance are multiples of the voxel (the same defaults as fpfh_ransac)."""
+    """Options of vfm_fpfh. voxel = ``voxel`` (m) when given, else ``voxel_rel`` x the reference
+    extent; radii and the RANSAC inlier distance are multiples of the voxel (the same defaults as
+    fpfh_ransac)."""
 
     backbone: str = "efficientnet_lite0"
     backbone_weights: str | None = None
@@ -54,6 +56,7 @@ class VfmFpfhOptions:
     crop_background: str = "zero"        # "zero" | "keep"
     crop_pad_rel: float = 0.1            # crop square = mask box x (1 + pad)
     voxel_rel: float = 0.04
+    voxel: float | None = None           # metric voxel (m); wins over voxel_rel when given (scenes)
     normal_radius_mult: float = 2.0
     feature_radius_mult: float = 5.0
     feature_max_nn: int = 100
@@ -82,6 +85,10 @@ class VfmFpfhOptions:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= (0 if name == "crop_pad_rel" else 1e-6)):
                 raise InputError(f"{name}: expected a positive number, got {value!r}")
+        try:
+            check_metric_options(self, ("voxel",))
+        except ValueError as exc:
+            raise InputError(str(exc)) from exc
         for name in ("feature_max_nn", "ransac_max_iterations", "min_mutual"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name}: expected a positive integer, got {getattr(self, name)!r}")
@@ -241,7 +248,8 @@ class VfmFpfhBackend(Backend):
         opts = self.options
         timings = {}
         fpfh_opts = opts.fpfh_options()
-        voxel = opts.voxel_rel * float(ref.extent)
+        lengths, scale_info = resolve_lengths(opts, float(ref.extent), ("voxel",))
+        voxel = lengths["voxel"]
 
         t0 = perf_counter()
         query_down, fpfh_query = fpfh_cloud(query, voxel, fpfh_opts)
@@ -272,7 +280,7 @@ class VfmFpfhBackend(Backend):
         if n_inliers < 3:
             raise BackendFailure(f"RANSAC found no consistent triplet among {len(corr)} correspondences")
 
-        info = {"voxel": voxel, "n_query_points": len(pts_q), "n_ref_points": len(pts_r),
+        info = {"voxel": voxel, "scale": scale_info, "n_query_points": len(pts_q), "n_ref_points": len(pts_r),
                 "n_correspondences": len(corr), "n_inliers": n_inliers, "inlier_ratio": n_inliers / len(corr),
                 "ransac_threshold": threshold, "hypotheses": int(drawn), "fusion_weight": float(opts.fusion_weight)}
         if opts.icp is not None:
