@@ -21,8 +21,8 @@ import numpy as np
 import matplotlib.pyplot as plt
 import regtool
 SMALL = os.environ.get("REGTOOL_SMALL") == "1"
-ROOT = Path(regtool.__file__).resolve().parents[1]
-SAMPLES = ROOT / "data_samples"'''
+from regtool.demo import sample_dir
+SAMPLES = sample_dir()   # the checkout's data_samples/, else the pairs shipped inside the package'''
 
 NOTEBOOKS = {
     "01_quickstart": [

@@ -106,9 +106,9 @@ print("ok")
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
 
 
-def test_the_packaged_samples_are_data_samples_pairs_with_jpeg_colour():
-    """regtool/samples (shipped in the wheel) holds pairs of the checkout's data_samples/:
-    identical depth, masks, intrinsics and poses; RGB within JPEG quality-95 error."""
+def test_the_packaged_samples_are_data_samples_pairs():
+    """regtool/samples (shipped in the wheel) holds two pairs of the checkout's data_samples/:
+    identical images, masks, intrinsics and poses, one pair of each protocol, about a megabyte."""
     from pathlib import Path
 
     import numpy as np
@@ -123,12 +123,10 @@ def test_the_packaged_samples_are_data_samples_pairs_with_jpeg_colour():
     for pair in packaged:
         original = full[pair.pair_id]
         for a, b in ((pair.query, original.query), (pair.ref, original.ref)):
-            np.testing.assert_array_equal(a.depth, b.depth)
-            np.testing.assert_array_equal(a.mask, b.mask)
-            np.testing.assert_array_equal(a.K, b.K)
-            assert np.abs(a.rgb.astype(int) - b.rgb.astype(int)).mean() < 6.0   # of 255 (measured 4.1)
+            for field in ("rgb", "depth", "mask", "K"):
+                np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
         np.testing.assert_array_equal(pair.T_query_m2c, original.T_query_m2c)
         np.testing.assert_array_equal(pair.T_ref_m2c, original.T_ref_m2c)
-        assert pair.diameter == original.diameter
+        assert pair.diameter == original.diameter and pair.rotation_deg == original.rotation_deg
     size = sum(f.stat().st_size for f in bundled_samples().rglob("*") if f.is_file())
-    assert size < 800_000
+    assert size < 1_200_000
