@@ -1,47 +1,179 @@
-"""Fit the calibration of method "auto" from `regtool bench` runs on VALIDATION pairs.
+"""Fit the pose verifier's learned scorer and its calibration (used by every method's confidence,
+cvsi's selection and auto's fallback): writes regtool/weights/verifier.json.
 
-    regtool bench --data view-pairs --methods vfm_fpfh --pairs 40 --out reports/cal_vp ...
-    regtool bench --data view-pairs --methods cvsi --options '{"cvsi": {"pool": null}}' ...
-    python examples/calibrate_auto.py --cvsi reports/cal_cvsi --vfm reports/cal_vfm \
-        --out regtool/weights/auto_calibration.json
+    python examples/selection_study.py --collect-only --cache reports/cands \
+        --data DATA/train_vp DATA/train_ch DATA/train_mild DATA/mild DATA/tune_ch
+    python examples/calibrate_auto.py --cache reports/cands --train train_vp train_ch train_mild \
+        --tune mild tune_ch --out regtool/weights/verifier.json
 
-Success = MSSD < 0.1 x diameter. Per method, the raw score is whichever of the backend's
-confidence and the pose's fitness (at 2% of the reference extent, recorded by the bench) ranks
-successes better (AUROC) on these pairs; the isotonic map of that score to the success rate is
-fitted and stored with both AUROCs. Several folders per method (e.g. mild + challenging pairs)
-are pooled.
+1. Learned scorers, on the standardised verifier terms of every candidate of the TRAINING-object
+   pairs (``--train``): a listwise SELECTION scorer (per pair, the softmax of the linear score
+   over its candidates fitted to the softmax of their ground-truth AR / ``--temperature``) and a
+   CONFIDENCE scorer (logistic regression of success = MSSD < 0.1 d on the candidates a method
+   could return: each pair's ``--hard-k`` best by the selection scorer and the pool backends'
+   poses, not the many easy wrong hypotheses), both L2-regularised.
+2. Choice, on the TUNING pairs of validation objects (``--tune``): the selection scorer (hand-set
+   or listwise) of the higher mean AR of the pick, learned-only and pooled, over the tuning
+   protocols; the confidence scorer (hand-set, logistic) of the higher AUROC of the returned
+   poses (below).
+3. Calibration: the isotonic map of the chosen confidence score to success, fitted on the tuning
+   pairs' returned poses of cvsi (pooled and learned-only, as the chosen selection scorer picks
+   them), vfm_fpfh, ppf, fpfh_ransac and fpfh_fgr together: a protocol and method mix. The
+   reported validation pairs are never used here.
 """
 import argparse
 import json
+import sys
 from pathlib import Path
 
-from regtool.eval.bench import is_success, load_records
-from regtool.eval.calibration import fit_feature_calibration
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from selection_study import DEFAULT_POOL, load_cache, method_pose_index, pick  # noqa: E402
+
+from regtool.verify import Verifier, fit_isotonic  # noqa: E402
+from regtool.verify.render_compare import DIRECTIONS, TERM_NAMES  # noqa: E402
+from regtool.verify.scoring import HandScorer, LinearScorer, feature_matrix  # noqa: E402
+
+FEATURES = list(TERM_NAMES) + [f"{d}_consistent_colour" for d in DIRECTIONS]
+CALIBRATION_METHODS = ("cvsi", "cvsi_learned", "vfm_fpfh", "ppf", "fpfh_ransac", "fpfh_fgr")
 
 
-def records_of(dirs, method):
-    rows = []
-    for d in dirs:
-        rows += [r for r in load_records(d)[0] if r["method"] == method and r["status"] == "ok"]
-    return rows
+def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1.0, iterations: int = 50):
+    """X (N, F) standardised features, y (N,) in [0, 1] -> (weights (F,), bias): the minimiser of
+    the mean cross-entropy + l2 / (2 N) |w|^2, by Newton's method (the bias is not penalised)."""
+    N, F = X.shape
+    A = np.concatenate([X, np.ones((N, 1))], axis=1)
+    w = np.zeros(F + 1)
+    penalty = np.full(F + 1, l2 / N)
+    penalty[-1] = 0.0
+    for _ in range(iterations):
+        p = 1.0 / (1.0 + np.exp(-np.clip(A @ w, -30, 30)))
+        grad = A.T @ (p - y) / N + penalty * w
+        H = (A * (p * (1 - p))[:, None]).T @ A / N + np.diag(penalty + 1e-9)
+        step = np.linalg.solve(H, grad)
+        w -= step
+        if np.abs(step).max() < 1e-8:
+            break
+    return w[:-1], float(w[-1])
+
+
+def standardise(train):
+    X = np.concatenate([feature_matrix(r["terms"], FEATURES) for r in train])
+    return X.mean(axis=0), np.maximum(X.std(axis=0), 1e-6)
+
+
+def confidence_scorer(train, l2: float, selection, hard_k: int) -> LinearScorer:
+    """Logistic regression of success on the standardised terms of the training candidates that
+    a method could return: per pair the hard_k best by ``selection`` and every pool backend's pose."""
+    X, y = [], []
+    for r in train:
+        best = set(np.argsort(-selection(r["terms"]), kind="stable")[:hard_k].tolist())
+        idx = sorted(best | {i for i, n in enumerate(r["names"]) if not n.startswith("learned_")})
+        X.append(feature_matrix(r["terms"], FEATURES)[idx])
+        y.append(r["success"][idx])
+    X, y = np.concatenate(X), np.concatenate(y).astype(float)
+    mean, std = X.mean(axis=0), np.maximum(X.std(axis=0), 1e-6)
+    X = (X - mean) / std
+    w, b = fit_logistic(X, y, l2)
+    return LinearScorer(FEATURES, mean, std, w, b)
+
+
+def selection_scorer(train, l2: float, temperature: float) -> LinearScorer:
+    """Listwise linear scorer: per pair, softmax(X w) over its candidates fitted (cross-entropy,
+    + l2 / (2 P) |w|^2 over P pairs) to softmax(AR / temperature); pairs whose candidates all
+    have the same AR carry no ranking and are left out."""
+    from scipy.optimize import minimize
+
+    mean, std = standardise(train)
+    lists = []
+    for r in train:
+        if np.ptp(r["ar"]) > 1e-9:
+            target = np.exp((r["ar"] - r["ar"].max()) / temperature)
+            lists.append(((feature_matrix(r["terms"], FEATURES) - mean) / std, target / target.sum()))
+
+    def loss(w):
+        value, grad = 0.5 * l2 * w @ w, l2 * w
+        for X, target in lists:
+            s = X @ w
+            p = np.exp(s - s.max())
+            p /= p.sum()
+            value -= target @ np.log(p + 1e-12)
+            grad = grad + X.T @ (p - target)
+        return value / len(lists), grad / len(lists)
+
+    w = minimize(loss, np.zeros(len(FEATURES)), jac=True, method="L-BFGS-B").x
+    return LinearScorer(FEATURES, mean, std, w, 0.0)
+
+
+def selection_ar(recs, scorer) -> dict:
+    """{group/pool: mean AR of the pick} for learned-only and the default pool."""
+    rule = lambda r: scorer(r["terms"])  # noqa: E731
+    out = {}
+    for pool_name, pool in (("learned", []), ("pooled", DEFAULT_POOL)):
+        for g in sorted({r["group"] for r in recs}):
+            out[f"{g}/{pool_name}"] = float(np.mean([r["ar"][pick(r, rule, pool)] for r in recs if r["group"] == g]))
+    return out
+
+
+def returned_poses(recs, selection, confidence):
+    """(confidence scores, successes) of every method's returned pose on ``recs``
+    (CALIBRATION_METHODS; cvsi's picked by ``selection``)."""
+    rule = lambda r: selection(r["terms"])  # noqa: E731
+    scores, ok = [], []
+    for r in recs:
+        s = confidence(r["terms"])
+        for m in CALIBRATION_METHODS:
+            i = method_pose_index(r, m, rule)
+            if i is not None:
+                scores.append(float(s[i]))
+                ok.append(bool(r["success"][i]))
+    return np.array(scores), np.array(ok)
 
 
 def main():
+    from regtool.eval.recalls import auroc
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cvsi", nargs="+", required=True, help="bench folders with method cvsi (pool=None)")
-    ap.add_argument("--vfm", nargs="+", required=True, help="bench folders with method vfm_fpfh")
-    ap.add_argument("--out", default="regtool/weights/auto_calibration.json")
+    ap.add_argument("--cache", required=True, help="folder of selection_study.py candidate records")
+    ap.add_argument("--train", nargs="+", required=True, help="record sets of TRAINING-object pairs")
+    ap.add_argument("--tune", nargs="+", required=True, help="record sets of tuning pairs (validation objects)")
+    ap.add_argument("--l2", type=float, default=1.0, help="L2 weight of both learned scorers")
+    ap.add_argument("--temperature", type=float, default=0.05, help="of the listwise AR targets")
+    ap.add_argument("--hard-k", type=int, default=8, help="best candidates per pair the confidence scorer learns on")
+    ap.add_argument("--out", default="regtool/weights/verifier.json")
     args = ap.parse_args()
-    out = {"success": "MSSD < 0.1 x diameter", "fitted_on": {}}
-    for name, dirs in (("cvsi", args.cvsi), ("vfm_fpfh", args.vfm)):
-        rows = records_of(dirs, name)
-        out[name] = fit_feature_calibration(rows, [is_success(r) for r in rows])
-        out["fitted_on"][name] = [str(d) for d in dirs]
-        a = out[name]["auroc_by_feature"]
-        print(f"{name}: {len(rows)} pairs, success {out[name]['success_rate']:.3f}, AUROC confidence "
-              f"{a['confidence']:.3f}, fitness {a['fitness']:.3f}: calibrating {out[name]['feature']}")
+    cache = Path(args.cache)
+    train = [r for name in args.train for r in load_cache(cache / f"{name}.jsonl")]
+    tune = [r for name in args.tune for r in load_cache(cache / f"{name}.jsonl")]
+    selections = {"hand": HandScorer(), "listwise": selection_scorer(train, args.l2, args.temperature)}
+    summary = {"selection": {}, "confidence": {}}
+    for name, scorer in selections.items():
+        sel = selection_ar(tune, scorer)
+        summary["selection"][name] = {"ar": sel, "mean_ar": float(np.mean(list(sel.values())))}
+        print(f"selection {name}: tuning AR of the pick {json.dumps({k: round(100 * v, 1) for k, v in sel.items()})}, "
+              f"mean {100 * summary['selection'][name]['mean_ar']:.1f}")
+    chosen_sel = max(selections, key=lambda n: summary["selection"][n]["mean_ar"])
+    selection = selections[chosen_sel]
+    confidences = {"hand": HandScorer(), "logistic": confidence_scorer(train, args.l2, selection, args.hard_k)}
+    for name, scorer in confidences.items():
+        s, ok = returned_poses(tune, selection, scorer)
+        summary["confidence"][name] = {"auroc_returned_poses": auroc(s, ok)}
+        print(f"confidence {name}: AUROC of the tuning pairs' returned poses {auroc(s, ok):.3f} ({len(s)} poses)")
+    chosen_conf = max(confidences, key=lambda n: summary["confidence"][n]["auroc_returned_poses"])
+    s, ok = returned_poses(tune, selection, confidences[chosen_conf])
+    calibration = fit_isotonic(s, ok)
+    out = {"success": "MSSD < 0.1 x diameter",
+           **Verifier(selection, calibration, confidences[chosen_conf]).to_dict(),
+           "chosen": {"selection": chosen_sel, "confidence": chosen_conf},
+           "trained_on": [str(cache / f"{n}.jsonl") for n in args.train],
+           "calibrated_on": [str(cache / f"{n}.jsonl") for n in args.tune],
+           "calibration_methods": list(CALIBRATION_METHODS),
+           "n_train_pairs": len(train), "n_train_candidates": int(sum(len(r["ar"]) for r in train)),
+           "l2": args.l2, "temperature": args.temperature, "hard_k": args.hard_k, "tuning": summary}
     Path(args.out).write_text(json.dumps(out, indent=1))
-    print("wrote", args.out)
+    print(f"chose selection {chosen_sel}, confidence {chosen_conf}; calibration on {len(s)} returned poses "
+          f"(success {ok.mean():.2f}); wrote {args.out}")
 
 
 if __name__ == "__main__":

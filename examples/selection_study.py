@@ -1,89 +1,297 @@
-"""How method cvsi should pick its pose among candidates: every candidate of every pair, scored
-offline against the ground truth.
+"""How method cvsi should pick its pose among candidates, and how well the verifier knows a right
+pose: every candidate of every pair, scored offline against the ground truth.
 
-    python examples/selection_study.py --data reports/val/data/mild reports/val/data/tune_ch \
-        [--weights W.pt] [--verify 32]
+    python examples/selection_study.py --data DATA/vp DATA/ch --cache reports/cands [--weights W.pt]
 
-Per pair, cvsi runs once with all four pool backends; its info holds every candidate (the learned
-hypotheses, then vfm_fpfh, ppf, fpfh_ransac, fpfh_fgr) with its selection scores. Each candidate is
-also scored by fitness and coverage at 1, 2 and 5% of the reference extent, and by its
-ground-truth per-pair AR ((MSSD recall + MSPD recall) / 2). The table gives, per pool and rule, the
-mean AR (%) of the candidate each rule picks, per protocol; "oracle" picks by the ground truth.
-Use it on tuning pairs only: choosing a rule on the reported pairs would overstate it.
+Step 1 (``collect``, cached in ``--cache``, resumes): per pair, cvsi runs once with all four pool
+backends; its info holds every candidate (the learned hypotheses, then vfm_fpfh, ppf, fpfh_ransac,
+fpfh_fgr; the pool backends' poses are exactly what those methods return alone) with the model's
+agreement and the fitness / coverage at 3%. Each candidate gets its ground-truth per-pair AR
+((MSSD recall + MSPD recall) / 2) and success (MSSD < 0.1 d). Step 2: the verifier's terms of every
+candidate (``regtool.verify.PoseVerifier``, cached too). Step 3, the tables, per protocol:
+- selection: mean AR (%) of the candidate each rule picks, learned-only and pooled (vfm_fpfh +
+  ppf, cvsi's default), the share of the oracle gap each rule closes, and the paired bootstrap CI
+  of (verifier - current rule);
+- confidence: AUROC (success = MSSD < 0.1 d) of the calibrated verifier probability of each
+  method's own pose (cvsi default, cvsi learned-only, the pool backends, auto emulated from the
+  candidates) and the ECE of that probability.
+Choose rules on tuning pairs only: choosing on the reported pairs would overstate them.
 """
+from __future__ import annotations
+
 import argparse
+import json
+from pathlib import Path
 
 import numpy as np
 
-import regtool
-from regtool.api import FitScorer
-from regtool.data.pairs import load_pairs
-from regtool.eval.bench import group_of, pose_errors
-from regtool.eval.compare import pair_ar
-from regtool.geometry.se3 import invert_transform
-from regtool.preprocess import prepare_pair
-
 POOL = ["vfm_fpfh", "ppf", "fpfh_ransac", "fpfh_fgr"]
-POOLS = [[], ["vfm_fpfh"], ["ppf"], ["vfm_fpfh", "ppf"], POOL]
+DEFAULT_POOL = ["vfm_fpfh", "ppf"]
+SUCCESS_MSSD_FRACTION = 0.1
 
 
-def candidates_of(pair, weights, verify):
-    """One pair -> dict of (K,) arrays (names, ar, fitness/coverage at several distances, agreement)."""
+# ----------------------------------------------------------------------------- collection
+def candidates_of(pair, weights, verify: int = 32) -> dict:
+    """One pair -> JSON-ready record of its cvsi candidates with ground-truth scores."""
+    import regtool
+    from regtool.eval.bench import group_of
+    from regtool.eval.compare import pair_ar
+
     res = regtool.register(pair.query, pair.ref, method="cvsi", weights=weights, verify=verify, pool=POOL)
     names, Ts = res.info["selection_candidates"], np.array(res.info["selection_poses"])
-    scores = {k: np.array(v) for k, v in res.info["selection_scores"].items()}
-    q, r = prepare_pair(pair.query, pair.ref)
-    for rel in (0.01, 0.02, 0.05):
-        scorer = FitScorer(q, r, rel * r.extent, max_points=1000)
-        scores[f"fitness@{rel:g}"], scores[f"coverage@{rel:g}"] = scorer.fitness_many(Ts), scorer.coverage_many(Ts)
-    record = {"diameter": pair.diameter, "image_width": pair.query.width}
-    ar = [pair_ar({**record, "errors": pose_errors(invert_transform(T) @ pair.T_ref_m2c, pair)}) for T in Ts]
-    return {"names": names, "ar": np.array(ar), "group": group_of(pair), **scores}
+    sel = res.info["selection_scores"]
+    record = {"diameter": float(pair.diameter), "image_width": int(pair.query.width)}
+    mssd, mspd = candidate_errors(Ts, pair)
+    ar = [pair_ar({**record, "errors": {"mssd": a, "mspd": b}}) for a, b in zip(mssd, mspd)]
+    return {"pair_id": pair.pair_id, "group": group_of(pair), "obj_id": str(pair.obj_id), **record,
+            "names": names, "poses": Ts.tolist(), "ar": ar, "mssd": mssd,
+            "agreement": sel["agreement"], "fitness": sel["fitness"], "coverage": sel["coverage"],
+            "cvsi_seconds": float(res.timings["total"]),
+            "pool_seconds": {k: float(v) for k, v in res.timings.items() if k.startswith("pool")}}
 
 
-RULES = {
-    "fitness@0.03": lambda c: c["fitness"],
-    "fitness@0.01": lambda c: c["fitness@0.01"],
-    "fitness@0.02": lambda c: c["fitness@0.02"],
-    "fitness@0.05": lambda c: c["fitness@0.05"],
-    "coverage@0.03": lambda c: c["coverage"],
-    "fitness+coverage": lambda c: c["fitness"] + c["coverage"],
-    "agreement": lambda c: c["agreement"],
-    "fitness+agreement": lambda c: c["fitness"] + c["agreement"],
-    "fitness+coverage+0.5 agreement": lambda c: c["fitness"] + c["coverage"] + 0.5 * c["agreement"],
-    "fitness+coverage+agreement (cvsi)": lambda c: c["total"],
-    "fitness+coverage+2 agreement": lambda c: c["fitness"] + c["coverage"] + 2 * c["agreement"],
-    "fitness+coverage@0.01+agreement": lambda c: c["fitness@0.01"] + c["coverage@0.01"] + c["agreement"],
-    "fitness+coverage@0.05+agreement": lambda c: c["fitness@0.05"] + c["coverage@0.05"] + c["agreement"],
-}
+def candidate_errors(Ts: np.ndarray, pair, n_coarse: int = 100, n_refine: int = 64) -> tuple[list, list]:
+    """MSSD (m) and MSPD (px) of each candidate T_ref_from_query (K, 4, 4) against the pair's
+    ground truth, as ``regtool.eval.metrics.mssd`` / ``mspd`` define them (min over symmetries of
+    the max over model points). Objects with a continuous symmetry have thousands of symmetries:
+    each candidate's max is first taken over ``n_coarse`` evenly spaced model points for every
+    symmetry, then exactly over all points for the ``n_refine`` symmetries of smallest coarse max
+    (the coarse max never exceeds the exact one, so the result is exact unless more than
+    n_refine symmetries beat the best one on the subset only)."""
+    from regtool.eval.metrics import as_symmetries, project
+    from regtool.geometry.se3 import invert_transform, transform_points
+
+    pts = np.asarray(pair.model_points, float)
+    sub = pts[np.linspace(0, len(pts) - 1, min(n_coarse, len(pts))).round().astype(int)]
+    syms = as_symmetries(pair.symmetries)
+    T_gt = np.asarray(pair.T_query_m2c, float)
+    K = pair.query.K
+    sym_sub = (np.einsum("sij,mj->smi", syms[:, :3, :3], sub) + syms[:, None, :3, 3]).astype(np.float32)
+    cam_sub = sym_sub @ T_gt[:3, :3].T.astype(np.float32) + T_gt[:3, 3].astype(np.float32)
+    uv_sub = cam_sub @ K.T.astype(np.float32)
+    uv_sub = uv_sub[..., :2] / uv_sub[..., 2:3]
+    mssd, mspd = [], []
+    for T in Ts:
+        T_est = invert_transform(T) @ pair.T_ref_m2c
+        A = invert_transform(T_gt) @ T_est                  # distances in the model frame
+        a_sub = transform_points(A, sub).astype(np.float32)
+        coarse = np.linalg.norm(a_sub[None] - sym_sub, axis=2).max(axis=1)
+        best = np.argsort(coarse)[:n_refine]
+        a_all = transform_points(A, pts)
+        mssd.append(min(float(np.linalg.norm(a_all - transform_points(syms[i], pts), axis=1).max()) for i in best))
+        uv_est_sub = project(transform_points(T_est, sub), K).astype(np.float32)
+        coarse = np.linalg.norm(uv_est_sub[None] - uv_sub, axis=2).max(axis=1)
+        best = np.argsort(coarse)[:n_refine]
+        uv_est = project(transform_points(T_est, pts), K)
+        mspd.append(min(float(np.linalg.norm(uv_est - project(transform_points(T_gt @ syms[i], pts), K), axis=1).max())
+                        for i in best))
+    return mssd, mspd
 
 
-def table(cands, pool):
-    groups = sorted({c["group"] for c in cands})
+def collect(data: str, cache: Path, weights=None, verify: int = 32, n_pairs: int | None = None) -> list[dict]:
+    """Records of every pair in ``data`` (a `regtool render` folder), cached in cache/NAME.jsonl,
+    each with its verifier terms (``terms``); resumes where it stopped."""
+    from tqdm import tqdm
+
+    from regtool.data.pairs import load_pairs
+    from regtool.preprocess import prepare_pair
+    from regtool.verify import PoseVerifier
+
+    cache.mkdir(parents=True, exist_ok=True)
+    path = cache / f"{Path(data).name}.jsonl"
+    done = {}
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                r = json.loads(line)
+                done[r["pair_id"]] = r
+    pairs = load_pairs(data, n_pairs)
+    with path.open("a") as f:
+        for pair in tqdm(pairs, desc=f"candidates {Path(data).name}"):
+            if pair.pair_id in done:
+                continue
+            rec = candidates_of(pair, weights, verify)
+            q, r = prepare_pair(pair.query, pair.ref)
+            rec["terms"] = {k: v.tolist() for k, v in PoseVerifier(q, r).terms(np.array(rec["poses"])).items()}
+            done[pair.pair_id] = rec
+            f.write(json.dumps(rec) + "\n")
+            f.flush()
+    return [done[p.pair_id] for p in pairs]
+
+
+def refresh_terms(data: str, cache: Path, n_pairs: int | None = None):
+    """Recompute the verifier terms of every cached candidate of ``data`` (after the verifier
+    changed; the candidates and their ground-truth scores stay)."""
+    from regtool.data.pairs import load_pairs
+    from regtool.preprocess import prepare_pair
+    from regtool.verify import PoseVerifier
+
+    path = cache / f"{Path(data).name}.jsonl"
+    recs = {json.loads(line)["pair_id"]: json.loads(line) for line in path.read_text().splitlines() if line.strip()}
+    lines = []
+    for pair in load_pairs(data, n_pairs):
+        if pair.pair_id not in recs:
+            continue
+        rec = recs[pair.pair_id]
+        q, r = prepare_pair(pair.query, pair.ref)
+        rec["terms"] = {k: v.tolist() for k, v in PoseVerifier(q, r).terms(np.array(rec["poses"])).items()}
+        lines.append(json.dumps(rec))
+    path.write_text("\n".join(lines) + "\n")
+
+
+def load_cache(path) -> list[dict]:
+    """cache/NAME.jsonl -> its records, with numpy arrays."""
+    out = []
+    for line in Path(path).read_text().splitlines():
+        if not line.strip():
+            continue
+        r = json.loads(line)
+        for k in ("ar", "mssd", "agreement", "fitness", "coverage"):
+            r[k] = np.asarray(r[k], float)
+        r["poses"] = np.asarray(r["poses"], float)
+        r["terms"] = {k: np.asarray(v, float) for k, v in r["terms"].items()}
+        r["success"] = r["mssd"] < SUCCESS_MSSD_FRACTION * r["diameter"]
+        out.append(r)
+    return out
+
+
+def allowed(rec: dict, pool) -> np.ndarray:
+    """(K,) bool: the learned candidates and those of the pool backends ``pool``."""
+    return np.array([n.startswith("learned_") or n in pool for n in rec["names"]])
+
+
+# ----------------------------------------------------------------------------- rules
+def legacy_total(rec):
+    """cvsi's previous selection score: fitness + coverage (3%) + the model's agreement."""
+    return rec["fitness"] + rec["coverage"] + rec["agreement"]
+
+
+def crude_check(rec):
+    """The issue's crude check: depth-consistent fraction - 2 x in front - 0.5 x leaving the image,
+    both directions averaged (no colour, no silhouette)."""
+    t = rec["terms"]
+    return sum(t[f"{d}_consistent"] + t[f"{d}_outside_mask"] - 2 * t[f"{d}_violation"] - 0.5 * t[f"{d}_out_of_image"]
+               for d in ("q2r", "r2q")) / 2
+
+
+def verifier_rule(verifier):
+    return lambda rec: verifier.scorer(rec["terms"])
+
+
+def pick(rec, rule, pool) -> int:
+    score = np.where(allowed(rec, pool), rule(rec), -np.inf)
+    return int(np.argmax(score))
+
+
+def method_pose_index(rec, method: str, rule=None) -> int | None:
+    """Index of the candidate that ``method`` returns on its own: a pool backend's pose, or cvsi's
+    pick (learned-only "cvsi_learned", default pool "cvsi") by ``rule``; None if absent."""
+    if method in rec["names"]:
+        return rec["names"].index(method)
+    pools = {"cvsi": DEFAULT_POOL, "cvsi_learned": []}
+    return pick(rec, rule, pools[method]) if method in pools else None
+
+
+# ----------------------------------------------------------------------------- tables
+def selection_table(recs, rules: dict, pool, verifier_name: str = "verifier", current: str = "current (cvsi)") -> str:
+    from regtool.eval.compare import paired_bootstrap
+
+    groups = sorted({r["group"] for r in recs})
     rows = []
-    for rule, fn in [("oracle", lambda c: c["ar"]), *RULES.items()]:
-        per = {g: [] for g in groups}
-        for c in cands:
-            keep = np.array([n.startswith("learned_") or n in pool for n in c["names"]])
-            score = np.where(keep, fn(c), -np.inf)
-            per[c["group"]].append(c["ar"][int(np.argmax(score))])
-        rows.append(f"| {rule} | " + " | ".join(f"{100 * np.mean(per[g]):.1f}" for g in groups) + " |")
-    head = f"pool {pool or 'none'}\n\n| rule | " + " | ".join(groups) + " |\n|---|" + "---|" * len(groups)
+    picked = {}
+    for name, rule in [("oracle", lambda r: r["ar"]), *rules.items()]:
+        picked[name] = {g: np.array([r["ar"][pick(r, rule, pool)] for r in recs if r["group"] == g]) for g in groups}
+    for name, per in picked.items():
+        cells = []
+        for g in groups:
+            oracle, cur = picked["oracle"][g].mean(), picked[current][g].mean()
+            gap = oracle - cur
+            closed = (per[g].mean() - cur) / gap if gap > 1e-9 else float("nan")
+            cells.append(f"{100 * per[g].mean():.1f} ({closed:+.0%})" if name not in ("oracle", current)
+                         else f"{100 * per[g].mean():.1f}")
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
+    ci = []
+    for g in groups:
+        b = paired_bootstrap(picked[current][g], picked[verifier_name][g])
+        ci.append(f"{g}: {100 * b['diff']:+.1f} [{100 * b['lo']:+.1f}, {100 * b['hi']:+.1f}] (n={b['n']})")
+    head = (f"pool {pool or 'none (learned only)'}: mean AR % of the pick (share of the oracle gap closed "
+            f"vs {current})\n\n| rule | " + " | ".join(groups) + " |\n|---|" + "---|" * len(groups))
+    return "\n".join([head, *rows, "", f"{verifier_name} - {current}, paired bootstrap 95% CI: " + "; ".join(ci)])
+
+
+def confidence_table(recs, verifier, methods=("cvsi", "cvsi_learned", "auto", "vfm_fpfh", "ppf", "fpfh_ransac")) -> str:
+    from regtool.eval.recalls import auroc, reliability
+
+    groups = sorted({r["group"] for r in recs})
+    rule = verifier_rule(verifier)
+    rows = []
+    for m in methods:
+        cells = []
+        for g in groups:
+            p, ok, ar = [], [], []
+            for r in recs:
+                if r["group"] != g:
+                    continue
+                i, prob = emulate(r, m, verifier, rule)
+                if i is None:
+                    continue
+                p.append(prob)
+                ok.append(bool(r["success"][i]))
+                ar.append(r["ar"][i])
+            rel = reliability(p, ok)
+            cells.append(f"AR {100 * np.mean(ar):.1f}, AUROC {auroc(p, ok):.3f}, ECE {rel['ece']:.3f}, "
+                         f"succ {np.mean(ok):.2f}")
+        rows.append(f"| {m} | " + " | ".join(cells) + " |")
+    head = "| method (own pose, verifier probability) | " + " | ".join(groups) + " |\n|---|" + "---|" * len(groups)
     return "\n".join([head, *rows])
+
+
+def emulate(rec, method: str, verifier, rule, fallback_below: float = 0.5):
+    """(candidate index, calibrated verifier probability) of ``method``'s returned pose, emulated
+    from the candidates: auto = cvsi learned-only, and vfm_fpfh when that probability is below
+    ``fallback_below`` and vfm_fpfh's is higher."""
+    probs = verifier.probability_of(rec["terms"])
+    if method == "auto":
+        i = method_pose_index(rec, "cvsi_learned", rule)
+        if probs[i] < fallback_below and "vfm_fpfh" in rec["names"]:
+            j = rec["names"].index("vfm_fpfh")
+            if probs[j] > probs[i]:
+                i = j
+        return i, float(probs[i])
+    i = method_pose_index(rec, method, rule)
+    return i, (None if i is None else float(probs[i]))
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", nargs="+", required=True, help="folders written by `regtool render`")
+    ap.add_argument("--cache", required=True, help="folder for the per-pair candidate records")
     ap.add_argument("--weights", default=None, help="cvsi checkpoint (default: the shipped weights)")
     ap.add_argument("--verify", type=int, default=32)
+    ap.add_argument("--verifier", default=None, help="verifier JSON (default: the shipped one)")
+    ap.add_argument("--pairs", type=int, default=None, help="the first N pairs of each folder (default: all)")
+    ap.add_argument("--collect-only", action="store_true")
+    ap.add_argument("--refresh-terms", action="store_true", help="recompute the cached verifier terms first")
     args = ap.parse_args()
-    cands = []
     for data in args.data:
-        for pair in load_pairs(data):
-            cands.append(candidates_of(pair, args.weights, args.verify))
-    for pool in POOLS:
-        print(table(cands, pool), end="\n\n")
+        if args.refresh_terms:
+            refresh_terms(data, Path(args.cache), args.pairs)
+        collect(data, Path(args.cache), args.weights, args.verify, args.pairs)
+    if args.collect_only:
+        return
+    from regtool.verify import Verifier
+    from regtool.verify.scoring import HandScorer
+
+    verifier = Verifier.load(args.verifier)
+    hand = Verifier(HandScorer(), None)
+    recs = [r for data in args.data for r in load_cache(Path(args.cache) / f"{Path(data).name}.jsonl")[:args.pairs]]
+    rules = {"current (cvsi)": legacy_total, "crude check (issue)": crude_check,
+             "hand verifier": verifier_rule(hand), "verifier": verifier_rule(verifier),
+             "verifier + agreement": lambda r: verifier.scorer(r["terms"]) + r["agreement"]}
+    print(f"verifier: {args.verifier or 'shipped'} ({verifier.scorer.kind}); {len(recs)} pairs\n")
+    for pool in ([], DEFAULT_POOL):
+        print(selection_table(recs, rules, pool), end="\n\n")
+    print(confidence_table(recs, verifier))
 
 
 if __name__ == "__main__":

@@ -11,8 +11,10 @@ class RegistrationResult:
     """transformation (4, 4) float64 maps QUERY camera-frame points into the REFERENCE camera
     frame (``P_ref = P_query @ R.T + t``); fitness in [0, 1] (inlier fraction of query points);
     inlier_rmse metres; correspondences (K, 2) int64 indices into query_points / ref_points,
-    both (N, 3) float64 metres; confidence in [0, 1]; timings seconds per stage ("total"
-    included); info backend details (``info["failure"]`` says why when it failed)."""
+    both (N, 3) float64 metres; confidence in [0, 1]: the verifier's calibrated probability that
+    the pose is right (MSSD < 0.1 x diameter; the backend's own score for point-cloud input);
+    timings seconds per stage ("total" included); info backend details (``info["failure"]`` says
+    why when it failed; ``info["verification"]`` the verifier's terms of the returned pose)."""
 
     transformation: np.ndarray
     method: str
@@ -31,8 +33,15 @@ class RegistrationResult:
 
     def to_dict(self) -> dict:
         """JSON-serialisable summary (without the point arrays)."""
-        info = {k: v for k, v in self.info.items() if isinstance(v, (str, int, float, bool, list, type(None)))}
+        info = {k: v for k, v in self.info.items() if _is_plain(v)}
         return {"method": self.method, "transformation": self.transformation.tolist(),
                 "fitness": float(self.fitness), "inlier_rmse": float(self.inlier_rmse),
                 "confidence": float(self.confidence), "num_correspondences": int(len(self.correspondences)),
                 "timings": {k: float(v) for k, v in self.timings.items()}, "info": info}
+
+
+def _is_plain(value) -> bool:
+    """JSON-ready scalars, lists, and dicts of them (e.g. info["verification"])."""
+    if isinstance(value, dict):
+        return all(isinstance(k, str) and _is_plain(v) for k, v in value.items())
+    return isinstance(value, (str, int, float, bool, list, type(None)))

@@ -143,51 +143,57 @@ def test_pool_poses_join_the_selection_and_learned_only_is_available(coarse_weig
             regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=bad)
 
 
-def _write_calibration(path, p_cvsi, p_vfm):
-    """Constant calibrations: every raw confidence maps to p."""
+def _write_verifier(path, y):
+    """A verifier JSON: the hand scorer, calibrated by the piecewise-linear map of scores -10 / 10
+    to probabilities y = (y0, y1)."""
     import json
 
-    path.write_text(json.dumps({"cvsi": {"x": [0.0, 1.0], "y": [p_cvsi, p_cvsi]},
-                                "vfm_fpfh": {"x": [0.0, 1.0], "y": [p_vfm, p_vfm]}}))
+    path.write_text(json.dumps({"scorer": {"kind": "hand"}, "calibration": {"x": [-10.0, 10.0], "y": list(y)}}))
     return str(path)
 
 
-@pytest.mark.parametrize("p_cvsi, p_vfm, chosen", [(0.9, 0.95, "cvsi"), (0.2, 0.6, "vfm_fpfh"), (0.3, 0.1, "cvsi")])
-def test_auto_falls_back_only_when_the_calibrated_cvsi_confidence_is_low(tiny_weights, box_pair, tmp_path,
-                                                                       p_cvsi, p_vfm, chosen):
-    cal = _write_calibration(tmp_path / "cal.json", p_cvsi, p_vfm)
-    res = regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, calibration=cal)
-    assert res.info["chosen"] == chosen
-    assert res.confidence == pytest.approx(max(p_cvsi, p_vfm) if chosen == "vfm_fpfh" else p_cvsi)
-    assert ("p_vfm_fpfh" in res.info) == (p_cvsi < 0.5)
+@pytest.mark.parametrize("p, fallback_below", [(0.9, 0.5), (0.3, 0.5), (0.3, 0.0)])
+def test_auto_runs_the_fallback_only_when_the_verified_probability_is_low(tiny_weights, box_pair, tmp_path,
+                                                                        p, fallback_below):
+    """A constant calibration: both poses get probability p, so the fallback runs iff p is below
+    the threshold, and the learned pose is kept (the fallback must be MORE probable to win)."""
+    cal = _write_verifier(tmp_path / "verifier.json", (p, p))
+    res = regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, calibration=cal,
+                           fallback_below=fallback_below)
+    assert res.info["chosen"] == "cvsi" and res.info["p_cvsi"] == pytest.approx(p)
+    assert ("p_vfm_fpfh" in res.info) == (p < fallback_below)
 
 
-def test_auto_calibrated_on_fitness_reads_the_fitness_of_the_pose(tiny_weights, box_pair, tmp_path):
-    """An identity calibration of the fitness feature: p_cvsi is the fitness of the learned pose
-    at 2% of the reference extent, as register() reports it when auto keeps that pose."""
-    import json
+def test_auto_keeps_the_pose_the_verifier_finds_more_probable(tiny_weights, box_pair, tmp_path):
+    from regtool.preprocess import prepare_pair
+    from regtool.verify import Verifier, verify_pose
 
-    identity = {"feature": "fitness", "x": [0.0, 1.0], "y": [0.0, 1.0]}
-    path = tmp_path / "cal.json"
-    path.write_text(json.dumps({"cvsi": identity, "vfm_fpfh": identity}))
-    res = regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, calibration=str(path),
-                           fallback_below=0.0)
-    assert res.info["chosen"] == "cvsi" and res.info["p_cvsi"] == pytest.approx(res.fitness)
-    path.write_text(json.dumps({"cvsi": {**identity, "feature": "magic"}, "vfm_fpfh": identity}))
-    with pytest.raises(regtool.InputError, match="feature"):
-        regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, calibration=str(path))
+    cal = _write_verifier(tmp_path / "verifier.json", (0.0, 1.0))
+    res = regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, calibration=cal,
+                           fallback_below=1.0)
+    p_cvsi, p_vfm = res.info["p_cvsi"], res.info["p_vfm_fpfh"]
+    assert res.info["chosen"] == ("vfm_fpfh" if p_vfm > p_cvsi else "cvsi")
+    q, r = prepare_pair(box_pair.query, box_pair.ref)
+    assert verify_pose(q, r, res.transformation, Verifier.load(cal))[0] == pytest.approx(max(p_cvsi, p_vfm))
 
 
 def test_auto_without_a_calibration_file_is_an_input_error(tiny_weights, box_pair, tmp_path):
-    with pytest.raises(regtool.InputError, match="calibration"):
+    import json
+
+    with pytest.raises(regtool.InputError, match="verifier"):
         regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights,
                          calibration=str(tmp_path / "none.json"))
+    path = tmp_path / "uncalibrated.json"
+    path.write_text(json.dumps({"scorer": {"kind": "hand"}}))
+    with pytest.raises(regtool.InputError, match="calibration"):
+        regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, calibration=str(path))
 
 
 def test_selection_keeps_the_learned_candidate_of_highest_score(coarse_weights, box_pair):
-    """verify=K scores K distinct learned hypotheses and keeps the best; the total is the sum of
-    fitness, coverage and agreement, each in [0, 1], and a third of it is the confidence;
-    verify=1 returns the model's own best hypothesis (a coarse-only model, as shipped)."""
+    """verify=K scores K distinct learned hypotheses and keeps the best; the total is the
+    verifier's score plus SELECT_AGREEMENT_WEIGHT x the agreement, and the confidence is the
+    verifier's calibrated probability of the pick; verify=1 returns the model's own best
+    hypothesis (a coarse-only model, as shipped)."""
     own = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=None, verify=1)
     assert np.allclose(own.transformation, own.info["T_coarse"]) and "selected" not in own.info
     verified = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=None,
@@ -196,11 +202,13 @@ def test_selection_keeps_the_learned_candidate_of_highest_score(coarse_weights, 
     assert len(scores["total"]) == 16
     assert verified.info["selected"] == f"learned_{int(np.argmax(scores['total']))}"
     assert verified.info["learned_candidate"] == int(np.argmax(scores["total"]))
-    assert np.allclose(scores["total"], scores["fitness"] + scores["coverage"] + scores["agreement"])
+    assert np.allclose(scores["total"], scores["verifier"] + cvsi_backend.SELECT_AGREEMENT_WEIGHT * scores["agreement"])
     poses = np.array(verified.info["selection_poses"])
     assert poses.shape == (16, 4, 4) and np.allclose(poses[verified.info["learned_candidate"]], verified.transformation)
-    assert all(((v >= 0) & (v <= 1)).all() for k, v in scores.items() if k != "total")
-    assert verified.confidence == pytest.approx(scores["total"].max() / 3)
+    assert all(((scores[k] >= 0) & (scores[k] <= 1)).all() for k in ("fitness", "coverage", "agreement", "probability"))
+    pick = int(np.argmax(scores["total"]))
+    assert verified.confidence == pytest.approx(scores["probability"][pick])
+    assert verified.info["verification"]["score"] == pytest.approx(scores["verifier"][pick])
     with pytest.raises(regtool.InputError, match="verify"):
         regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, verify=0)
 
@@ -223,7 +231,7 @@ def test_selection_scores_rank_the_true_pose_first(tiny_weights, box_pair):
     dist, idx = cKDTree(ref_enc.encoding["pts_c"][0].double().numpy()).query(moved)
     matches = {"match_idx": torch.as_tensor(idx)[None], "weight": torch.as_tensor(dist < 0.004).float()[None]}
     scores = registrar.selection_scores(np.stack(wrong + [T_true]), q, ref_enc, pts_q, matches)
-    for name in ("fitness", "coverage", "agreement", "total"):
+    for name in ("fitness", "coverage", "agreement", "verifier", "total"):
         assert int(np.argmax(scores[name])) == 2, name
     assert scores["fitness"][2] > 0.9 and scores["coverage"][2] > 0.5 and scores["agreement"][2] == pytest.approx(1.0)
 

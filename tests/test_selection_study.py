@@ -1,4 +1,5 @@
-"""examples/selection_study.py: the table picks by each rule among the candidates a pool allows."""
+"""examples/selection_study.py: picks by each rule among the candidates a pool allows, emulated
+method poses, and ground-truth errors of candidates that agree with regtool.eval.metrics."""
 import importlib.util
 from pathlib import Path
 
@@ -14,24 +15,63 @@ def _study():
     return module
 
 
-def _candidates(group, ar, fitness, agreement):
-    names = ["learned_0", "learned_1", "ppf"]
-    zeros = np.zeros(3)
-    c = {"names": names, "group": group, "ar": np.array(ar), "fitness": np.array(fitness),
-         "coverage": zeros, "agreement": np.array(agreement)}
-    c["total"] = c["fitness"] + c["coverage"] + c["agreement"]
-    for rel in ("0.01", "0.02", "0.05"):
-        c[f"fitness@{rel}"], c[f"coverage@{rel}"] = c["fitness"], zeros
-    return c
+def _record(group, ar, fitness, agreement, names=("learned_0", "learned_1", "ppf")):
+    zeros = np.zeros(len(names))
+    return {"names": list(names), "group": group, "ar": np.array(ar, float), "fitness": np.array(fitness, float),
+            "coverage": zeros, "agreement": np.array(agreement, float), "success": np.array(ar) > 0.5}
+
+
+def _rows(text):
+    return {line.split(" | ")[0].strip("| "): line for line in text.splitlines() if line.startswith("| ")}
 
 
 def test_table_picks_by_rule_within_the_pool():
     study = _study()
-    cands = [_candidates("mild", [0.2, 0.6, 1.0], [0.9, 0.5, 0.7], [0.0, 0.9, 0.1]),
-             _candidates("mild", [0.0, 0.4, 0.8], [0.1, 0.2, 0.3], [0.0, 0.0, 0.0])]
-    rows = {line.split(" | ")[0].strip("| "): line for line in study.table(cands, ["ppf"]).splitlines()}
+    recs = [_record("mild", [0.2, 0.6, 1.0], [0.9, 0.5, 0.7], [0.0, 0.9, 0.1]),
+            _record("mild", [0.0, 0.4, 0.8], [0.1, 0.2, 0.3], [0.0, 0.0, 0.0])]
+    rules = {"current (cvsi)": lambda r: r["fitness"], "verifier": lambda r: r["agreement"]}
+    rows = _rows(study.selection_table(recs, rules, ["ppf"]))
     assert rows["oracle"].endswith("| 90.0 |")                 # ppf is best in both pairs
-    assert rows["fitness@0.03"].endswith("| 50.0 |")           # learned_0 (0.2), then ppf (0.8)
-    assert rows["agreement"].endswith("| 30.0 |")              # learned_1 (0.6); ties: the first (0.0)
-    rows = {line.split(" | ")[0].strip("| "): line for line in study.table(cands, []).splitlines()}
+    assert rows["current (cvsi)"].endswith("| 50.0 |")         # learned_0 (0.2), then ppf (0.8)
+    assert "| 30.0 (-50%) |" in rows["verifier"]               # learned_1 (0.6); ties: the first (0.0)
+    rows = _rows(study.selection_table(recs, rules, []))
     assert rows["oracle"].endswith("| 50.0 |")                 # without ppf: learned_1 in both
+
+
+def test_method_poses_are_the_pool_backends_own_and_cvsi_picks_by_the_rule():
+    study = _study()
+    rec = _record("mild", [0.2, 0.6, 1.0, 0.0], [0.9, 0.5, 0.7, 0.95], [0, 0, 0, 0],
+                  names=("learned_0", "learned_1", "vfm_fpfh", "ppf"))
+    rule = lambda r: r["fitness"]  # noqa: E731
+    assert study.method_pose_index(rec, "ppf", rule) == 3
+    assert study.method_pose_index(rec, "cvsi_learned", rule) == 0
+    assert study.method_pose_index(rec, "cvsi", rule) == 3                      # the default pool has ppf
+    assert study.method_pose_index(rec, "fpfh_ransac", rule) is None
+
+
+def test_candidate_errors_agree_with_the_metrics_module():
+    from regtool.eval import metrics
+    from regtool.geometry.se3 import invert_transform, make_transform
+
+    study = _study()
+    rng = np.random.default_rng(0)
+
+    class Pair:
+        model_points = rng.uniform(-0.05, 0.05, (300, 3))
+        angles = np.deg2rad(np.arange(0, 360, 30))
+        symmetries = np.stack([make_transform(np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0],
+                                                        [0, 0, 1]]), [0, 0, 0]) for a in angles])
+        T_query_m2c = make_transform(np.eye(3), [0.01, 0.0, 0.6])
+        T_ref_m2c = make_transform(np.eye(3), [0.0, 0.02, 0.7])
+
+        class query:
+            K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+
+    T_gt = Pair.T_ref_m2c @ invert_transform(Pair.T_query_m2c)
+    Ts = np.stack([T_gt, make_transform(np.eye(3), [0.01, 0, 0]) @ T_gt,
+                   T_gt @ make_transform(Pair.symmetries[3][:3, :3] @ Pair.symmetries[1][:3, :3].T, [0, 0.003, 0])])
+    mssd, mspd = study.candidate_errors(Ts, Pair, n_coarse=50, n_refine=3)
+    for T, a, b in zip(Ts, mssd, mspd):
+        T_est = invert_transform(T) @ Pair.T_ref_m2c
+        assert np.isclose(a, metrics.mssd(T_est, Pair.T_query_m2c, Pair.model_points, Pair.symmetries))
+        assert np.isclose(b, metrics.mspd(T_est, Pair.T_query_m2c, Pair.model_points, Pair.query.K, Pair.symmetries))

@@ -5,9 +5,9 @@
 Algorithm: masked crops -> frozen backbone tokens -> CVSI -> coarse decoder -> pose hypotheses
 from sampled triplets -> fine decoder on denser points after coarse alignment -> weighted SVD.
 A coarse-only model (as shipped) instead keeps the best of its ``verify`` best distinct
-hypotheses and the ``pool`` backends' poses by a selection score that needs no ground truth:
-fitness + coverage of the whole query and reference clouds + the model's agreement (the weighted
-fraction of its own coarse correspondences that the pose maps onto each other), each in [0, 1].
+hypotheses and the ``pool`` backends' poses by the render-and-compare verifier
+(``regtool.verify``: each view's points seen by the other camera, depth consistency, free-space
+violations, silhouette and colour agreement), which needs no ground truth.
 Inference only: eval mode, ``torch.inference_mode()``, no ground truth anywhere. The model
 (and its weights) load once per (weights, device). For many queries against one reference
 (several instances in an image, a video), encode the reference once:
@@ -30,7 +30,8 @@ from regtool.errors import InputError
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "cvsi_default.pt"
 POOL_BACKENDS = ("vfm_fpfh", "fpfh_ransac", "fpfh_fgr", "ppf")
-SELECT_MAX_POINTS = 1000   # points of each cloud that score the candidates (FitScorer)
+SELECT_MAX_POINTS = 1000   # points of each cloud that score the candidates (regtool.verify)
+SELECT_AGREEMENT_WEIGHT = 0.0   # on the model's agreement, added to the verifier's score
 
 
 def resolve_weights(weights) -> Path:
@@ -76,18 +77,18 @@ class CVSIRegistrar:
     model: a checkpoint path or a CVSIRegistrationModel; device: "cpu" | "cuda"; verify: how many
     distinct coarse hypotheses of the model (best learned inlier scores first) compete in the
     selection (``selection_scores``; 1: the model's own best; models with a fine stage always
-    refine the model's own best); score_rel: the inlier distance of fitness and coverage, x the
-    reference extent.
+    refine the model's own best); score_rel: the verifier's depth tolerance and the inlier distance
+    of fitness and coverage, x the reference extent; verifier: a verifier JSON (None: the shipped one).
     """
 
-    def __init__(self, model=None, device="cpu", verify: int = 32, score_rel: float = 0.03):
+    def __init__(self, model=None, device="cpu", verify: int = 32, score_rel: float = 0.03, verifier=None):
         from regtool.models.model import CVSIRegistrationModel, load_checkpoint
 
         if not isinstance(verify, int) or isinstance(verify, bool) or verify < 1:
             raise InputError(f"verify: expected a positive integer, got {verify!r}")
         if not 0 < score_rel < 1:
             raise InputError(f"score_rel: expected a fraction in (0, 1), got {score_rel}")
-        self.verify, self.score_rel = verify, score_rel
+        self.verify, self.score_rel, self.verifier_path = verify, score_rel, verifier
         self.device = resolve_device(device)
         if isinstance(model, CVSIRegistrationModel):
             self.model = model.to(self.device).eval()
@@ -173,7 +174,7 @@ class CVSIRegistrar:
         output = self._output(b, out, view, inp, ref_enc, int(np.argmax(scores["total"][:len(learned)])))
         if pick >= len(learned):
             output = _pool_output(pool[names[pick]], output)
-        output.confidence = float(scores["total"][pick]) / 3
+        output.confidence = float(scores["probability"][pick])
         output.info.update(selected=names[pick], selection_candidates=names, selection_poses=Ts.tolist(),
                            selection_scores={k: [float(x) for x in v] for k, v in scores.items()})
         return output
@@ -189,23 +190,28 @@ class CVSIRegistrar:
                          matches: dict) -> dict:
         """Ts (K, 4, 4) candidate T_ref_from_query poses of one query (PreparedView ``view``, coarse
         points pts_c_q (1, N, 3) with the model's best matches ``matches`` {match_idx, weight: (1, N)})
-        -> dict of (K,) arrays in [0, 1]:
-        fitness (query points near a reference point) and coverage (reference points near a moved
-        query point) at score_rel x the reference extent on both clouds (``FitScorer``), agreement
-        (the weighted fraction of the model's coarse best matches that the pose maps within the
-        model's inlier distance of each other), and total = their sum. No ground truth."""
-        from regtool.api import FitScorer
+        -> dict of (K,) arrays: verifier (the render-and-compare selection score of
+        ``regtool.verify``: both views' points seen by the other camera, depth consistency,
+        free-space violations, silhouette, colour), probability (the verifier's calibrated
+        P(MSSD < 0.1 d) of each pose), fitness and coverage
+        (two of the verifier's terms, 3-D neighbours at score_rel x the reference extent),
+        agreement (the weighted fraction of the model's coarse best matches that the pose maps
+        within the model's inlier distance of each other) and total = verifier +
+        SELECT_AGREEMENT_WEIGHT x agreement, the selection score. No ground truth."""
         from regtool.models.matcher import gather_points, score_hypotheses
+        from regtool.verify import PoseVerifier, Verifier
 
-        scorer = FitScorer(view, ref_enc.view, self.score_rel * ref_enc.view.extent, max_points=SELECT_MAX_POINTS)
+        verifier = Verifier.load(self.verifier_path)
+        terms = PoseVerifier(view, ref_enc.view, tau_rel=self.score_rel, max_points=SELECT_MAX_POINTS).terms(Ts)
         enc = ref_enc.encoding
         matched_r = gather_points(enc["pts_c"][:1], matches["match_idx"])
         T = torch.as_tensor(Ts, dtype=pts_c_q.dtype, device=pts_c_q.device)[None]
         agreement, _ = score_hypotheses(T, pts_c_q, matched_r, matches["weight"],
                                         self.config.inlier_rel * enc["radius"][:1])
-        scores = {"fitness": scorer.fitness_many(Ts), "coverage": scorer.coverage_many(Ts),
+        scores = {"verifier": verifier.scorer(terms), "probability": verifier.probability_of(terms),
+                  "fitness": terms["fitness"], "coverage": terms["coverage"],
                   "agreement": agreement[0].double().cpu().numpy()}
-        scores["total"] = scores["fitness"] + scores["coverage"] + scores["agreement"]
+        scores["total"] = scores["verifier"] + SELECT_AGREEMENT_WEIGHT * scores["agreement"]
         return scores
 
     def _output(self, b, out, view, inp, ref_enc, pick=0) -> BackendOutput:
@@ -231,10 +237,12 @@ class CVSIRegistrar:
     def register_many(self, queries: list, ref_enc: ReferenceEncoding, seed: int = 0,
                       batch_size: int = 8, threshold: float | None = None) -> list:
         """Observations (or PreparedViews) of several queries against one encoded reference ->
-        list of RegistrationResult, computed in batches of ``batch_size``."""
-        from regtool.api import FITNESS_THRESHOLD_REL, evaluate_fit
+        list of RegistrationResult, computed in batches of ``batch_size``; each verified as
+        ``regtool.register`` does (info["verification"], calibrated confidence)."""
         from regtool.result import RegistrationResult
+        from regtool.verify import FITNESS_THRESHOLD_REL, Verifier, evaluate_fit, verify_pose
 
+        verifier = Verifier.load(self.verifier_path)
         results = []
         for start in range(0, len(queries), batch_size):
             t0 = perf_counter()
@@ -244,13 +252,16 @@ class CVSIRegistrar:
             for view, o in zip(views, outs):
                 thr = threshold or FITNESS_THRESHOLD_REL * ref_enc.view.extent
                 fitness, rmse = evaluate_fit(view, ref_enc.view, o.transformation, thr)
-                timings = {"preprocess": t_pre, **o.timings}
+                t1 = perf_counter()
+                probability, terms = verify_pose(view, ref_enc.view, o.transformation, verifier)
+                timings = {"preprocess": t_pre, **o.timings, "verify": perf_counter() - t1}
                 timings["total"] = sum(timings.values())
                 results.append(RegistrationResult(
                     transformation=o.transformation, method="cvsi", fitness=fitness, inlier_rmse=rmse,
                     correspondences=o.correspondences, query_points=o.query_points, ref_points=o.ref_points,
-                    confidence=float(np.clip(o.confidence, 0, 1)), timings=timings,
-                    info={**o.info, "fitness_threshold": float(thr), "ref_extent": float(ref_enc.view.extent)}))
+                    confidence=float(np.clip(probability, 0, 1)), timings=timings,
+                    info={**o.info, "verification": terms, "backend_confidence": float(np.clip(o.confidence, 0, 1)),
+                          "fitness_threshold": float(thr), "ref_extent": float(ref_enc.view.extent)}))
         return results
 
 
@@ -274,8 +285,9 @@ class CVSIBackend(Backend):
         pool: str | list | None = ("vfm_fpfh", "ppf")  # training-free backend(s) whose poses join the
                                                        # selection; None: learned only
         verify: int = 32               # distinct learned hypotheses in the selection (1: the model's pick)
-        score_rel: float = 0.03        # inlier distance of the selection's fitness and coverage,
-                                       # x the reference extent
+        score_rel: float = 0.03        # the verifier's depth tolerance (and fitness / coverage
+                                       # distance), x the reference extent
+        verifier: str | None = None    # verifier JSON; None: the shipped regtool/weights/verifier.json
 
         def __post_init__(self):
             names = [] if self.pool is None else [self.pool] if isinstance(self.pool, str) else self.pool
@@ -287,7 +299,8 @@ class CVSIBackend(Backend):
 
     def __init__(self, options):
         super().__init__(options)
-        self.registrar = CVSIRegistrar(options.weights, options.device, options.verify, options.score_rel)
+        self.registrar = CVSIRegistrar(options.weights, options.device, options.verify, options.score_rel,
+                                       options.verifier)
 
     def estimate(self, query, ref, seed: int) -> BackendOutput:
         from regtool.backends.registry import BackendFailure, get_backend

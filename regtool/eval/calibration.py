@@ -1,86 +1,21 @@
-"""Confidence calibration: isotonic regression (pool-adjacent-violators) of success on confidence.
+"""Fitting confidence calibrations from bench records.
 
-``fit_isotonic(confidences, successes)`` returns an ``IsotonicCalibration`` mapping a backend's raw
-confidence in [0, 1] to the probability that the pose is right (MSSD < 0.1 d on the pairs it was
-fitted on), as a non-decreasing piecewise-linear function saved to / loaded from JSON.
+The calibration that inference applies (``IsotonicCalibration``, ``fit_isotonic``, the feature
+list) lives beside the verifier in ``regtool.verify.calibration`` (inference never imports
+``regtool.eval``); it is re-exported here for the evaluation code.
 """
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass
-from pathlib import Path
-
 import numpy as np
 
-from regtool.errors import InputError
+from regtool.verify.calibration import (  # noqa: F401  (re-exports)
+    CALIBRATION_FEATURES,
+    IsotonicCalibration,
+    fit_isotonic,
+    pool_adjacent_violators,
+)
 
-
-@dataclass
-class IsotonicCalibration:
-    """Non-decreasing map: x (K,) raw confidences (sorted) -> y (K,) probabilities in [0, 1]."""
-
-    x: np.ndarray
-    y: np.ndarray
-    n_pairs: int = 0
-
-    def __call__(self, confidence) -> np.ndarray | float:
-        out = np.interp(np.asarray(confidence, dtype=np.float64), self.x, self.y)
-        return float(out) if np.ndim(out) == 0 else out
-
-    def to_dict(self) -> dict:
-        return {"x": self.x.tolist(), "y": self.y.tolist(), "n_pairs": int(self.n_pairs)}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "IsotonicCalibration":
-        try:
-            x, y = np.asarray(d["x"], float), np.asarray(d["y"], float)
-        except KeyError as exc:
-            raise InputError(f"calibration: missing key {exc}") from exc
-        if x.shape != y.shape or x.ndim != 1 or len(x) == 0 or np.any(np.diff(x) < 0) or np.any(np.diff(y) < -1e-12):
-            raise InputError("calibration: expected sorted x and non-decreasing y of equal length")
-        return cls(x, y, int(d.get("n_pairs", 0)))
-
-    def save(self, path) -> Path:
-        path = Path(path)
-        path.write_text(json.dumps(self.to_dict(), indent=1))
-        return path
-
-    @classmethod
-    def load(cls, path) -> "IsotonicCalibration":
-        return cls.from_dict(json.loads(Path(path).read_text()))
-
-
-def pool_adjacent_violators(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """(N,) values in the order of increasing x, (N,) positive weights -> (N,) the non-decreasing
-    sequence closest to values in weighted least squares."""
-    blocks: list[list[float]] = []      # [mean, weight, count]
-    for v, w in zip(values, weights):
-        blocks.append([float(v), float(w), 1])
-        while len(blocks) > 1 and blocks[-2][0] > blocks[-1][0]:
-            m2, w2, c2 = blocks.pop()
-            m1, w1, c1 = blocks.pop()
-            blocks.append([(m1 * w1 + m2 * w2) / (w1 + w2), w1 + w2, c1 + c2])
-    return np.concatenate([np.full(c, m) for m, _, c in blocks])
-
-
-def fit_isotonic(confidences, successes) -> IsotonicCalibration:
-    """confidences (N,) raw scores, successes (N,) bool -> IsotonicCalibration (needs N >= 2)."""
-    c = np.asarray(confidences, dtype=np.float64).reshape(-1)
-    s = np.asarray(successes, dtype=np.float64).reshape(-1)
-    if len(c) != len(s) or len(c) < 2:
-        raise InputError(f"calibration: need >= 2 (confidence, success) pairs of equal length, got {len(c)}, {len(s)}")
-    if not np.all(np.isfinite(c)):
-        raise InputError("calibration: confidences contain NaN or inf")
-    order = np.argsort(c, kind="stable")
-    c, s = c[order], s[order]
-    # ties share one x: average them first so the fitted map is a function
-    xs, inverse, counts = np.unique(c, return_inverse=True, return_counts=True)
-    means = np.bincount(inverse, weights=s) / counts
-    fitted = pool_adjacent_violators(means, counts.astype(float))
-    return IsotonicCalibration(xs, np.clip(fitted, 0.0, 1.0), n_pairs=len(c))
-
-
-CALIBRATION_FEATURES = ("confidence", "fitness")   # raw scores a calibration may map
+RECORD_FEATURES = ("confidence", "fitness")   # the raw scores a bench record holds
 
 
 def fit_feature_calibration(scores: list[dict], successes) -> dict:
@@ -93,7 +28,7 @@ def fit_feature_calibration(scores: list[dict], successes) -> dict:
     from regtool.eval.recalls import auroc
 
     ok = np.asarray(successes, dtype=bool)
-    raw = {f: [float(s.get(f) or 0.0) for s in scores] for f in CALIBRATION_FEATURES}
+    raw = {f: [float(s.get(f) or 0.0) for s in scores] for f in RECORD_FEATURES}
     aurocs = {f: auroc(v, ok) for f, v in raw.items()}
     feature = max(aurocs, key=lambda f: -1.0 if np.isnan(aurocs[f]) else aurocs[f])
     cal = fit_isotonic(raw[feature], ok)

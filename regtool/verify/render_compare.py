@@ -1,0 +1,210 @@
+"""Render-and-compare terms of candidate poses: each view's points seen by the other camera.
+
+For a candidate T = T_ref_from_query and each direction (query points into the reference camera,
+"q2r", with T; reference points into the query camera, "r2q", with T^-1), every sampled point is
+moved, projected with the other camera's K (``u = fx x / z + cx``, pixel centres at integers,
+as ``regtool.preprocess.backproject``) and compared with what that camera observed there:
+
+  out_of_image   behind the camera or outside the image
+  unknown        no valid depth observed near that pixel
+  violation      in FRONT of the observed surface by more than tau: free space the camera saw
+                 through, strong evidence against T
+  occluded       BEHIND the observed surface by more than tau: hidden by something (allowed)
+  consistent     within tau of the observed depth, on a pixel of the other view's mask
+  outside_mask   within tau of the observed depth but on a pixel the mask rejects (a surface
+                 that is not the object)
+
+The observed depth of a pixel is the [min, max] of the valid depths in a (2r+1)^2 window, so a
+point on an object's rim that lands a pixel off the silhouette is not called a violation.
+tau = ``tau_rel`` x the REFERENCE extent (the scale of every tolerance in regtool). Each class is
+a fraction of the direction's sampled points. Also per direction:
+
+  tight          fraction of points within tau / 3 of the pixel's own depth, on the mask
+  loose          fraction within LOOSE_FACTOR x tau of the window's depths, on the mask (how
+                 nearly right a wrong pose is)
+  silhouette     IoU, on a coarse grid of about 100 cells over the mask, of the cells hit by the
+                 VISIBLE moved points (consistent, outside_mask or violation; occluded points do
+                 not draw, so occluders are not punished) and the mask's cells
+  sil_precision  fraction of the hit cells on the mask (a dilated mask does not lower it)
+  colour         mean colour similarity exp(-|c_a - c_b|^2 / 2) of the consistent points, each
+                 view's RGB normalised per channel by its mask's mean and std (lighting-robust);
+                 0 where no point is consistent
+
+and, from ``FitScorer`` (3-D nearest neighbours, no cameras, on FIT_MAX_POINTS points of each
+view), fitness and coverage at tau.
+Everything is vectorised over the K candidates; no ground truth anywhere.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from regtool.errors import InputError
+from regtool.verify.fit import FitScorer, even_indices
+
+TAU_REL = 0.03            # depth tolerance, x the reference extent
+WINDOW_PX = 2             # half-size of the observed-depth window (pixels)
+MASK_TOLERANCE_PX = 3     # the mask test uses the mask dilated by this many pixels
+MAX_POINTS = 1000         # sampled points per view
+FIT_MAX_POINTS = 256      # of them, for fitness and coverage (k-d tree queries dominate the cost)
+SILHOUETTE_CELLS = 100    # about this many grid cells cover a mask
+COLOUR_STD_FLOOR = 0.05   # of the [0, 1] RGB range, per channel
+LOOSE_FACTOR = 4.0        # the "loose" term's tolerance, x tau
+
+CLASSES = ("consistent", "outside_mask", "occluded", "violation", "unknown", "out_of_image")
+DIRECTION_TERMS = CLASSES + ("tight", "loose", "silhouette", "sil_precision", "colour")
+DIRECTIONS = ("q2r", "r2q")
+TERM_NAMES = tuple(f"{d}_{t}" for d in DIRECTIONS for t in DIRECTION_TERMS) + ("fitness", "coverage")
+
+
+class ViewImages:
+    """What the verifier compares against in one view, computed once per view.
+
+    depth (H, W) metres (0 missing); depth_lo / depth_hi (H, W): min / max valid depth in the
+    window (inf / 0 where none); mask (H, W) bool dilated by MASK_TOLERANCE_PX; mask_cells (h, w)
+    bool coarse silhouette, cell (px); colour (H, W, 3) float32 normalised RGB (None without RGB);
+    points (M, 3) sampled camera-frame points (m) with their normalised colours (M, 3) or None.
+    """
+
+    def __init__(self, view, max_points: int = MAX_POINTS, name: str = "view"):
+        import cv2
+
+        for field in ("depth_m", "K", "mask", "pixels"):
+            if getattr(view, field) is None:
+                raise InputError(f"{name}.{field}: the verifier needs RGB-D views (got a point cloud)")
+        depth = np.nan_to_num(np.asarray(view.depth_m, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+        depth[depth < 0] = 0.0
+        self.depth, self.K = depth, np.asarray(view.K, dtype=np.float64)
+        self.H, self.W = depth.shape
+        kernel = np.ones((2 * WINDOW_PX + 1, 2 * WINDOW_PX + 1), np.uint8)
+        valid = depth > 0
+        self.depth_lo = cv2.erode(np.where(valid, depth, np.float32(np.inf)), kernel,
+                                  borderType=cv2.BORDER_CONSTANT, borderValue=float(np.inf))
+        self.depth_hi = cv2.dilate(depth, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)
+        mask = np.asarray(view.mask, dtype=bool)
+        k = 2 * MASK_TOLERANCE_PX + 1
+        self.mask = cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        area = max(int(mask.sum()), 1)
+        self.cell = max(2, int(round(np.sqrt(area / SILHOUETTE_CELLS))))
+        self.cells_w, self.cells_h = -(-self.W // self.cell), -(-self.H // self.cell)
+        self.mask_cells = self._cells_of_mask(mask)
+        idx = even_indices(len(view.points), max_points)
+        self.points = np.asarray(view.points, dtype=np.float64)[idx]
+        self.colour, self.point_colour = None, None
+        if view.rgb is not None and view.colors is not None:
+            rgb = np.asarray(view.rgb, dtype=np.float32) / 255.0
+            mean, std = rgb[mask].mean(axis=0), np.maximum(rgb[mask].std(axis=0), COLOUR_STD_FLOOR)
+            self.colour = (rgb - mean) / std
+            self.point_colour = (np.asarray(view.colors, dtype=np.float32)[idx] - mean) / std
+
+    def _cells_of_mask(self, mask: np.ndarray) -> np.ndarray:
+        """(H, W) bool -> (h, w) bool: cells at least half covered by the mask."""
+        padded = np.zeros((self.cells_h * self.cell, self.cells_w * self.cell), np.float32)
+        padded[:self.H, :self.W] = mask
+        blocks = padded.reshape(self.cells_h, self.cell, self.cells_w, self.cell)
+        return blocks.mean(axis=(1, 3)) >= 0.5
+
+
+def direction_terms(src: ViewImages, dst: ViewImages, Ts_dst_from_src: np.ndarray, tau: float) -> dict:
+    """src's sampled points moved by each of Ts (K, 4, 4) into dst's camera and compared with
+    dst's observation -> {term: (K,) float64} for the terms of DIRECTION_TERMS (module docstring)."""
+    Ts = np.asarray(Ts_dst_from_src, dtype=np.float64)
+    n_cand, n_pts = len(Ts), len(src.points)
+    if n_pts == 0:
+        return {t: np.zeros(n_cand) for t in DIRECTION_TERMS}
+    X = src.points[None] @ np.transpose(Ts[:, :3, :3], (0, 2, 1)) + Ts[:, None, :3, 3]   # (K, N, 3)
+    z = X[..., 2]
+    in_front = z > 1e-6
+    z_safe = np.where(in_front, z, 1.0)
+    u = np.rint(dst.K[0, 0] * X[..., 0] / z_safe + dst.K[0, 2])
+    v = np.rint(dst.K[1, 1] * X[..., 1] / z_safe + dst.K[1, 2])
+    inside = in_front & (u >= 0) & (u < dst.W) & (v >= 0) & (v < dst.H)
+    ui = np.where(inside, u, 0).astype(np.int64)
+    vi = np.where(inside, v, 0).astype(np.int64)
+    lo, hi, centre = dst.depth_lo[vi, ui], dst.depth_hi[vi, ui], dst.depth[vi, ui]
+    on_mask = dst.mask[vi, ui]
+    known = inside & (hi > 0)
+    violation = known & (z < lo - tau)
+    occluded = known & ~violation & (z > hi + tau)
+    agrees = known & ~violation & ~occluded
+    consistent = agrees & on_mask
+    outside_mask = agrees & ~on_mask
+    tight = consistent & (centre > 0) & (np.abs(z - centre) < tau / 3)
+    loose = known & on_mask & (z >= lo - LOOSE_FACTOR * tau) & (z <= hi + LOOSE_FACTOR * tau)
+    fraction = lambda b: b.mean(axis=1)   # noqa: E731
+    terms = {"consistent": fraction(consistent), "outside_mask": fraction(outside_mask),
+             "occluded": fraction(occluded), "violation": fraction(violation),
+             "unknown": fraction(inside & ~known), "out_of_image": fraction(~inside),
+             "tight": fraction(tight), "loose": fraction(loose)}
+    terms.update(_silhouette_terms(dst, ui, vi, agrees | violation))
+    terms["colour"] = _colour_terms(src, dst, ui, vi, consistent)
+    return terms
+
+
+def _silhouette_terms(dst: ViewImages, ui: np.ndarray, vi: np.ndarray, visible: np.ndarray) -> dict:
+    """ui, vi (K, N) pixels, visible (K, N) bool -> {"silhouette": IoU, "sil_precision"} (K,)."""
+    n_cand = len(ui)
+    n_cells = dst.cells_h * dst.cells_w
+    cell = (vi // dst.cell) * dst.cells_w + ui // dst.cell + np.arange(n_cand)[:, None] * n_cells
+    hit = np.bincount(cell[visible], minlength=n_cand * n_cells).reshape(n_cand, n_cells) > 0
+    mask = dst.mask_cells.reshape(-1)
+    both = (hit & mask).sum(axis=1)
+    union = (hit | mask).sum(axis=1)
+    n_hit = hit.sum(axis=1)
+    return {"silhouette": both / np.maximum(union, 1), "sil_precision": both / np.maximum(n_hit, 1)}
+
+
+def _colour_terms(src: ViewImages, dst: ViewImages, ui, vi, consistent: np.ndarray) -> np.ndarray:
+    """(K,) mean colour similarity over the consistent points (0 where none or without RGB)."""
+    if src.point_colour is None or dst.colour is None:
+        return np.zeros(len(ui))
+    diff = dst.colour[vi, ui] - src.point_colour[None]                    # (K, N, 3)
+    similarity = np.exp(-0.5 * (diff * diff).sum(axis=2))
+    n = consistent.sum(axis=1)
+    return np.where(n > 0, (similarity * consistent).sum(axis=1) / np.maximum(n, 1), 0.0)
+
+
+class PoseVerifier:
+    """Scores many candidate poses of one pair by render-and-compare (module docstring).
+
+    verifier = PoseVerifier(query_view, ref_view)       # PreparedViews with depth, K, mask
+    terms = verifier.terms(Ts)                          # Ts (K, 4, 4) T_ref_from_query
+                                                        # -> {name: (K,)} for TERM_NAMES
+    Views without images (point-cloud input) get only fitness and coverage (``geometric_only``).
+    """
+
+    def __init__(self, query_view, ref_view, tau_rel: float = TAU_REL, max_points: int = MAX_POINTS):
+        if not 0 < tau_rel < 1:
+            raise InputError(f"tau_rel: expected a fraction in (0, 1), got {tau_rel}")
+        self.tau = float(tau_rel * ref_view.extent)
+        self.fit = FitScorer(query_view, ref_view, self.tau, max_points=min(max_points, FIT_MAX_POINTS))
+        self.geometric_only = any(getattr(v, f) is None for v in (query_view, ref_view)
+                                  for f in ("depth_m", "K", "mask", "pixels"))
+        if not self.geometric_only:
+            self.query = ViewImages(query_view, max_points, "query")
+            self.ref = ViewImages(ref_view, max_points, "ref")
+
+    def terms(self, Ts: np.ndarray) -> dict:
+        """Ts (K, 4, 4) T_ref_from_query -> {term: (K,) float64}."""
+        Ts = np.asarray(Ts, dtype=np.float64)
+        if Ts.ndim != 3 or Ts.shape[1:] != (4, 4):
+            raise InputError(f"poses: expected (K, 4, 4) transforms, got shape {Ts.shape}")
+        if not np.all(np.isfinite(Ts)):
+            raise InputError("poses: contain NaN or inf")
+        out = {"fitness": self.fit.fitness_many(Ts), "coverage": self.fit.coverage_many(Ts)}
+        if self.geometric_only:
+            return out
+        Ts_inv = invert_many(Ts)
+        for name, src, dst, T in (("q2r", self.query, self.ref, Ts), ("r2q", self.ref, self.query, Ts_inv)):
+            for term, value in direction_terms(src, dst, T, self.tau).items():
+                out[f"{name}_{term}"] = value
+        return {k: out[k] for k in TERM_NAMES}
+
+
+def invert_many(Ts: np.ndarray) -> np.ndarray:
+    """(K, 4, 4) rigid transforms -> (K, 4, 4) their inverses [R^T, -R^T t]."""
+    R_t = np.transpose(Ts[:, :3, :3], (0, 2, 1))
+    out = np.zeros_like(Ts)
+    out[:, :3, :3] = R_t
+    out[:, :3, 3] = -np.einsum("kij,kj->ki", R_t, Ts[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    return out

@@ -1,0 +1,189 @@
+"""From verifier terms to one score per pose, and from the score to a calibrated confidence.
+
+Scorers share one interface, ``scorer(terms) -> (K,) score`` (higher = better):
+
+- ``HandScorer``: the documented hand-set combination, per direction (q2r, r2q) averaged,
+
+      consistent + 0.5 tight - 2 violation - 0.5 outside_mask - 0.5 out_of_image
+      + 0.5 silhouette + 0.5 consistent x colour
+
+  plus 0.25 (fitness + coverage). Free space seen through is the strongest evidence against a
+  pose; occluded points are neutral; a pose that leaves the image or lands on other surfaces
+  loses half as much as it would gain by agreeing.
+- ``LinearScorer``: a linear function of the standardised terms, fitted on candidates of
+  TRAINING-object pairs (``examples/calibrate_auto.py``) either as a logistic regression of
+  success (MSSD < 0.1 d; the logit is the score: a CONFIDENCE scorer, comparable across pairs)
+  or listwise, as the softmax over one pair's candidates that matches the softmax of their
+  ground-truth AR (a SELECTION scorer, comparable only among one pair's candidates).
+
+A ``Verifier`` holds a selection scorer (ranks one pair's candidates: cvsi's selection, a list
+of methods, ``score_poses``), a confidence scorer and the isotonic map of the confidence score to
+P(MSSD < 0.1 d), fitted on TUNING pairs of validation objects (a mix of protocols and methods),
+never on reported pairs. ``regtool/weights/verifier.json`` = {"selection": {...}, "confidence":
+{...}, "calibration": {x, y, n_pairs}, ...}; each scorer is {"kind": "hand"} or a linear one.
+"""
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from regtool.errors import InputError
+from regtool.verify.calibration import IsotonicCalibration
+from regtool.verify.render_compare import DIRECTIONS, TERM_NAMES, PoseVerifier
+
+DEFAULT_VERIFIER = Path(__file__).resolve().parents[1] / "weights" / "verifier.json"
+HAND_DIRECTION_WEIGHTS = {"consistent": 1.0, "tight": 0.5, "violation": -2.0, "outside_mask": -0.5,
+                          "out_of_image": -0.5, "silhouette": 0.5}
+HAND_COLOUR_WEIGHT = 0.5      # on consistent x colour
+HAND_FIT_WEIGHT = 0.25        # on fitness + coverage
+
+
+class HandScorer:
+    """The hand-set combination of the module docstring; geometry-only terms: fitness + coverage."""
+
+    kind = "hand"
+
+    def __call__(self, terms: dict) -> np.ndarray:
+        score = HAND_FIT_WEIGHT * (np.asarray(terms["fitness"]) + np.asarray(terms["coverage"]))
+        if "q2r_consistent" not in terms:
+            return score
+        for d in DIRECTIONS:
+            part = sum(w * np.asarray(terms[f"{d}_{t}"]) for t, w in HAND_DIRECTION_WEIGHTS.items())
+            part = part + HAND_COLOUR_WEIGHT * np.asarray(terms[f"{d}_consistent"]) * np.asarray(terms[f"{d}_colour"])
+            score = score + part / len(DIRECTIONS)
+        return score
+
+    def to_dict(self) -> dict:
+        return {"kind": "hand"}
+
+
+class LinearScorer:
+    """score = bias + sum_i w_i (x_i - mean_i) / std_i over ``features`` (names of terms)."""
+
+    kind = "linear"
+
+    def __init__(self, features, mean, std, weights, bias: float):
+        self.features = list(features)
+        unknown = set(self.features) - set(TERM_NAMES) - set(_DERIVED)
+        if unknown:
+            raise InputError(f"verifier: unknown scorer features {sorted(unknown)}")
+        self.mean, self.std = np.asarray(mean, float), np.asarray(std, float)
+        self.weights, self.bias = np.asarray(weights, float), float(bias)
+        if not (len(self.features) == len(self.mean) == len(self.std) == len(self.weights)):
+            raise InputError("verifier: scorer features, mean, std and weights differ in length")
+
+    def matrix(self, terms: dict) -> np.ndarray:
+        """terms {name: (K,)} -> (K, F) standardised features."""
+        return (feature_matrix(terms, self.features) - self.mean) / self.std
+
+    def __call__(self, terms: dict) -> np.ndarray:
+        if "q2r_consistent" not in terms:        # point-cloud input: the hand score of what exists
+            return HandScorer()(terms)
+        return self.matrix(terms) @ self.weights + self.bias
+
+    def to_dict(self) -> dict:
+        return {"kind": "linear", "features": self.features, "mean": self.mean.tolist(),
+                "std": self.std.tolist(), "weights": self.weights.tolist(), "bias": self.bias}
+
+
+_DERIVED = {f"{d}_consistent_colour": (lambda t, d=d: np.asarray(t[f"{d}_consistent"]) * np.asarray(t[f"{d}_colour"]))
+            for d in DIRECTIONS}
+
+
+def feature_matrix(terms: dict, features) -> np.ndarray:
+    """terms {name: (K,)} -> (K, F) raw features in the order of ``features`` (terms or derived)."""
+    cols = [_DERIVED[f](terms) if f in _DERIVED else np.asarray(terms[f], float) for f in features]
+    return np.stack(cols, axis=1)
+
+
+def scorer_from_dict(d: dict):
+    kind = d.get("kind")
+    if kind == "hand":
+        return HandScorer()
+    if kind == "linear":
+        try:
+            return LinearScorer(d["features"], d["mean"], d["std"], d["weights"], d["bias"])
+        except KeyError as exc:
+            raise InputError(f"verifier: scorer lacks {exc}") from exc
+    raise InputError(f"verifier: scorer kind must be 'hand' or 'linear', got {kind!r}")
+
+
+class Verifier:
+    """A selection scorer, a confidence scorer and the isotonic calibration of the confidence
+    score (None: uncalibrated). ``scorer`` (the selection scorer) defaults to the hand-set one,
+    ``confidence_scorer`` to the selection scorer."""
+
+    def __init__(self, scorer=None, calibration: IsotonicCalibration | None = None, confidence_scorer=None):
+        self.scorer = scorer or HandScorer()
+        self.confidence_scorer = confidence_scorer or self.scorer
+        self.calibration = calibration
+
+    @classmethod
+    def load(cls, path=None) -> "Verifier":
+        """The verifier JSON at ``path`` (None: the shipped one; the hand scorer if none ships)."""
+        if path is None:
+            return _default_verifier()
+        return _load(str(Path(path).expanduser()))
+
+    def probability_of(self, terms: dict) -> np.ndarray:
+        """terms {name: (K,)} -> (K,) calibrated P(MSSD < 0.1 d) of each pose."""
+        return self.probability(self.confidence_scorer(terms))
+
+    def probability(self, scores) -> np.ndarray:
+        """(K,) CONFIDENCE scores -> (K,) calibrated P(MSSD < 0.1 d); a logistic squash without
+        calibration."""
+        scores = np.asarray(scores, float)
+        if self.calibration is not None:
+            return np.asarray(self.calibration(scores), float).reshape(scores.shape)
+        return 1.0 / (1.0 + np.exp(-np.clip(scores, -30, 30)))
+
+    def to_dict(self) -> dict:
+        out = {"selection": self.scorer.to_dict(), "confidence": self.confidence_scorer.to_dict()}
+        if self.calibration is not None:
+            out["calibration"] = self.calibration.to_dict()
+        return out
+
+
+@lru_cache(maxsize=8)
+def _load(path: str) -> Verifier:
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"verifier: {p} does not exist (fit one with examples/calibrate_auto.py)")
+    data = json.loads(p.read_text())
+    cal = data.get("calibration")
+    selection = scorer_from_dict(data.get("selection", data.get("scorer", {"kind": "hand"})))
+    confidence = scorer_from_dict(data["confidence"]) if "confidence" in data else None
+    return Verifier(selection, IsotonicCalibration.from_dict(cal) if cal else None, confidence)
+
+
+def _default_verifier() -> Verifier:
+    return _load(str(DEFAULT_VERIFIER)) if DEFAULT_VERIFIER.is_file() else Verifier()
+
+
+def score_poses(query_view, ref_view, poses, verifier: Verifier | None = None) -> tuple[np.ndarray, dict]:
+    """Render-and-compare scores of candidate poses of one pair.
+
+    query_view, ref_view: PreparedViews (``regtool.preprocess.prepare_pair``); poses (K, 4, 4)
+    T_ref_from_query (query camera -> reference camera, metres) ->
+    (scores (K,) float64, the verifier's SELECTION scores: higher = better among these poses;
+    terms {name: (K,)}, see ``regtool.verify.render_compare``). ``verifier``: None for the
+    shipped one; ``verifier.probability_of(terms)`` gives each pose's calibrated P(MSSD < 0.1 d).
+    """
+    verifier = verifier or Verifier.load()
+    terms = PoseVerifier(query_view, ref_view).terms(np.asarray(poses, float).reshape(-1, 4, 4))
+    return verifier.scorer(terms), terms
+
+
+def verify_pose(query_view, ref_view, T: np.ndarray, verifier: Verifier | None = None) -> tuple[float, dict]:
+    """One pose (4, 4) T_ref_from_query -> (calibrated P(MSSD < 0.1 d), {term: float} with
+    "score" (selection) and "confidence_score" (what the calibration maps)); ``verifier``: None
+    for the shipped one."""
+    verifier = verifier or Verifier.load()
+    scores, terms = score_poses(query_view, ref_view, np.asarray(T, float)[None], verifier)
+    out = {k: float(v[0]) for k, v in terms.items()}
+    confidence_score = verifier.confidence_scorer(terms)
+    out["score"], out["confidence_score"] = float(scores[0]), float(confidence_score[0])
+    return float(verifier.probability(confidence_score)[0]), out

@@ -1,0 +1,182 @@
+"""regtool.verify: the render-and-compare pose verifier, on hand-built scenes."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import regtool
+from regtool.geometry.se3 import make_transform
+from regtool.preprocess import PreparedView, prepare_pair
+from regtool.verify import PoseVerifier, Verifier, score_poses, verify_pose
+from regtool.verify.render_compare import ViewImages, direction_terms, invert_many
+from regtool.verify.scoring import HandScorer, LinearScorer, scorer_from_dict
+from tests._classical_shapes import K_TEST, asymmetric_mesh, object_pose, render_view, rotation_about
+
+HAND = Verifier(HandScorer())
+
+
+def rotation_matrix(axis, degrees: float) -> np.ndarray:
+    """(3, 3) rotation by ``degrees`` about ``axis`` (Rodrigues)."""
+    from scipy.spatial.transform import Rotation
+
+    axis = np.asarray(axis, float)
+    return Rotation.from_rotvec(np.deg2rad(degrees) * axis / np.linalg.norm(axis)).as_matrix()
+
+
+def _observation(depth, rgb, mask):
+    return regtool.Observation(rgb=rgb, depth=depth.astype(np.float32), K=K_TEST, mask=mask, depth_scale=1.0)
+
+
+def _render_with_occluder(mesh, T_m2c, occluder_cam):
+    """Depth/RGB of mesh + an occluder given in CAMERA coordinates, and the object's VISIBLE mask."""
+    occ = regtool._o3d.o3d.geometry.TriangleMesh(occluder_cam)
+    occ.transform(np.linalg.inv(T_m2c))
+    depth, rgb, _ = render_view(mesh + occ, T_m2c)
+    depth_obj, _, mask_obj = render_view(mesh, T_m2c)
+    visible = mask_obj & (np.abs(depth - depth_obj) < 1e-6)
+    return depth, rgb, visible
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """An asymmetric object seen from two viewpoints 35 deg apart, each in front of a plane."""
+    mesh = asymmetric_mesh()
+    T_q = object_pose(rotation_matrix([1.0, 0.3, 0.0], 25.0), 0.5)
+    T_r = object_pose(rotation_matrix([0.2, 1.0, 0.1], -10.0), 0.55)
+    q = _observation(*render_view(mesh, T_q))
+    r = _observation(*render_view(mesh, T_r))
+    return {"mesh": mesh, "T_q": T_q, "T_r": T_r, "q": q, "r": r, "T_gt": T_r @ np.linalg.inv(T_q)}
+
+
+def test_correct_pose_scores_higher_than_one_flipped_180_deg_about_the_viewing_axis(scene):
+    qv, rv = prepare_pair(scene["q"], scene["r"])
+    flip = scene["T_gt"] @ rotation_about(qv.centre, rotation_matrix([0, 0, 1], 180.0))
+    for verifier in (HAND, Verifier.load()):
+        scores, terms = score_poses(qv, rv, np.stack([scene["T_gt"], flip]), verifier)
+        assert scores[0] > scores[1]
+    assert terms["r2q_consistent"][0] > 0.8 and terms["q2r_consistent"][0] > 0.8
+    assert terms["r2q_consistent"][1] < terms["r2q_consistent"][0] - 0.3
+
+
+def test_a_pose_that_puts_points_in_front_of_the_observed_depth_is_penalised(scene):
+    """Query points moved 0.2 x extent towards the reference camera lie in front of the observed
+    surface there (free space): violations, and a lower score than the right pose."""
+    qv, rv = prepare_pair(scene["q"], scene["r"])
+    closer = make_transform(np.eye(3), [0.0, 0.0, -0.2 * rv.extent]) @ scene["T_gt"]
+    scores, terms = score_poses(qv, rv, np.stack([scene["T_gt"], closer]), HAND)
+    assert terms["q2r_violation"][1] > 0.8 and terms["q2r_violation"][0] < 0.05
+    assert scores[1] < scores[0] - 1.0
+
+
+def test_an_occluded_but_correct_pose_is_not_penalised(scene):
+    """A plate in front of the query's object hides about half of it; the query mask is the
+    visible part. The right pose puts the hidden reference points BEHIND the plate (occluded,
+    allowed), not in front of anything, and still beats the flipped pose."""
+    o3d = regtool._o3d.o3d
+    plate = o3d.geometry.TriangleMesh.create_box(0.2, 0.2, 0.005)
+    plate.translate((-0.2, -0.1, 0.40))                    # covers x < 0 at 0.40 m, in the query camera
+    depth, rgb, visible = _render_with_occluder(scene["mesh"], scene["T_q"], plate)
+    q_occ = _observation(depth, rgb, visible)
+    qv, rv = prepare_pair(q_occ, scene["r"])
+    qv_full, _ = prepare_pair(scene["q"], scene["r"])
+    flip = scene["T_gt"] @ rotation_about(qv_full.centre, rotation_matrix([0, 0, 1], 180.0))
+    scores, terms = score_poses(qv, rv, np.stack([scene["T_gt"], flip]), HAND)
+    assert terms["r2q_occluded"][0] > 0.3                 # the hidden half is occluded ...
+    assert terms["r2q_violation"][0] < 0.05               # ... and not a free-space violation
+    assert scores[0] > scores[1]
+    full_scores, full = score_poses(qv_full, rv, scene["T_gt"][None], HAND)
+    for name in ("r2q_silhouette", "r2q_sil_precision"):    # hidden points do not draw: no penalty
+        assert terms[name][0] > full[name][0] - 0.05
+    assert scores[0] > 0.5 * full_scores[0]
+
+
+def _flat_view(z: float, shape=(40, 50)):
+    """A PreparedView of a fronto-parallel plane at depth z (m), all pixels in the mask."""
+    H, W = shape
+    K = np.array([[50.0, 0, 25.0], [0, 50.0, 20.0], [0, 0, 1]])
+    v, u = np.mgrid[:H, :W]
+    pts = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], np.full(u.shape, z)], -1).reshape(-1, 3)
+    rgb = np.full((H, W, 3), 128, np.uint8)
+    rgb[:, : W // 2] = 30
+    pix = np.stack([u.ravel(), v.ravel()], 1).astype(float)
+    return PreparedView(points=pts, pixels=pix, colors=rgb[v.ravel(), u.ravel()] / 255.0,
+                        mask=np.ones((H, W), bool), rgb=rgb, K=K, depth_m=np.full((H, W), z), extent=1.0,
+                        centre=np.array([0, 0, z]))
+
+
+def test_direction_terms_classify_each_point_as_hand_computed():
+    """Against a plane at z = 1 m and tau = 0.05 m: a point on it is consistent, one at 0.5 m in
+    front is a violation, one at 2 m behind is occluded, one projecting off the image is out."""
+    dst = ViewImages(_flat_view(1.0))
+    src = ViewImages(_flat_view(1.0))
+    src.points = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.5], [0.0, 0.0, 2.0], [5.0, 0.0, 1.0]])
+    src.point_colour = dst.colour[[20, 20, 20, 20], [25, 25, 25, 25]]
+    t = direction_terms(src, dst, np.eye(4)[None], tau=0.05)
+    expected = {"consistent": 0.25, "violation": 0.25, "occluded": 0.25, "out_of_image": 0.25,
+                "outside_mask": 0.0, "unknown": 0.0, "tight": 0.25}
+    for name, value in expected.items():
+        assert t[name][0] == pytest.approx(value), name
+    assert t["colour"][0] == pytest.approx(1.0)             # the consistent point sees its own colour
+
+
+def test_poses_are_inverted_exactly_and_bad_poses_are_input_errors(scene):
+    rng = np.random.default_rng(0)
+    Ts = np.stack([make_transform(rotation_matrix(rng.normal(size=3), a), rng.normal(size=3)) for a in (10, 95, 170)])
+    assert np.allclose(invert_many(Ts), np.linalg.inv(Ts))
+    qv, rv = prepare_pair(scene["q"], scene["r"])
+    verifier = PoseVerifier(qv, rv)
+    with pytest.raises(regtool.InputError, match="poses"):
+        verifier.terms(np.eye(4))
+    with pytest.raises(regtool.InputError, match="poses"):
+        verifier.terms(np.full((1, 4, 4), np.nan))
+
+
+def test_learned_scorer_round_trips_and_ranks_by_its_weights():
+    terms = {"q2r_consistent": np.array([0.2, 0.9]), "r2q_consistent": np.array([0.1, 0.8]),
+             "fitness": np.zeros(2), "coverage": np.zeros(2)}
+    s = LinearScorer(["q2r_consistent", "r2q_consistent"], [0.5, 0.5], [0.1, 0.1], [1.0, 2.0], -1.0)
+    expected = -1.0 + (terms["q2r_consistent"] - 0.5) / 0.1 + 2 * (terms["r2q_consistent"] - 0.5) / 0.1
+    assert np.allclose(s(terms), expected)
+    back = scorer_from_dict(s.to_dict())
+    assert np.allclose(back(terms), expected)
+    with pytest.raises(regtool.InputError, match="features"):
+        LinearScorer(["magic"], [0], [1], [1], 0)
+
+
+def test_shipped_verifier_gives_a_calibrated_probability_and_json_terms(scene):
+    verifier = Verifier.load()
+    assert verifier.calibration is not None
+    qv, rv = prepare_pair(scene["q"], scene["r"])
+    p, terms = verify_pose(qv, rv, scene["T_gt"])
+    assert 0.0 <= p <= 1.0 and isinstance(terms["score"], float)
+    p_flip, _ = verify_pose(qv, rv, scene["T_gt"] @ rotation_about(qv.centre, rotation_matrix([0, 0, 1], 180.0)))
+    assert p >= p_flip
+
+
+def test_register_verifies_every_result_and_a_list_of_methods_keeps_the_best_verified_pose(scene):
+    single = regtool.register(scene["q"], scene["r"], method="ppf")
+    assert set(single.info["verification"]) >= {"q2r_consistent", "r2q_violation", "score"}
+    assert 0.0 <= single.confidence <= 1.0 and "backend_confidence" in single.info
+    both = regtool.register(scene["q"], scene["r"], method=["icp", "ppf"])
+    cands = both.info["candidates"]
+    assert set(cands) == {"icp", "ppf"}
+    assert both.method == max(cands, key=lambda n: cands[n]["score"])
+    assert both.info["verification"]["score"] == pytest.approx(cands[both.method]["score"])
+    with pytest.raises(regtool.InputError, match="method"):
+        regtool.register(scene["q"], scene["r"], method=["ppf", "ppf"])
+    with pytest.raises(regtool.InputError, match="options"):
+        regtool.register(scene["q"], scene["r"], method=["icp", "ppf"], voxel_rel=0.1)
+
+
+def test_verifier_and_api_import_without_torch():
+    code = "import sys, regtool.verify, regtool.api; assert 'torch' not in sys.modules, 'torch imported'"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_calibration_lives_beside_the_verifier_and_eval_reexports_it():
+    import regtool.eval.calibration as eval_cal
+    import regtool.verify.calibration as verify_cal
+
+    assert eval_cal.IsotonicCalibration is verify_cal.IsotonicCalibration
+    assert eval_cal.fit_isotonic is verify_cal.fit_isotonic
