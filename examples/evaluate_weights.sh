@@ -6,8 +6,8 @@
 # Renders (once) validation pairs of objects the training never sees (view-pairs, challenging, and
 # separate "mild" and challenging sets for calibration and tuning), then benches on them, each
 # without and with ICP: the baselines; cvsi (default: learned + training-free hypothesis pool);
-# cvsi learned only. Finally fits the calibration of method "auto" on the two separate sets and
-# benches auto, so calibrated, on the view-pairs and challenging sets.
+# cvsi learned only. Finally fits the verifier's scorers on training-object pairs and its calibration
+# on the two separate sets, and benches auto with it on the view-pairs and challenging sets.
 # Every step resumes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -30,13 +30,16 @@ for s in vp ch; do
       --out "$OUT/${s}_cvsi_learned_${refine}"
   done
 done
-for s in mild tune_ch; do
-  bench --data "$DATA/$s" --methods cvsi --options "{\"cvsi\": {\"weights\": \"$W\", \"pool\": null}}" --out "$OUT/cal_cvsi_$s"
-  bench --data "$DATA/$s" --methods vfm_fpfh --out "$OUT/cal_vfm_$s"
+for spec in "train_vp view-pairs 500" "train_ch challenging 600" "train_mild mild 700"; do
+  set -- $spec
+  [ -f "$DATA/$1/pairs.json" ] || regtool render --out "$DATA/$1" --pairs "$N" --protocol "$2" --split train --objects 30 --seed "$3"
 done
-python examples/calibrate_auto.py --cvsi "$OUT"/cal_cvsi_{mild,tune_ch} --vfm "$OUT"/cal_vfm_{mild,tune_ch} \
-  --out "$OUT/auto_calibration.json"
+# the verifier (regtool/weights/verifier.json): scorers learned on training-object pairs, calibrated on the tuning pairs
+python examples/selection_study.py --collect-only --weights "$W" --cache "$OUT/candidates" \
+  --data "$DATA"/{train_vp,train_ch,train_mild,mild,tune_ch}
+python examples/calibrate_auto.py --cache "$OUT/candidates" --train train_vp train_ch train_mild --tune mild tune_ch \
+  --out "$OUT/verifier.json"
 for s in vp ch; do
   bench --data "$DATA/$s" --methods auto \
-    --options "{\"auto\": {\"weights\": \"$W\", \"calibration\": \"$OUT/auto_calibration.json\"}}" --out "$OUT/${s}_auto"
+    --options "{\"auto\": {\"weights\": \"$W\", \"calibration\": \"$OUT/verifier.json\"}}" --out "$OUT/${s}_auto"
 done

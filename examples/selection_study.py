@@ -248,15 +248,13 @@ def confidence_table(recs, verifier, methods=("cvsi", "cvsi_learned", "auto", "v
 
 def emulate(rec, method: str, verifier, rule, fallback_below: float = 0.5):
     """(candidate index, calibrated verifier probability) of ``method``'s returned pose, emulated
-    from the candidates: auto = cvsi learned-only, and vfm_fpfh when that probability is below
-    ``fallback_below`` and vfm_fpfh's is higher."""
+    from the candidates: auto = cvsi learned-only, and when that probability is below
+    ``fallback_below`` the best by ``rule`` among it and the default pool's poses (vfm_fpfh, ppf)."""
     probs = verifier.probability_of(rec["terms"])
     if method == "auto":
         i = method_pose_index(rec, "cvsi_learned", rule)
-        if probs[i] < fallback_below and "vfm_fpfh" in rec["names"]:
-            j = rec["names"].index("vfm_fpfh")
-            if probs[j] > probs[i]:
-                i = j
+        if probs[i] < fallback_below:
+            i = method_pose_index(rec, "cvsi", rule)
         return i, float(probs[i])
     i = method_pose_index(rec, method, rule)
     return i, (None if i is None else float(probs[i]))

@@ -155,26 +155,35 @@ def _write_verifier(path, y):
 @pytest.mark.parametrize("p, fallback_below", [(0.9, 0.5), (0.3, 0.5), (0.3, 0.0)])
 def test_auto_runs_the_fallback_only_when_the_verified_probability_is_low(tiny_weights, box_pair, tmp_path,
                                                                         p, fallback_below):
-    """A constant calibration: both poses get probability p, so the fallback runs iff p is below
-    the threshold, and the learned pose is kept (the fallback must be MORE probable to win)."""
+    """A constant calibration: the learned pose gets probability p, so the fallback backends run
+    iff p is below the threshold; then the pose of the highest selection score wins."""
     cal = _write_verifier(tmp_path / "verifier.json", (p, p))
     res = regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, calibration=cal,
                            fallback_below=fallback_below)
-    assert res.info["chosen"] == "cvsi" and res.info["p_cvsi"] == pytest.approx(p)
-    assert ("p_vfm_fpfh" in res.info) == (p < fallback_below)
+    assert res.info["p_cvsi"] == pytest.approx(p)
+    ran = p < fallback_below
+    assert ("fallback_scores" in res.info) == ran
+    if ran:
+        scores = res.info["fallback_scores"]
+        assert set(scores) == {"cvsi", "vfm_fpfh", "ppf"} and res.info["chosen"] == max(scores, key=scores.get)
+    else:
+        assert res.info["chosen"] == "cvsi"
 
 
-def test_auto_keeps_the_pose_the_verifier_finds_more_probable(tiny_weights, box_pair, tmp_path):
+def test_auto_keeps_the_pose_the_verifier_ranks_first(tiny_weights, box_pair, tmp_path):
     from regtool.preprocess import prepare_pair
-    from regtool.verify import Verifier, verify_pose
+    from regtool.verify import Verifier, score_poses
 
     cal = _write_verifier(tmp_path / "verifier.json", (0.0, 1.0))
     res = regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, calibration=cal,
-                           fallback_below=1.0)
-    p_cvsi, p_vfm = res.info["p_cvsi"], res.info["p_vfm_fpfh"]
-    assert res.info["chosen"] == ("vfm_fpfh" if p_vfm > p_cvsi else "cvsi")
+                           fallback_below=1.0, fallback="vfm_fpfh")
+    scores = res.info["fallback_scores"]
+    assert set(scores) == {"cvsi", "vfm_fpfh"} and res.info["chosen"] == max(scores, key=scores.get)
     q, r = prepare_pair(box_pair.query, box_pair.ref)
-    assert verify_pose(q, r, res.transformation, Verifier.load(cal))[0] == pytest.approx(max(p_cvsi, p_vfm))
+    own, _ = score_poses(q, r, res.transformation[None], Verifier.load(cal))
+    assert own[0] == pytest.approx(max(scores.values()))
+    with pytest.raises(regtool.InputError, match="fallback"):
+        regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, fallback=["icp"])
 
 
 def test_auto_without_a_calibration_file_is_an_input_error(tiny_weights, box_pair, tmp_path):

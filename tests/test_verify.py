@@ -111,7 +111,7 @@ def test_direction_terms_classify_each_point_as_hand_computed():
     dst = ViewImages(_flat_view(1.0))
     src = ViewImages(_flat_view(1.0))
     src.points = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.5], [0.0, 0.0, 2.0], [5.0, 0.0, 1.0]])
-    src.point_colour = dst.colour[[20, 20, 20, 20], [25, 25, 25, 25]]
+    src.point_colour = dst.colour_at(np.array([20, 20, 20, 20]), np.array([25, 25, 25, 25]))
     t = direction_terms(src, dst, np.eye(4)[None], tau=0.05)
     expected = {"consistent": 0.25, "violation": 0.25, "occluded": 0.25, "out_of_image": 0.25,
                 "outside_mask": 0.0, "unknown": 0.0, "tight": 0.25}

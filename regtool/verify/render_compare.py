@@ -61,8 +61,9 @@ class ViewImages:
 
     depth (H, W) metres (0 missing); depth_lo / depth_hi (H, W): min / max valid depth in the
     window (inf / 0 where none); mask (H, W) bool dilated by MASK_TOLERANCE_PX; mask_cells (h, w)
-    bool coarse silhouette, cell (px); colour (H, W, 3) float32 normalised RGB (None without RGB);
-    points (M, 3) sampled camera-frame points (m) with their normalised colours (M, 3) or None.
+    bool coarse silhouette, cell (px); rgb (H, W, 3) uint8 (None without RGB) with the mask's
+    per-channel colour_mean / colour_std (``colour_at`` gives normalised colours); points (M, 3)
+    sampled camera-frame points (m) with their normalised colours point_colour (M, 3) or None.
     """
 
     def __init__(self, view, max_points: int = MAX_POINTS, name: str = "view"):
@@ -89,12 +90,17 @@ class ViewImages:
         self.mask_cells = self._cells_of_mask(mask)
         idx = even_indices(len(view.points), max_points)
         self.points = np.asarray(view.points, dtype=np.float64)[idx]
-        self.colour, self.point_colour = None, None
+        self.rgb, self.point_colour = None, None
         if view.rgb is not None and view.colors is not None:
-            rgb = np.asarray(view.rgb, dtype=np.float32) / 255.0
-            mean, std = rgb[mask].mean(axis=0), np.maximum(rgb[mask].std(axis=0), COLOUR_STD_FLOOR)
-            self.colour = (rgb - mean) / std
-            self.point_colour = (np.asarray(view.colors, dtype=np.float32)[idx] - mean) / std
+            self.rgb = np.asarray(view.rgb)
+            on_mask = self.rgb[mask].astype(np.float32) / 255.0
+            self.colour_mean = on_mask.mean(axis=0)
+            self.colour_std = np.maximum(on_mask.std(axis=0), COLOUR_STD_FLOOR)
+            self.point_colour = (np.asarray(view.colors, dtype=np.float32)[idx] - self.colour_mean) / self.colour_std
+
+    def colour_at(self, vi: np.ndarray, ui: np.ndarray) -> np.ndarray:
+        """Normalised RGB (..., 3) float32 observed at pixels (vi, ui) (row, column arrays)."""
+        return (self.rgb[vi, ui].astype(np.float32) / 255.0 - self.colour_mean) / self.colour_std
 
     def _cells_of_mask(self, mask: np.ndarray) -> np.ndarray:
         """(H, W) bool -> (h, w) bool: cells at least half covered by the mask."""
@@ -155,9 +161,9 @@ def _silhouette_terms(dst: ViewImages, ui: np.ndarray, vi: np.ndarray, visible: 
 
 def _colour_terms(src: ViewImages, dst: ViewImages, ui, vi, consistent: np.ndarray) -> np.ndarray:
     """(K,) mean colour similarity over the consistent points (0 where none or without RGB)."""
-    if src.point_colour is None or dst.colour is None:
+    if src.point_colour is None or dst.rgb is None:
         return np.zeros(len(ui))
-    diff = dst.colour[vi, ui] - src.point_colour[None]                    # (K, N, 3)
+    diff = dst.colour_at(vi, ui) - src.point_colour[None]                 # (K, N, 3)
     similarity = np.exp(-0.5 * (diff * diff).sum(axis=2))
     n = consistent.sum(axis=1)
     return np.where(n > 0, (similarity * consistent).sum(axis=1) / np.maximum(n, 1), 0.0)
