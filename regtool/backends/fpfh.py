@@ -6,7 +6,13 @@ feature space (optionally mutual). ``fpfh_ransac`` then runs RANSAC over those c
 with the same minimal sample, edge-length and distance checks and stopping rule as Open3D's
 ``registration_ransac_based_on_feature_matching``, but vectorised in numpy from a seeded
 generator, so the same inputs and seed give the same pose (Open3D's own loop is multi-threaded
-and not reproducible). ``fpfh_fgr`` hands the correspondences to Open3D's Fast Global
+and not reproducible). Its objective is NOT the correspondence inlier count alone: on real
+depth only a few percent of FPFH matches are right and the max-inlier pose is often wrong
+(issue 16), so the ``n_candidates`` best distinct hypotheses (the max-inlier pose first) are each
+re-fitted to their inliers and re-scored by a pose scorer (``POSE_SCORERS``; default
+"geometric": point-to-plane fitness + coverage of the whole voxelised clouds at 1% of the
+reference extent, normals agreeing), the best score winning; ``pose_scorer="inliers"`` keeps
+the max-inlier pose. A verifier plugs in through ``register_pose_scorer``. ``fpfh_fgr`` hands the correspondences to Open3D's Fast Global
 Registration with its random generator seeded (FGR's sampling is sequential, hence reproducible).
 """
 from __future__ import annotations
@@ -26,6 +32,7 @@ MIN_POINTS = 10            # fewer voxelised points than this: no features worth
 MIN_CORRESPONDENCES = 6
 FULL_CONFIDENCE_INLIERS = 30   # inlier correspondences at which the inlier count stops limiting confidence
 RANSAC_CHUNK_ELEMENTS = 2_000_000  # hypotheses x correspondences scored per vectorised step
+CANDIDATE_POOL_FACTOR = 8  # RANSAC keeps this x n_candidates best hypotheses before the distinct cut
 
 
 @dataclass
@@ -110,22 +117,54 @@ def _iterations_needed(inlier_ratio: float, confidence: float, sample_size: int 
     return np.log(1.0 - confidence) / np.log(1.0 - good)
 
 
-def ransac_correspondences(src: np.ndarray, tgt: np.ndarray, threshold: float, rng: np.random.Generator,
-                           max_iterations: int = 100_000, confidence: float = 0.999,
-                           edge_similarity: float = 0.9) -> tuple[np.ndarray, np.ndarray, int]:
+def _pool_merge(pool, T, counts, scores, size: int):
+    """Keep the ``size`` best (count, score) hypotheses of the pool and a new batch."""
+    if pool is not None:
+        T = np.concatenate([pool[0], T])
+        counts = np.concatenate([pool[1], counts])
+        scores = np.concatenate([pool[2], scores])
+    order = np.lexsort((-scores, -counts))[:size]
+    return T[order], counts[order], scores[order]
+
+
+def refit_to_inliers(T: np.ndarray, src: np.ndarray, tgt: np.ndarray, thr2: float,
+                     max_rounds: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """Re-fit T (4, 4) by Kabsch to the correspondences within sqrt(thr2) m of it, until the
+    inlier set stops growing (never accepting a fit with fewer inliers). -> (T, inliers (K,))."""
+    inliers = np.sum((transform_points(T, src) - tgt) ** 2, axis=1) < thr2
+    for _ in range(max_rounds):
+        if inliers.sum() < 3:
+            break
+        T_fit = kabsch_batch(src[inliers][None], tgt[inliers][None])[0]
+        inliers_fit = np.sum((transform_points(T_fit, src) - tgt) ** 2, axis=1) < thr2
+        if inliers_fit.sum() < inliers.sum():
+            break
+        T, grown = T_fit, inliers_fit.sum() > inliers.sum()
+        inliers = inliers_fit
+        if not grown:
+            break
+    return T, inliers
+
+
+def ransac_hypotheses(src: np.ndarray, tgt: np.ndarray, threshold: float, rng: np.random.Generator,
+                      max_iterations: int = 100_000, confidence: float = 0.999,
+                      edge_similarity: float = 0.9, pool_size: int = 0):
     """RANSAC over matched points src[k] <-> tgt[k] (K, 3) metres, reproducible from ``rng``.
 
     Hypotheses are 3-point Kabsch fits of triplets passing the edge-length and distance checks,
     scored by their inlier count (residual < threshold m, ties broken by the summed truncated
     squared residual), stopping once ``confidence`` is reached as Open3D does. The best one is
-    re-fitted to its inliers until the inlier set stops growing.
-    Returns (T (4, 4) tgt_from_src, inlier mask (K,) bool, hypotheses drawn).
+    re-fitted to its inliers until the inlier set stops growing. pool_size > 0 also keeps the
+    ``pool_size`` best hypotheses seen (by the same key, not re-fitted), for re-scoring.
+    Returns (T (4, 4) tgt_from_src, inlier mask (K,) bool, hypotheses drawn,
+    pool (M, 4, 4) best first or None, pool inlier counts (M,) or None).
     """
     K = len(src)
     max_chunk = max(64, RANSAC_CHUNK_ELEMENTS // max(K, 1))
     chunk = 128   # grows x2 per step: cheap early stops on easy pairs, large vector steps on hard ones
     thr2 = threshold ** 2
     best_T, best_key = np.eye(4), (-1, -np.inf)
+    pool = None
     drawn, needed = 0, float(max_iterations)
     while drawn < min(max_iterations, needed):
         m = int(min(chunk, max_iterations - drawn))
@@ -146,23 +185,128 @@ def ransac_correspondences(src: np.ndarray, tgt: np.ndarray, threshold: float, r
         res2 = np.sum((np.einsum("bij,kj->bki", T[:, :3, :3], src) + T[:, None, :3, 3] - tgt) ** 2, axis=2)
         counts = np.sum(res2 < thr2, axis=1)
         scores = np.sum(np.clip(1.0 - res2 / thr2, 0.0, None), axis=1)
+        if pool_size > 0:
+            pool = _pool_merge(pool, T, counts, scores, pool_size)
         best = np.lexsort((-scores, -counts))[0]
         if (counts[best], scores[best]) > best_key:
             best_key, best_T = (int(counts[best]), float(scores[best])), T[best]
             needed = _iterations_needed(best_key[0] / K, confidence)
+    pool_T = None if pool is None else pool[0]
+    pool_counts = None if pool is None else pool[1]
     if best_key[0] < 3:
-        return best_T, np.zeros(K, dtype=bool), drawn
-    inliers = np.sum((transform_points(best_T, src) - tgt) ** 2, axis=1) < thr2
-    for _ in range(10):
-        T_fit = kabsch_batch(src[inliers][None], tgt[inliers][None])[0]
-        inliers_fit = np.sum((transform_points(T_fit, src) - tgt) ** 2, axis=1) < thr2
-        if inliers_fit.sum() < inliers.sum():
+        return best_T, np.zeros(K, dtype=bool), drawn, pool_T, pool_counts
+    best_T, inliers = refit_to_inliers(best_T, src, tgt, thr2)
+    return best_T, inliers, drawn, pool_T, pool_counts
+
+
+def ransac_correspondences(src: np.ndarray, tgt: np.ndarray, threshold: float, rng: np.random.Generator,
+                           max_iterations: int = 100_000, confidence: float = 0.999,
+                           edge_similarity: float = 0.9) -> tuple[np.ndarray, np.ndarray, int]:
+    """The max-inlier pose of ``ransac_hypotheses``: (T (4, 4) tgt_from_src, inlier mask (K,),
+    hypotheses drawn)."""
+    T, inliers, drawn, _, _ = ransac_hypotheses(src, tgt, threshold, rng, max_iterations, confidence,
+                                                edge_similarity)
+    return T, inliers, drawn
+
+
+def distinct_poses(Ts: np.ndarray, n: int, min_rotation_deg: float, min_translation_m: float) -> np.ndarray:
+    """Indices of up to ``n`` poses of Ts (M, 4, 4), taken in order (best first), each differing
+    from every pose kept before it by more than ``min_rotation_deg`` OR ``min_translation_m``."""
+    kept: list[int] = []
+    cos_min = np.cos(np.radians(min_rotation_deg))
+    for i in range(len(Ts)):
+        if len(kept) >= n:
             break
-        best_T, grown = T_fit, inliers_fit.sum() > inliers.sum()
-        inliers = inliers_fit
-        if not grown:
-            break
-    return best_T, inliers, drawn
+        R, t = Ts[i, :3, :3], Ts[i, :3, 3]
+        K = Ts[kept]
+        if kept:
+            cos = (np.einsum("ij,kij->k", R, K[:, :3, :3]) - 1.0) / 2.0    # trace(R K^T)
+            near = (cos > cos_min) & (np.linalg.norm(K[:, :3, 3] - t, axis=1) < min_translation_m)
+            if near.any():
+                continue
+        kept.append(i)
+    return np.asarray(kept, dtype=np.int64)
+
+
+class GeometricAgreement:
+    """Dense agreement of candidate poses T_ref_from_query over the whole voxelised clouds.
+
+    query_down, ref_down: Open3D PointClouds (camera frames, metres) with normals facing their
+    cameras (the FPFH front end's clouds). A moved query point AGREES with the reference when
+    its nearest reference point q lies within ``search_radius`` m, its point-to-plane distance
+    |n_q . (p - q)| is below ``threshold`` m and the normals agree (cos >= ``normal_cos``: a
+    surface seen by both cameras has its camera-facing normals agree once moved; the chance
+    coincidences of a wrong pose mostly do not). For poses (K, 4, 4):
+      fitness   (K,) fraction of query points that agree with the reference
+      coverage  (K,) fraction of reference points that agree with the moved query
+    """
+
+    def __init__(self, query_down, ref_down, threshold: float, search_radius: float, normal_cos: float = 0.7):
+        from scipy.spatial import cKDTree
+
+        self.q_pts, self.r_pts = np.asarray(query_down.points), np.asarray(ref_down.points)
+        self.q_nrm, self.r_nrm = np.asarray(query_down.normals), np.asarray(ref_down.normals)
+        if len(self.q_nrm) != len(self.q_pts) or len(self.r_nrm) != len(self.r_pts):
+            raise ValueError("query_down, ref_down: expected clouds with normals")
+        self.q_tree, self.r_tree = cKDTree(self.q_pts), cKDTree(self.r_pts)
+        self.threshold, self.search_radius = float(threshold), float(search_radius)
+        self.normal_cos = float(normal_cos)
+
+    def _agreeing(self, moved, moved_nrm, tgt_pts, tgt_nrm, tree) -> np.ndarray:
+        """moved, moved_nrm (K, N, 3) -> (K,) fraction of agreeing points."""
+        K, N = moved.shape[:2]
+        flat, flat_nrm = moved.reshape(-1, 3), moved_nrm.reshape(-1, 3)
+        dist, idx = tree.query(flat, distance_upper_bound=self.search_radius)
+        hit = np.flatnonzero(dist < self.search_radius)
+        ok = np.zeros(len(flat), dtype=bool)
+        j = idx[hit]
+        plane = np.abs(np.einsum("ij,ij->i", flat[hit] - tgt_pts[j], tgt_nrm[j]))
+        cos = np.einsum("ij,ij->i", flat_nrm[hit], tgt_nrm[j])
+        ok[hit] = (plane < self.threshold) & (cos >= self.normal_cos)
+        return ok.reshape(K, N).mean(axis=1)
+
+    def terms(self, Ts: np.ndarray) -> dict:
+        """Ts (K, 4, 4) -> {"fitness": (K,), "coverage": (K,)}."""
+        Ts = np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4)
+        R, t = Ts[:, :3, :3], Ts[:, :3, 3]
+        if len(self.q_pts) == 0 or len(self.r_pts) == 0:
+            zero = np.zeros(len(Ts))
+            return {"fitness": zero, "coverage": zero}
+        q_moved = np.einsum("kij,nj->kni", R, self.q_pts) + t[:, None]
+        q_nrm = np.einsum("kij,nj->kni", R, self.q_nrm)
+        r_in_q = np.einsum("kni,kij->knj", self.r_pts[None] - t[:, None], R)     # R^T (p - t)
+        r_nrm = np.einsum("ni,kij->knj", self.r_nrm, R)
+        return {"fitness": self._agreeing(q_moved, q_nrm, self.r_pts, self.r_nrm, self.r_tree),
+                "coverage": self._agreeing(r_in_q, r_nrm, self.q_pts, self.q_nrm, self.q_tree)}
+
+
+SCORE_THRESHOLD_REL = 0.01   # point-to-plane agreement distance, x the reference extent
+SCORE_NORMAL_COS = 0.7
+
+
+def geometric_scores(query_view, ref_view, poses: np.ndarray, *, query_down, ref_down, voxel: float,
+                     **_context) -> np.ndarray:
+    """The default pose scorer: poses (K, 4, 4) T_ref_from_query -> (K,) fitness + coverage of
+    ``GeometricAgreement`` on the voxelised clouds (point-to-plane within SCORE_THRESHOLD_REL x
+    the reference extent, nearest point within 1 voxel, normals agreeing). Higher is better."""
+    agreement = GeometricAgreement(query_down, ref_down, SCORE_THRESHOLD_REL * ref_view.extent,
+                                   search_radius=voxel, normal_cos=SCORE_NORMAL_COS)
+    terms = agreement.terms(poses)
+    return terms["fitness"] + terms["coverage"]
+
+
+# Pose scorers: name -> scorer(query_view, ref_view, poses (K, 4, 4) T_ref_from_query, **context)
+# -> (K,) scores, higher better, deterministic, no ground truth. context: query_down, ref_down
+# (the voxelised clouds with normals), voxel (m). A verifier plugs in with register_pose_scorer.
+POSE_SCORERS = {"geometric": geometric_scores}
+
+
+def register_pose_scorer(name: str, scorer) -> None:
+    """Make ``scorer(query_view, ref_view, poses, **context) -> (K,) scores`` selectable as
+    ``fpfh_ransac``'s ``pose_scorer=name``."""
+    if not callable(scorer):
+        raise TypeError(f"scorer: expected a callable, got {type(scorer).__name__}")
+    POSE_SCORERS[str(name)] = scorer
 
 
 def fit_confidence(query_down, ref_down, T: np.ndarray, threshold: float, n_inliers: int) -> tuple[float, float]:
@@ -192,36 +336,79 @@ class _FpfhBackend(Backend):
 
 @register_backend("fpfh_ransac")
 class FpfhRansac(_FpfhBackend):
-    """FPFH + deterministic RANSAC over feature correspondences."""
+    """FPFH + deterministic RANSAC; the K best distinct hypotheses re-scored on the dense clouds."""
 
     @dataclass
     class Options(FpfhOptions):
         max_iterations: int = 100_000
         ransac_confidence: float = 0.999
         edge_similarity: float = 0.9
+        mutual_filter: bool = False     # off: with few true matches (real depth) mutual drops too many
+        n_candidates: int = 16          # distinct RANSAC hypotheses re-scored (1: the max-inlier pose)
+        pose_scorer: str = "geometric"  # a POSE_SCORERS name; "inliers": most correspondence inliers
+        distinct_rotation_deg: float = 5.0   # hypotheses closer than this AND 1 voxel are one
+
+        def __post_init__(self):
+            super().__post_init__()
+            if int(self.n_candidates) < 1:
+                raise ValueError(f"n_candidates: expected a positive integer, got {self.n_candidates!r}")
+            if self.pose_scorer != "inliers" and self.pose_scorer not in POSE_SCORERS:
+                raise ValueError(f"pose_scorer: expected 'inliers' or one of {sorted(POSE_SCORERS)}, "
+                                 f"got {self.pose_scorer!r}")
 
     def estimate(self, query, ref, seed: int) -> BackendOutput:
         opts = self.options
         voxel, query_down, ref_down, corr, mutual_used, timings = self._features(query, ref)
         pts_query, pts_ref = np.asarray(query_down.points), np.asarray(ref_down.points)
+        src, tgt = pts_query[corr[:, 0]], pts_ref[corr[:, 1]]
         threshold = opts.distance_mult * voxel
 
         t0 = perf_counter()
         rng = np.random.default_rng(seed)
-        T, inliers, drawn = ransac_correspondences(
-            pts_query[corr[:, 0]], pts_ref[corr[:, 1]], threshold, rng, int(opts.max_iterations),
-            float(opts.ransac_confidence), float(opts.edge_similarity))
+        rescore = int(opts.n_candidates) > 1 and opts.pose_scorer != "inliers"
+        T, inliers, drawn, pool, _ = ransac_hypotheses(
+            src, tgt, threshold, rng, int(opts.max_iterations), float(opts.ransac_confidence),
+            float(opts.edge_similarity), pool_size=CANDIDATE_POOL_FACTOR * int(opts.n_candidates) if rescore else 0)
         timings["ransac"] = perf_counter() - t0
-        n_inliers = int(inliers.sum())
-        if n_inliers < 3:
+        if int(inliers.sum()) < 3:
             raise BackendFailure(f"RANSAC found no consistent triplet among {len(corr)} correspondences")
-
-        confidence, fitness = fit_confidence(query_down, ref_down, T, threshold, n_inliers)
         info = {"voxel": voxel, "scale": resolve_lengths(opts, ref.extent, ("voxel",))[1],
                 "num_correspondences": int(len(corr)), "mutual_filter": mutual_used,
-                "num_inliers": n_inliers, "inlier_ratio": n_inliers / len(corr), "hypotheses": int(drawn),
-                "fitness_voxel": fitness, "distance_threshold": threshold}
+                "hypotheses": int(drawn), "distance_threshold": threshold}
+        if rescore and pool is not None:
+            t0 = perf_counter()
+            T, inliers, info["candidates"] = self._rescore(query, ref, query_down, ref_down, T, pool, src, tgt,
+                                                             threshold, voxel)
+            timings["rescore"] = perf_counter() - t0
+        n_inliers = int(inliers.sum())
+        confidence, fitness = fit_confidence(query_down, ref_down, T, threshold, n_inliers)
+        info.update(num_inliers=n_inliers, inlier_ratio=n_inliers / len(corr), fitness_voxel=fitness)
         return BackendOutput(T, pts_query, pts_ref, corr[inliers], confidence, timings, info)
+
+    def _rescore(self, query, ref, query_down, ref_down, T_best, pool, src, tgt, threshold, voxel):
+        """The max-inlier pose and the pool's best distinct hypotheses, each re-fitted to its
+        correspondence inliers, scored by the pose scorer; the best score wins (ties: more
+        inliers). -> (T, inliers (K,) bool, info dict)."""
+        opts = self.options
+        thr2 = threshold ** 2
+        candidates = np.concatenate([T_best[None], pool])
+        keep = distinct_poses(candidates, int(opts.n_candidates), float(opts.distinct_rotation_deg), voxel)
+        fitted, inlier_sets = [], []
+        for i in keep:   # keep[0] == 0: the max-inlier pose, already re-fitted
+            if i == 0:
+                T_fit, inl = T_best, np.sum((transform_points(T_best, src) - tgt) ** 2, axis=1) < thr2
+            else:
+                T_fit, inl = refit_to_inliers(candidates[i], src, tgt, thr2)
+            fitted.append(T_fit)
+            inlier_sets.append(inl)
+        fitted = np.stack(fitted)
+        scores = np.asarray(POSE_SCORERS[opts.pose_scorer](query, ref, fitted, query_down=query_down,
+                                                           ref_down=ref_down, voxel=voxel), dtype=np.float64)
+        counts = np.array([inl.sum() for inl in inlier_sets])
+        best = int(np.lexsort((-counts, -np.round(scores, 12)))[0])
+        info = {"n": int(len(fitted)), "chosen": best, "scorer": opts.pose_scorer,
+                "scores": scores.tolist(), "inliers": counts.tolist()}
+        return fitted[best], inlier_sets[best], info
 
 
 @register_backend("fpfh_fgr")
