@@ -3,7 +3,7 @@ baselines, print a table and write overlay images. Offline, CPU, well under a mi
 
 The pairs: the checkout's ``data_samples/`` (six pairs) when regtool runs from a checkout, else
 the two pairs that ship inside the package (``regtool/samples/``). ``--quick`` registers the
-packaged pairs with ``cvsi`` and ``fpfh_ransac`` only (about 15 s on a 2-core CPU)."""
+packaged pairs with ``cvsi`` and ``fpfh_ransac`` only (under a minute on a 2-core CPU)."""
 from __future__ import annotations
 
 import argparse
