@@ -164,3 +164,18 @@ def test_dataset_items_are_reproducible_per_index_regardless_of_worker(tmp_path)
     assert tuple(batch["T_ref_from_query"].shape) == (2, 4, 4)
     ds.set_epoch(1)
     assert not np.array_equal(ds[3]["query_rgb"], item["query_rgb"])  # another epoch, another draw
+
+
+def test_real_like_query_mask_bleeds_onto_background_and_its_depth_is_sensor_like(pools):
+    pair = _pair(pools, index=1, protocol="real-like")
+    visib = pair.query_visib_mask
+    assert 1 <= pair.meta["bleed_px"] <= 3
+    assert (pair.query.mask & ~visib).sum() > 0 and (visib & ~pair.query.mask).sum() == 0
+    clean = _pair(pools, index=1, protocol="real-like", clean=True)   # the reference honours the caller's sensor
+    assert clean.ref.depth.dtype == np.float32 and pair.query.depth.dtype == np.uint16
+
+
+def test_protocol_seeds_do_not_move_when_a_protocol_is_added():
+    from regtool.data.pairs import _protocol_code
+
+    assert [_protocol_code(p) for p in ("challenging", "first-frame", "mild", "view-pairs")] == [0, 1, 2, 3]

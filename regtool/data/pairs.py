@@ -12,6 +12,10 @@ uniformly over 10-degree bins):
                  of 0.05-0.25 sqrt(mask area)
   "mild":        0-90 deg, query mask with segmenter-like noise
   "first-frame": one fixed reference view per object, queries 0-90 deg from it
+  "real-like":   0-90 deg, the query through SensorConfig.real_like() (correlated z^2 noise,
+                 edge bands, projector shadows, texture holes, disparity steps, 1-2 px
+                 depth-to-RGB misregistration) with its mask bleeding 1-3 px onto the background;
+                 the reference through the default sensor (a rendered reference, as in practice)
 """
 from __future__ import annotations
 
@@ -24,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from regtool.data.asset import MeshAsset
-from regtool.data.masks import challenging_dilation, mild_mask_noise
+from regtool.data.masks import challenging_dilation, dilate, mild_mask_noise
 from regtool.data.render import RenderedView
 from regtool.data.scene import SceneConfig, build_scene
 from regtool.data.sensor import SensorConfig, apply_depth_effects, apply_rgb_effects, to_sensor_depth
@@ -38,11 +42,13 @@ from regtool.observation import Observation
 class Protocol:
     name: str
     angle_range: tuple[float, float] = (0.0, 90.0)
-    query_mask: str = "gt"          # "gt" | "dilate" | "mild"
+    query_mask: str = "gt"          # "gt" | "dilate" | "mild" | "bleed"
     fixed_reference: bool = False
     n_distractors: tuple[int, int] = (0, 3)
     touching_prob: float = 0.6
     dilation_fraction: tuple[float, float] = (0.05, 0.25)
+    query_sensor: str = "default"   # "default" (the caller's SensorConfig) | "real-like"
+    bleed_px: tuple[int, int] = (1, 3)   # "bleed": dilation radius drawn in this range, pixels
 
 
 PROTOCOLS = {
@@ -50,7 +56,10 @@ PROTOCOLS = {
     "challenging": Protocol("challenging", (60.0, 90.0), "dilate", n_distractors=(2, 4), touching_prob=0.9),
     "mild": Protocol("mild", query_mask="mild"),
     "first-frame": Protocol("first-frame", fixed_reference=True),
+    "real-like": Protocol("real-like", query_mask="bleed", query_sensor="real-like"),
 }
+# seeds of each protocol's pairs; fixed so that a new protocol never renumbers the others
+_PROTOCOL_CODES = {"challenging": 0, "first-frame": 1, "mild": 2, "view-pairs": 3, "real-like": 4}
 BIN_DEG = 10.0
 
 
@@ -141,7 +150,7 @@ def render_target_view(asset: MeshAsset, R_m2c: np.ndarray, rng: np.random.Gener
 def observe(view: RenderedView, rng: np.random.Generator, sensor_cfg: SensorConfig,
             mask: np.ndarray) -> Observation:
     """Sensor effects applied to a noise-free render -> Observation (uint16 mm or float metres)."""
-    depth_m = apply_depth_effects(view.depth_m, rng, sensor_cfg)
+    depth_m = apply_depth_effects(view.depth_m, rng, sensor_cfg, rgb=view.rgb)
     if (depth_m[mask] > 0).sum() < 40:  # keep the Observation valid under heavy dropout
         depth_m = view.depth_m
     depth, scale = to_sensor_depth(depth_m, sensor_cfg)
@@ -155,7 +164,17 @@ def perturb_query_mask(mask_visib: np.ndarray, protocol: Protocol, rng: np.rando
         return mask, {"dilation_radius_px": radius}
     if protocol.query_mask == "mild":
         return mild_mask_noise(mask_visib, rng), {}
+    if protocol.query_mask == "bleed":
+        radius = int(rng.integers(protocol.bleed_px[0], protocol.bleed_px[1] + 1))
+        return dilate(mask_visib, radius), {"bleed_px": radius}
     return mask_visib.copy(), {}
+
+
+def query_sensor(protocol: Protocol, sensor_cfg: SensorConfig) -> SensorConfig:
+    """The query's sensor: SensorConfig.real_like() for a real-like protocol, else ``sensor_cfg``."""
+    if protocol.query_sensor == "real-like":
+        return SensorConfig.real_like()
+    return sensor_cfg
 
 
 def mesh_file(asset: MeshAsset, folder: str | os.PathLike | None = None) -> str:
@@ -183,7 +202,7 @@ def make_pair(pair_id: str, asset: MeshAsset, q_view: RenderedView, r_view: Rend
     (the reference's from ``ref_rng`` when given, so a fixed reference stays identical)."""
     symmetries = asset_symmetries(asset) if symmetries is None else symmetries
     q_mask, meta = perturb_query_mask(q_view.mask_visib, protocol, rng)
-    query = observe(q_view, rng, sensor_cfg, q_mask)
+    query = observe(q_view, rng, query_sensor(protocol, sensor_cfg), q_mask)
     ref = observe(r_view, rng if ref_rng is None else ref_rng, sensor_cfg, r_view.mask_visib)
     meta.update(query_visib_fract=q_view.visib_fract, ref_visib_fract=r_view.visib_fract,
                 query_mask_amodal=q_view.mask_amodal, ref_mask_amodal=r_view.mask_amodal)
@@ -223,7 +242,7 @@ def object_pool(split: str, indices, detect_symmetry: bool = True) -> ObjectPool
 
 
 def _protocol_code(name: str) -> int:
-    return sorted(PROTOCOLS).index(name)
+    return _PROTOCOL_CODES[name]
 
 
 def render_pair(index: int, protocol: str | Protocol, targets: list[MeshAsset],

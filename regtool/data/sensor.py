@@ -3,6 +3,13 @@
 Depth (metres, 0 = missing): Kinect-like axial noise sigma(z) = a + b (z - 0.4)^2 (Nguyen et al.
 2012: a = 1.2 mm, b = 1.9 mm/m^2), missing depth and flying pixels at depth edges, random holes and
 dropout, uint16 millimetre quantisation. RGB (uint8): Gaussian noise, blur, exposure, colour jitter.
+
+``SensorConfig.real_like()`` adds what real structured-light / ToF depth shows and clean renders
+hide (issue 16), each switchable and off by default: spatially correlated axial noise, a band of
+flying pixels and dropouts 2 px wide at discontinuities, projector shadows (missing depth on the
+background side of an occluding edge, along the baseline), holes on dark or specular (saturated)
+texture, disparity quantisation (depth steps growing with z^2) and a 1-2 px misregistration of
+depth against RGB (the mask, drawn on the RGB, then bleeds onto background depth).
 """
 from __future__ import annotations
 
@@ -32,6 +39,27 @@ class SensorConfig:
     exposure_gain: tuple[float, float] = (0.7, 1.3)
     color_jitter: bool = True
     channel_gain: tuple[float, float] = (0.9, 1.1)
+    # real-like effects (SensorConfig.real_like); all off by default
+    noise_correlation_px: float = 0.0            # Gaussian blur sigma of the axial noise field
+    edge_band_px: int = 1                        # flying pixels / edge dropouts this far from an edge
+    shadows: bool = False
+    shadow_width_px: tuple[int, int] = (1, 5)    # projector shadow band, along +u (the baseline)
+    shadow_jump_m: float = 0.01                  # depth step that casts a shadow
+    texture_holes: bool = False
+    dark_threshold: float = 35.0                 # grey level (0-255) below which depth may be missing
+    specular_threshold: float = 250.0            # grey level above which (saturated) depth may be missing
+    texture_hole_prob: float = 0.6
+    disparity_quantization: bool = False
+    focal_baseline_px_m: float = 43.5            # f (580 px) x baseline (0.075 m), Kinect v1
+    disparity_step_px: float = 0.125             # 1/8 px sub-pixel disparity
+    misregistration_px: tuple[int, int] = (0, 0)  # |shift| of depth against RGB, pixels
+
+    @classmethod
+    def real_like(cls) -> "SensorConfig":
+        """Every effect on, at the strength real Kinect / Xtion / RealSense depth shows."""
+        return cls(noise_scale=(1.0, 2.0), noise_correlation_px=1.5, edge_band_px=2, flying_prob=0.4,
+                   edge_dropout_prob=0.6, shadows=True, texture_holes=True, disparity_quantization=True,
+                   misregistration_px=(1, 2), max_holes=4, dropout_prob=0.005)
 
     @classmethod
     def clean(cls) -> "SensorConfig":
@@ -60,25 +88,93 @@ def axial_sigma_m(z: np.ndarray) -> np.ndarray:
     return 0.0012 + 0.0019 * (z - 0.4) ** 2
 
 
-def depth_edges(depth_m: np.ndarray, rel_threshold: float = 0.03) -> np.ndarray:
-    """(H, W) bool: pixels whose 3x3 neighbourhood spans a depth jump > rel_threshold x depth."""
+def depth_edges(depth_m: np.ndarray, rel_threshold: float = 0.03, kernel: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) bool: pixels whose neighbourhood (``kernel``, default 3x3) spans a depth jump >
+    rel_threshold x depth."""
+    kernel = np.ones((3, 3), np.uint8) if kernel is None else kernel
     big = np.where(depth_m > 0, depth_m, 0).astype(np.float32)
-    hi = cv2.dilate(big, np.ones((3, 3), np.uint8))
-    lo = cv2.erode(np.where(depth_m > 0, depth_m, 1e4).astype(np.float32), np.ones((3, 3), np.uint8))
+    hi = cv2.dilate(big, kernel)
+    lo = cv2.erode(np.where(depth_m > 0, depth_m, 1e4).astype(np.float32), kernel)
     return (depth_m > 0) & ((hi - lo) > rel_threshold * np.maximum(depth_m, 1e-3)) & (lo < 1e3)
 
 
-def apply_depth_effects(depth_m: np.ndarray, rng: np.random.Generator, cfg: SensorConfig) -> np.ndarray:
-    """(H, W) float metres -> (H, W) float32 metres with the enabled effects (0 = missing)."""
+def shift_image(img: np.ndarray, du: int, dv: int, fill=0) -> np.ndarray:
+    """(H, W, ...) -> the image moved by (du, dv) pixels (content at (u, v) goes to (u+du, v+dv)),
+    uncovered pixels set to ``fill``."""
+    out = np.full_like(img, fill)
+    H, W = img.shape[:2]
+    src_v, dst_v = slice(max(0, -dv), H - max(0, dv)), slice(max(0, dv), H - max(0, -dv))
+    src_u, dst_u = slice(max(0, -du), W - max(0, du)), slice(max(0, du), W - max(0, -du))
+    out[dst_v, dst_u] = img[src_v, src_u]
+    return out
+
+
+def misregistration_shift(rng: np.random.Generator, cfg: SensorConfig) -> tuple[int, int]:
+    """(du, dv) integer pixels with max(|du|, |dv|) drawn in cfg.misregistration_px (0, 0 when off)."""
+    lo, hi = cfg.misregistration_px
+    if hi <= 0:
+        return 0, 0
+    size = int(rng.integers(max(lo, 1), hi + 1))
+    angle = rng.uniform(0, 2 * np.pi)
+    du, dv = int(round(size * np.cos(angle))), int(round(size * np.sin(angle)))
+    return (du, dv) if (du, dv) != (0, 0) else (size, 0)
+
+
+def projector_shadow(depth_m: np.ndarray, width_px: int, jump_m: float) -> np.ndarray:
+    """(H, W) bool: pixels within ``width_px`` along +u behind a nearer surface edge (depth step
+    > ``jump_m`` m): the background the projector cannot light beside an occluding edge."""
+    valid = depth_m > 0
+    shadow = np.zeros(depth_m.shape, dtype=bool)
+    for s in range(1, int(width_px) + 1):
+        left = np.full_like(depth_m, np.inf)
+        left[:, s:] = np.where(valid[:, :-s], depth_m[:, :-s], np.inf)
+        shadow |= valid & (left < depth_m - jump_m)
+    return shadow
+
+
+def texture_hole_mask(rgb: np.ndarray, rng: np.random.Generator, cfg: SensorConfig) -> np.ndarray:
+    """(H, W) bool: pixels of dark or saturated texture that lose their depth (each region's
+    pixels with probability cfg.texture_hole_prob, decided per 4x4 block so holes are blobs)."""
+    grey = rgb.astype(np.float32).mean(axis=2)
+    bad = (grey < cfg.dark_threshold) | (grey > cfg.specular_threshold)
+    H, W = grey.shape
+    blocks = rng.uniform(size=((H + 3) // 4, (W + 3) // 4)) < cfg.texture_hole_prob
+    return bad & np.repeat(np.repeat(blocks, 4, axis=0), 4, axis=1)[:H, :W]
+
+
+def quantize_disparity(depth_m: np.ndarray, focal_baseline_px_m: float, step_px: float) -> np.ndarray:
+    """Depth (m) -> depth rounded to the disparity grid d = f b / z in steps of ``step_px``: the
+    depth step grows as z^2 step / (f b) (2.9 mm at 1 m for a Kinect v1)."""
+    out = depth_m.copy()
+    ok = depth_m > 0
+    disparity = np.round(focal_baseline_px_m / depth_m[ok] / step_px) * step_px
+    out[ok] = focal_baseline_px_m / np.maximum(disparity, step_px)
+    return out
+
+
+def apply_depth_effects(depth_m: np.ndarray, rng: np.random.Generator, cfg: SensorConfig,
+                        rgb: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) float metres -> (H, W) float32 metres with the enabled effects (0 = missing).
+    rgb (H, W, 3) uint8, the registered colour image: needed by texture_holes (skipped without)."""
     d = np.array(depth_m, np.float32, copy=True)
+    du, dv = misregistration_shift(rng, cfg)
+    if (du, dv) != (0, 0):
+        d = shift_image(d, du, dv)
+    if cfg.texture_holes and rgb is not None:
+        holes = shift_image(texture_hole_mask(rgb, rng, cfg), du, dv, False)
+        d[holes] = 0
+    if cfg.shadows:
+        width = int(rng.integers(cfg.shadow_width_px[0], cfg.shadow_width_px[1] + 1))
+        d[projector_shadow(d, width, cfg.shadow_jump_m)] = 0
     flat = d.reshape(-1)
     if cfg.flying_pixels or cfg.edge_dropout:
-        edge_idx = np.flatnonzero(depth_edges(d))  # sparse: draw random numbers for these only
+        k = np.ones((2 * cfg.edge_band_px + 1,) * 2, np.uint8)
+        edge_idx = np.flatnonzero(depth_edges(d, kernel=k))  # sparse: draw random numbers for these only
         u = rng.uniform(size=len(edge_idx))
         if cfg.flying_pixels:
             valid = d > 0
-            hi = cv2.dilate(d, np.ones((3, 3), np.uint8)).reshape(-1)
-            lo = cv2.erode(np.where(valid, d, 1e4).astype(np.float32), np.ones((3, 3), np.uint8)).reshape(-1)
+            hi = cv2.dilate(d, k).reshape(-1)
+            lo = cv2.erode(np.where(valid, d, 1e4).astype(np.float32), k).reshape(-1)
             fly = edge_idx[u < cfg.flying_prob]
             alpha = rng.uniform(size=len(fly)).astype(np.float32)
             flat[fly] = lo[fly] + alpha * (hi[fly] - lo[fly])
@@ -89,7 +185,13 @@ def apply_depth_effects(depth_m: np.ndarray, rng: np.random.Generator, cfg: Sens
     if cfg.axial_noise:
         scale = rng.uniform(*cfg.noise_scale)
         noise = standard_noise(rng, d.shape)
+        if cfg.noise_correlation_px > 0:   # correlated field, rescaled to unit variance
+            s = float(cfg.noise_correlation_px)
+            noise = cv2.GaussianBlur(noise, (0, 0), s) * np.float32(2.0 * np.sqrt(np.pi) * s)
         d = (d + scale * axial_sigma_m(d) * noise) * (d > 0)
+        flat = d.reshape(-1)
+    if cfg.disparity_quantization:
+        d = quantize_disparity(d, cfg.focal_baseline_px_m, cfg.disparity_step_px).astype(np.float32)
         flat = d.reshape(-1)
     if cfg.holes:
         h, w = d.shape
