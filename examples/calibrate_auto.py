@@ -162,7 +162,7 @@ def main():
         print(f"confidence {name}: AUROC of the tuning pairs' returned poses {auroc(s, ok):.3f} ({len(s)} poses)")
     chosen_conf = max(confidences, key=lambda n: summary["confidence"][n]["auroc_returned_poses"])
     s, ok = returned_poses(tune, selection, confidences[chosen_conf])
-    calibration = fit_isotonic(s, ok)
+    calibration = fit_isotonic(s, ok).compact()
     out = {"success": "MSSD < 0.1 x diameter",
            **Verifier(selection, calibration, confidences[chosen_conf]).to_dict(),
            "chosen": {"selection": chosen_sel, "confidence": chosen_conf},

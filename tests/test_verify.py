@@ -180,3 +180,15 @@ def test_calibration_lives_beside_the_verifier_and_eval_reexports_it():
 
     assert eval_cal.IsotonicCalibration is verify_cal.IsotonicCalibration
     assert eval_cal.fit_isotonic is verify_cal.fit_isotonic
+
+
+def test_compact_calibration_is_the_same_function():
+    from regtool.verify import fit_isotonic
+
+    rng = np.random.default_rng(3)
+    scores = rng.normal(size=300)
+    cal = fit_isotonic(scores, rng.random(300) < 1 / (1 + np.exp(-2 * scores)))
+    small = cal.compact()
+    assert len(small.x) < len(cal.x)
+    grid = np.linspace(-4, 4, 2001)
+    assert np.allclose(small(grid), cal(grid))

@@ -28,6 +28,15 @@ class IsotonicCalibration:
         out = np.interp(np.asarray(confidence, dtype=np.float64), self.x, self.y)
         return float(out) if np.ndim(out) == 0 else out
 
+    def compact(self) -> "IsotonicCalibration":
+        """The same function with only the first and last x of each run of equal y (the map is
+        linear between consecutive points, so the interior points of a constant run are redundant)."""
+        y = self.y
+        same_prev = np.r_[False, y[1:] == y[:-1]]
+        same_next = np.r_[y[:-1] == y[1:], False]
+        keep = ~(same_prev & same_next)
+        return IsotonicCalibration(self.x[keep], self.y[keep], self.n_pairs)
+
     def to_dict(self) -> dict:
         return {"x": self.x.tolist(), "y": self.y.tolist(), "n_pairs": int(self.n_pairs)}
 
