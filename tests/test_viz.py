@@ -8,16 +8,18 @@ from regtool.viz.figures import cosine_similarity_map, correspondence_residuals
 
 def test_block_attention_rows_are_distributions_and_reproduce_the_block_update():
     torch.manual_seed(0)
-    block = CVSIBlock(dim=16, heads=4, ffn_mult=2).eval()
+    block = CVSIBlock(dim=16, heads=4, ffn_mult=2, gate_init=0.5).eval()
+    with torch.no_grad():
+        block.gate_ffn.uniform_(0.2, 0.8)
     x, other = torch.randn(1, 5, 16), torch.randn(1, 7, 16)
     att = block_attention(block, x, other)
     assert att.shape == (1, 4, 5, 7)
     assert torch.allclose(att.sum(-1), torch.ones(1, 4, 5))
-    # the attention-weighted values + residual + FFN equal the block's own forward
+    # the gated attention-weighted values + residual + gated FFN equal the block's own forward
     v = block.w_v(block.norm_in(other)).view(1, 7, 4, 4).transpose(1, 2)
-    delta = (att @ v).transpose(1, 2).reshape(1, 5, 16)
+    delta = block.gate_att * (att @ v).transpose(1, 2).reshape(1, 5, 16)
     mid = x + delta
-    assert torch.allclose(mid + block.ffn(block.norm_ffn(mid)), block(x, other), atol=1e-5)
+    assert torch.allclose(mid + block.gate_ffn * block.ffn(block.norm_ffn(mid)), block(x, other), atol=1e-5)
 
 
 def test_cosine_similarity_map_of_a_token_to_itself_is_one():
