@@ -166,3 +166,42 @@ def test_render_cli_writes_a_resumable_set_that_load_pairs_reads(tmp_path):
     pairs = load_pairs(tmp_path)
     assert [p.pair_id for p in pairs] == ["view-pairs_1_000000", "view-pairs_1_000001"]
     assert pairs[0].query.depth.shape == (180, 240)
+
+
+def test_rounded_bop_rotations_are_projected_once_and_their_deviation_recorded(tmp_path):
+    """LM-O-like ground truth: cam_R_m2c rounded so that |R R^T - I| reaches 2e-3. The reader
+    returns the nearest rotation (which the strict user-pose check and the metrics accept) and
+    records the deviation; the strict check still rejects the file's matrix from a user."""
+    from scipy.spatial.transform import Rotation
+
+    from regtool.eval import metrics
+    from regtool.geometry.se3 import check_transform, orthonormality_error
+
+    scene = _hand_written_scene(tmp_path)
+    R_true = Rotation.from_rotvec([0.3, -0.5, 0.2]).as_matrix()
+    R_file = R_true * (1.0 + 1e-3)          # a uniform 1e-3 scale: |R R^T - I| = 2e-3
+    (scene / "scene_gt.json").write_text(json.dumps(
+        {"1": [{"cam_R_m2c": R_file.reshape(-1).tolist(), "cam_t_m2c": [10.0, -20.0, 500.0], "obj_id": 7}]}))
+    bop._scene_cache.cache_clear()
+    gt = bop.read_scene_gt(scene)[1][0]
+    assert gt["R_deviation"] == pytest.approx(orthonormality_error(R_file)) and gt["R_deviation"] > 1.9e-3
+    np.testing.assert_allclose(gt["T_m2c"][:3, :3], R_true, atol=1e-12)
+    check_transform(gt["T_m2c"])             # passes
+    T_file = gt["T_m2c"].copy()
+    T_file[:3, :3] = R_file
+    with pytest.raises(InputError):
+        check_transform(T_file)
+    pts = np.random.default_rng(0).normal(size=(50, 3)) * 0.05
+    assert metrics.add(gt["T_m2c"], gt["T_m2c"], pts) == 0.0
+    bop._scene_cache.cache_clear()
+
+
+def test_project_to_rotation_keeps_rotations_and_translation():
+    from regtool.geometry.se3 import make_transform, project_to_rotation, random_rotation
+
+    T = make_transform(random_rotation(np.random.default_rng(1)), [1.0, 2.0, 3.0])
+    P, dev = project_to_rotation(T)
+    np.testing.assert_allclose(P, T, atol=1e-12)
+    assert dev < 1e-12
+    with pytest.raises(InputError):
+        project_to_rotation(np.full((4, 4), np.nan))

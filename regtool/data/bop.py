@@ -61,12 +61,24 @@ def _floats(value, n: int, path, key: str, where: str) -> np.ndarray:
     return arr
 
 
-def pose_from_bop(R, t, path="pose", where="") -> np.ndarray:
-    """cam_R_m2c (9, row-major), cam_t_m2c (3, mm) -> (4, 4) metres."""
+def pose_from_bop_with_deviation(R, t, path="pose", where="") -> tuple[np.ndarray, float]:
+    """cam_R_m2c (9, row-major), cam_t_m2c (3, mm) -> ((4, 4) metres, deviation). Rotations in
+    files are rounded (LM-O's deviate by up to 2e-3 from orthonormal), so R is projected to the
+    nearest rotation (SVD) here, once; deviation = max |R R^T - I| of the file's R."""
+    from regtool.geometry.se3 import project_to_rotation
+
     T = np.eye(4)
     T[:3, :3] = _floats(R, 9, path, "cam_R_m2c", where).reshape(3, 3)
     T[:3, 3] = _floats(t, 3, path, "cam_t_m2c", where) * 1e-3
-    return T
+    if np.linalg.det(T[:3, :3]) <= 0:
+        raise InputError(f"{path}: cam_R_m2c in {where} is not a rotation (determinant <= 0)")
+    return project_to_rotation(T)
+
+
+def pose_from_bop(R, t, path="pose", where="") -> np.ndarray:
+    """cam_R_m2c (9, row-major), cam_t_m2c (3, mm) -> (4, 4) metres, R projected to the nearest
+    rotation (``pose_from_bop_with_deviation``)."""
+    return pose_from_bop_with_deviation(R, t, path, where)[0]
 
 
 def pose_to_bop(T: np.ndarray) -> dict:
@@ -118,7 +130,8 @@ def read_scene_camera(scene_dir: str | os.PathLike) -> dict[int, dict]:
 
 
 def read_scene_gt(scene_dir: str | os.PathLike) -> dict[int, list[dict]]:
-    """scene_gt.json -> {im_id: [{"obj_id": int, "T_m2c": (4, 4) metres}, ...]}."""
+    """scene_gt.json -> {im_id: [{"obj_id": int, "T_m2c": (4, 4) metres, "R_deviation": float}, ...]}
+    (R projected to the nearest rotation; R_deviation = max |R R^T - I| as the file had it)."""
     path = Path(scene_dir) / "scene_gt.json"
     data = read_json(path, "scene_gt")
     out = {}
@@ -126,8 +139,9 @@ def read_scene_gt(scene_dir: str | os.PathLike) -> dict[int, list[dict]]:
         lst = []
         for i, gt in enumerate(gts):
             where = f"image {k}, annotation {i}"
-            T = pose_from_bop(_key(gt, "cam_R_m2c", path, where), _key(gt, "cam_t_m2c", path, where), path, where)
-            lst.append({"obj_id": int(_key(gt, "obj_id", path, where)), "T_m2c": T})
+            T, dev = pose_from_bop_with_deviation(_key(gt, "cam_R_m2c", path, where),
+                                                  _key(gt, "cam_t_m2c", path, where), path, where)
+            lst.append({"obj_id": int(_key(gt, "obj_id", path, where)), "T_m2c": T, "R_deviation": dev})
         out[int(k)] = lst
     return out
 
@@ -373,6 +387,15 @@ def read_pair_list(path: str | os.PathLike) -> dict:
     return data
 
 
+def _gt_deviation(root: Path, split: str, *views) -> float:
+    """The largest R_deviation of the ground truth of the given pair views ({scene_id, im_id, gt_id})."""
+    devs = []
+    for v in views:
+        _, gts, _ = _scene_cache(str(Path(root) / split / f"{int(v['scene_id']):06d}"))
+        devs.append(gts[int(v["im_id"])][int(v.get("gt_id", 0))].get("R_deviation", 0.0))
+    return float(max(devs))
+
+
 def read_pair_set(root: str | os.PathLike, n_pairs: int | None = None, pair_list: str | os.PathLike | None = None,
                   split: str | None = None):
     """Pairs of a BOP dataset from its pair list (default ROOT/pairs.json) -> list[Pair]."""
@@ -405,7 +428,8 @@ def read_pair_set(root: str | os.PathLike, n_pairs: int | None = None, pair_list
                         model_points=asset.model_points(2000), diameter=asset.diameter, symmetries=syms,
                         mesh_path=str(mesh_m), protocol=str(p.get("protocol", "pair-list")),
                         rotation_deg=float(p.get("rotation_deg", symmetry_reduced_angle_deg(Tq, Tr, syms))),
-                        query_visib_mask=visib_q, meta=dict(p.get("meta", {}))))
+                        query_visib_mask=visib_q,
+                        meta={**p.get("meta", {}), "gt_R_deviation": _gt_deviation(root, split, q, r)}))
     return out
 
 

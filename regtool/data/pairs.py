@@ -289,14 +289,19 @@ def generate_pairs(protocol: str, n_pairs: int, seed: int = 0, split: str = "val
 
 
 def load_pairs(source: str | os.PathLike, n_pairs: int | None = None, seed: int = 0) -> list[Pair]:
-    """Pairs from a directory written by ``regtool render`` (BOP scenes + pairs.json), or rendered
-    on the fly from the VALIDATION objects for a protocol name (default 20 pairs)."""
+    """Pairs from a directory written by ``regtool render`` (BOP scenes + pairs.json), from a real
+    frame folder with a ``scene.json`` (``regtool.data.real``, default 12 pairs), or rendered on
+    the fly from the VALIDATION objects for a protocol name (default 20 pairs)."""
     if isinstance(source, str) and source in PROTOCOLS:
         return generate_pairs(source, 20 if n_pairs is None else int(n_pairs), seed=seed)
     path = Path(source)
     if not path.exists():
         raise InputError(f"source: {source!r} is neither a protocol name ({sorted(PROTOCOLS)}) "
                          "nor an existing directory")
+    if (path / "scene.json").exists() and not (path / "pairs.json").exists():
+        from regtool.data.real import real_frame_pairs    # one real frame: real-depth pairs
+
+        return real_frame_pairs(path, n_pairs=12 if n_pairs is None else int(n_pairs), seed=seed)
     if not (path / "pairs.json").exists():
         raise InputError(f"source: {path} has no pairs.json; render one with `regtool render --out {path}` "
                          "or, for a real BOP dataset, build a pair list with regtool.data.bop.bop_protocol_pairs "

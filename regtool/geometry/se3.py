@@ -61,6 +61,33 @@ def random_rotation(rng: np.random.Generator, max_angle_deg: float | None = None
     return Rotation.from_rotvec(axis * angle).as_matrix()
 
 
+def orthonormality_error(R: np.ndarray) -> float:
+    """max |R R^T - I| of a (3, 3) matrix (or the rotation block of a (4, 4) transform)."""
+    R = np.asarray(R, dtype=np.float64)[:3, :3]
+    return float(np.abs(R @ R.T - np.eye(3)).max())
+
+
+def project_to_rotation(T: np.ndarray) -> tuple[np.ndarray, float]:
+    """Nearest rigid transform to a (4, 4) (or (3, 3)) matrix read from a file: its 3x3 block
+    replaced by the nearest rotation in the Frobenius norm (SVD, U diag(1, 1, det) V^T), the rest
+    kept, last row [0, 0, 0, 1]. Returns (the same shape, float64; deviation = max |R R^T - I| of
+    the input). For ground truth at the boundary, once (BOP's cam_R_m2c deviate by up to 2e-3);
+    poses users hand in keep the strict ``check_transform``."""
+    M = np.asarray(T, dtype=np.float64)
+    if M.shape not in ((4, 4), (3, 3)) or not np.all(np.isfinite(M)):
+        raise InputError(f"pose: expected a finite (4, 4) or (3, 3) matrix, got shape {M.shape}")
+    U, _, Vt = np.linalg.svd(M[:3, :3])
+    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    R = U @ np.diag([1.0, 1.0, d]) @ Vt
+    deviation = orthonormality_error(M)
+    if M.shape == (3, 3):
+        return R, deviation
+    out = M.copy()
+    out[:3, :3] = R
+    out[3] = [0.0, 0.0, 0.0, 1.0]
+    return out, deviation
+
+
 def check_transform(T, name: str = "transformation") -> np.ndarray:
     """Validate a user-given rigid transform; return it as (4, 4) float64 or raise InputError."""
     try:
