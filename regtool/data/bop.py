@@ -399,7 +399,7 @@ def _gt_deviation(root: Path, split: str, *views) -> float:
 def read_pair_set(root: str | os.PathLike, n_pairs: int | None = None, pair_list: str | os.PathLike | None = None,
                   split: str | None = None):
     """Pairs of a BOP dataset from its pair list (default ROOT/pairs.json) -> list[Pair]."""
-    from regtool.data.pairs import Pair
+    from regtool.data.pair_types import Pair
     from regtool.data.symmetry import symmetry_reduced_angle_deg, symmetry_transforms
 
     root = Path(root)
@@ -420,7 +420,7 @@ def read_pair_set(root: str | os.PathLike, n_pairs: int | None = None, pair_list
         syms = symmetry_transforms(asset.symmetries_discrete, asset.symmetries_continuous)
         mesh_m = root / "models_m" / f"obj_{obj_id:06d}.ply"
         if not mesh_m.exists():
-            from regtool.data.pairs import mesh_file
+            from regtool.data.pair_types import mesh_file
 
             mesh_m = mesh_file(asset)
         out.append(Pair(pair_id=str(p.get("pair_id", f"pair_{i:06d}")), query=query, ref=ref, T_query_m2c=Tq,
@@ -469,7 +469,7 @@ def bop_protocol_pairs(root: str | os.PathLike, protocol: str, n_pairs: int, see
     different scenes when the object appears in several, else from different images.
     Returns the pair-list dict (also written as pairs_<protocol>_<seed>.json next to the masks)."""
     from regtool.data.masks import challenging_dilation
-    from regtool.data.pairs import get_protocol
+    from regtool.data.pair_types import get_protocol
     from regtool.data.symmetry import symmetry_reduced_angle_deg, symmetry_transforms
 
     proto = get_protocol(protocol)

@@ -14,7 +14,6 @@ ground truth is used after it returns, to score the estimate.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import platform
@@ -28,11 +27,11 @@ import numpy as np
 
 from regtool.errors import InputError
 from regtool.eval import metrics
+from regtool.eval.records import (  # noqa: F401  (re-exported)
+    CANDIDATE_DIR, SUCCESS_MSSD_FRACTION, gallery_candidates, gallery_rank, is_success)
 from regtool.geometry.se3 import invert_transform
 
-SUCCESS_MSSD_FRACTION = 0.1          # success for confidence AUROC: MSSD < 0.1 x diameter
 SHARD_DIR = "shards"
-CANDIDATE_DIR = Path("gallery") / "candidates"
 
 
 @dataclass
@@ -256,24 +255,6 @@ def evaluate_pair(pair, index: int, method: str, spec: BenchSpec, meshes: MeshCa
         record.update(status="error", error=f"scoring failed: {type(exc).__name__}: {exc}",
                       traceback=traceback.format_exc(limit=4))
     return record
-
-
-def is_success(record: dict) -> bool:
-    """MSSD below 0.1 x diameter (the success used for confidence quality)."""
-    e = record.get("errors") or {}
-    return e.get("mssd") is not None and e["mssd"] < SUCCESS_MSSD_FRACTION * record["diameter"]
-
-
-def gallery_rank(record: dict) -> str:
-    """Deterministic pseudo-random order of failures (a sample that any shard split reproduces)."""
-    return hashlib.sha1(record["key"].encode()).hexdigest()
-
-
-def gallery_candidates(records: list[dict], method: str, size: int) -> list[dict]:
-    """Up to ``size`` failed records of ``method`` that have a pose to draw, in gallery order."""
-    failed = [r for r in records if r["method"] == method and r.get("T_est") is not None
-              and not is_success(r)]
-    return sorted(failed, key=gallery_rank)[:size]
 
 
 # ------------------------------------------------------------------------------ running

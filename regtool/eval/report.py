@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from regtool.eval import recalls
-from regtool.eval.bench import CANDIDATE_DIR, gallery_candidates, is_success
+from regtool.eval.records import CANDIDATE_DIR, gallery_candidates, is_success
 
 ROTATION_BIN_DEG = 10.0
 PER_PAIR_FIELDS = ("pair_index", "pair_id", "method", "group", "obj_id", "rotation_deg", "diameter",
