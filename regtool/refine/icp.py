@@ -6,6 +6,13 @@ that extent; the levels go from coarse to fine. Robust kernels (Tukey, Huber) ta
 correspondence distance as their scale. Clouds too small for a level fall back to the finer
 resolution, and a pair that is still too small is returned unchanged with a note: Open3D is
 never handed an empty or degenerate cloud.
+
+Default levels (issue 16): two point-to-plane passes on 4%-voxel clouds (within 8%, then 4% of
+the extent: the coarse basin of plain Open3D's 1-voxel ICP) and a fine one at 2% within 2%, with
+normals over 8% of the extent (2 coarse voxels). Levels at the same voxel share their clouds.
+From the same fpfh_ransac poses this is level with or above plain Open3D point-to-plane ICP
+(1 voxel, 4% of the bounding-box diagonal) and the earlier 2% / 1.5% / 1% levels with 5%
+normals, at about a third of the earlier time.
 """
 from __future__ import annotations
 
@@ -14,11 +21,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from regtool.errors import InputError
-from regtool.geometry.normals import NORMAL_RADIUS_REL, downsample_with_normals
+from regtool.geometry.normals import downsample_with_normals
 
 REFINE_METHODS = ("icp", "point_to_point", "point_to_plane", "colored_icp", "gicp")
 KERNELS = ("tukey", "huber", "none")
 MIN_REFINE_POINTS = 10
+# 8% of the reference extent: 2 voxels of the coarse levels, as plain Open3D's tutorial. Measured
+# against the 5% used elsewhere (issue 16, fpfh_ransac poses, 30 + 30 rendered tuning pairs):
+# (AR_MSSD + AR_MSPD) / 2 0.568 / 0.460 vs 0.513 / 0.415 (view-pairs / challenging).
+REFINE_NORMAL_RADIUS_REL = 0.08
 
 
 @dataclass
@@ -27,10 +38,10 @@ class RefineOptions:
     fine; kernel: "tukey" | "huber" | "none"; max_iterations per level; normal_radius_rel: normal
     radius as a fraction of the reference extent (estimated only where the cloud has none)."""
 
-    levels: tuple = ((0.02, 0.08), (0.015, 0.04), (0.01, 0.02))
+    levels: tuple = ((0.04, 0.08), (0.04, 0.04), (0.02, 0.02))
     kernel: str = "tukey"
     max_iterations: int = 30
-    normal_radius_rel: float = NORMAL_RADIUS_REL
+    normal_radius_rel: float = REFINE_NORMAL_RADIUS_REL
     relative_fitness: float = 1e-6
     relative_rmse: float = 1e-6
 
@@ -123,8 +134,11 @@ def refine_pose(query_view, ref_view, T_init, method: str = "point_to_plane",
         return T, info
 
     result = None
+    level_clouds = {}    # levels at one voxel share their clouds
     for voxel_rel, dist_rel in opts.levels:
-        clouds = _level_clouds(query_pcd, ref_pcd, voxel_rel * extent, radius)
+        if voxel_rel not in level_clouds:
+            level_clouds[voxel_rel] = _level_clouds(query_pcd, ref_pcd, voxel_rel * extent, radius)
+        clouds = level_clouds[voxel_rel]
         if clouds is None:
             continue
         src, tgt = clouds
