@@ -9,10 +9,13 @@ from regtool._version import __version__
 _PUBLIC = {
     "InputError": "regtool.errors",
     "Observation": "regtool.observation",
+    "Reference": "regtool.reference",
     "RegistrationResult": "regtool.result",
     "absolute_pose": "regtool.api",
     "methods": "regtool.api",
+    "prepare_reference": "regtool.reference",
     "register": "regtool.api",
+    "register_many": "regtool.reference",
 }
 
 __all__ = sorted(_PUBLIC)

@@ -16,7 +16,7 @@ from regtool.backends.registry import (
 from regtool.errors import InputError
 from regtool.geometry.se3 import check_transform, invert_transform
 from regtool.observation import Observation
-from regtool.preprocess import PreprocessOptions, prepare_pair, view_from_point_cloud
+from regtool.preprocess import PreprocessOptions, prepare_view, view_from_point_cloud
 from regtool.result import RegistrationResult
 
 from regtool.verify.fit import (  # noqa: F401  (FitScorer, evaluate_fit moved to regtool.verify)
@@ -41,18 +41,27 @@ def _is_point_cloud(x) -> bool:
 
 
 def _prepare(query, ref, needs_image: bool, method: str, preprocess):
+    """-> (query PreparedView, reference PreparedView). ``ref`` may be a regtool.Reference; an
+    Observation or PointCloud is wrapped in a fresh one, so both run the same code."""
+    from regtool.reference import Reference
+
+    reference = ref if isinstance(ref, Reference) else None
+    if reference is not None:
+        ref = reference.observation
     if _is_point_cloud(query) or _is_point_cloud(ref):
         if not (_is_point_cloud(query) and _is_point_cloud(ref)):
             raise InputError("query/ref: pass two Observations or two open3d PointClouds, not a mix")
         if needs_image:
             raise InputError(f"query: method {method!r} needs RGB-D Observations, not point clouds")
-        return view_from_point_cloud(query, "query"), view_from_point_cloud(ref, "ref")
+        return view_from_point_cloud(query, "query"), (reference or Reference(ref)).view()
     for name, obs in (("query", query), ("ref", ref)):
         if not isinstance(obs, Observation):
             raise InputError(f"{name}: expected a regtool.Observation or open3d PointCloud, got {type(obs).__name__}")
         if needs_image and obs.rgb is None:
             raise InputError(f"{name}.rgb: method {method!r} needs an RGB image (rgb is None)")
-    return prepare_pair(query, ref, PreprocessOptions.from_any(preprocess))
+    options = PreprocessOptions.from_any(preprocess)
+    ref_view = (reference or Reference(ref)).view(options)     # the reference first, as prepare_pair
+    return prepare_view(query, options, ref_extent=ref_view.extent, name="query"), ref_view
 
 
 def _preprocess_defaults(classes) -> dict | None:
@@ -76,7 +85,8 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
     REFERENCE camera frame (``P_ref = P_query @ R.T + t``).
 
     query, ref: Observations (or open3d PointClouds for geometry-only methods), each with the
-    object's mask. method: one of ``methods()``, or a list of them: each runs (with ``refine``)
+    object's mask; ``ref`` may be a ``regtool.Reference`` (``prepare_reference``: the reference's
+    work is cached for later queries, same result). method: one of ``methods()``, or a list of them: each runs (with ``refine``)
     and the pose the verifier scores best wins (``res.method`` names it; ``res.info["candidates"]``
     holds every method's score). refine: None or one of "icp", "point_to_plane", "colored_icp",
     "gicp" applied after the backend. seed: same inputs and seed give the same result. threshold:
@@ -96,7 +106,9 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
         raise InputError(f"refine: expected None or one of {list(REFINE_METHODS)}, got {refine!r}")
     names = _method_names(method)
     per_method_options = _split_options(names, options)
+    t0 = perf_counter()   # imports, model loading and warm-up (first call only): timings["load"], not "total"
     backends = [(name, get_backend_class(name), get_backend(name, per_method_options[name])) for name in names]
+    t_load = perf_counter() - t0
     t0 = perf_counter()
     if preprocess is None:
         preprocess = _preprocess_defaults([cls for _, cls, _ in backends])
@@ -124,12 +136,13 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
     fitness, rmse = evaluate_fit(query_view, ref_view, T, threshold)
     info["fitness_threshold"] = float(threshold)
     info["ref_extent"] = float(ref_view.extent)
-    timings["total"] = perf_counter() - t_start
+    timings["total"] = perf_counter() - t_start - t_load
+    timings["load"] = t_load
     return RegistrationResult(
         transformation=T, method=run["name"], fitness=fitness, inlier_rmse=rmse,
         correspondences=np.asarray(out.correspondences, dtype=np.int64).reshape(-1, 2),
-        query_points=np.asarray(out.query_points, dtype=np.float64).reshape(-1, 3),
-        ref_points=np.asarray(out.ref_points, dtype=np.float64).reshape(-1, 3),
+        query_points=np.array(out.query_points, dtype=np.float64).reshape(-1, 3),   # copies: a
+        ref_points=np.array(out.ref_points, dtype=np.float64).reshape(-1, 3),       # Reference's cache is shared
         confidence=run["confidence"], timings=timings, info=info)
 
 
