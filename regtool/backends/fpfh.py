@@ -58,7 +58,16 @@ class FpfhOptions:
 
 
 def fpfh_cloud(view, voxel: float, opts: FpfhOptions):
-    """PreparedView -> (voxelised PointCloud with normals towards the camera, FPFH Feature (33, M))."""
+    """PreparedView -> (voxelised PointCloud with normals towards the camera, FPFH Feature (33, M)).
+    A regtool.Reference's view computes them once per (voxel, radii) (regtool.reference; read-only)."""
+    from regtool.reference import reference_cached
+
+    key = ("fpfh_cloud", float(voxel), float(opts.normal_radius_mult), float(opts.feature_radius_mult),
+           int(opts.feature_max_nn))
+    return reference_cached(view, key, lambda: _fpfh_cloud(view, voxel, opts))
+
+
+def _fpfh_cloud(view, voxel: float, opts: FpfhOptions):
     down = downsample_with_normals(view.point_cloud(), voxel, opts.normal_radius_mult * voxel)
     if len(down.points) < MIN_POINTS:
         raise BackendFailure(f"only {len(down.points)} points after voxelising at {voxel:.4g} m "
