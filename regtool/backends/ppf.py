@@ -264,14 +264,12 @@ class Ppf(Backend):
         lengths, scale_info = resolve_lengths(opts, ref.extent, METRIC_LENGTHS)
         voxel, normal_radius = lengths["voxel"], lengths["normal_radius"]
         t0 = perf_counter()
-        ref_pts, ref_nrm = ppf_cloud(ref, voxel, normal_radius)
-        if len(ref_pts) > opts.max_model_points:
-            from regtool.geometry.sampling import farthest_point_indices
+        from regtool.reference import reference_cached
 
-            keep = farthest_point_indices(ref_pts, int(opts.max_model_points), seed)
-            ref_pts, ref_nrm = ref_pts[keep], ref_nrm[keep]
+        key = ("ppf_model", voxel, normal_radius, int(opts.max_model_points), int(seed), int(opts.angle_bins),
+               int(opts.max_pairs_per_key))
+        ref_pts, ref_nrm, model, ref_tree = reference_cached(ref, key, lambda: self._model(ref, voxel, normal_radius, seed))
         query_pts, query_nrm = ppf_cloud(query, voxel, normal_radius)
-        model = build_model(ref_pts, ref_nrm, voxel, int(opts.angle_bins), int(opts.max_pairs_per_key))
         t1 = perf_counter()
 
         scene_refs = np.arange(0, len(query_pts), int(opts.scene_ref_step))
@@ -285,7 +283,6 @@ class Ppf(Backend):
         timings = {"model": t1 - t0, "voting": t2 - t1, "clustering": perf_counter() - t2}
 
         threshold = opts.fitness_distance_mult * voxel
-        ref_tree = cKDTree(ref_pts)
         best = self._choose(clusters, query, ref, query_pts, ref_tree, threshold, timings)
         T, fitness, corr = best["pose"], best["fitness"], best["corr"]
         confidence = fitness * min(1.0, best["size"] / FULL_CONFIDENCE_CLUSTER)
@@ -297,6 +294,19 @@ class Ppf(Backend):
         if "refine" in best:
             info["refine"] = best["refine"]
         return BackendOutput(T, query_pts, ref_pts, corr, confidence, timings, info)
+
+    def _model(self, ref, voxel: float, normal_radius: float, seed: int):
+        """The reference side, once per Reference: (model points (M, 3), normals (M, 3), PpfModel,
+        k-d tree of the model points)."""
+        opts = self.options
+        ref_pts, ref_nrm = ppf_cloud(ref, voxel, normal_radius)
+        if len(ref_pts) > opts.max_model_points:
+            from regtool.geometry.sampling import farthest_point_indices
+
+            keep = farthest_point_indices(ref_pts, int(opts.max_model_points), seed)
+            ref_pts, ref_nrm = ref_pts[keep], ref_nrm[keep]
+        model = build_model(ref_pts, ref_nrm, voxel, int(opts.angle_bins), int(opts.max_pairs_per_key))
+        return ref_pts, ref_nrm, model, cKDTree(ref_pts)
 
     def _choose(self, clusters, query, ref, query_pts, ref_tree, threshold, timings):
         best = dict(clusters[0])

@@ -71,6 +71,7 @@ class VfmFpfhOptions:
     distance_mult: float = 1.5           # RANSAC inlier distance = this x voxel
     edge_length_ratio: float = 0.9       # triplet edges must agree to this ratio
     icp: str | None = None               # None or a regtool.refine method, e.g. "point_to_plane"
+    num_threads: int | None = 1          # torch intra-op threads for the backbone (None: torch's own; regtool._threads)
 
     def __post_init__(self):
         if self.matching not in MATCHING:
@@ -92,6 +93,9 @@ class VfmFpfhOptions:
         for name in ("feature_max_nn", "ransac_max_iterations", "min_mutual"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name}: expected a positive integer, got {getattr(self, name)!r}")
+        from regtool._threads import check_thread_count
+
+        check_thread_count(self.num_threads, "num_threads")
         if self.crop_background not in ("zero", "keep"):
             raise InputError(f"crop_background: expected 'zero' or 'keep', got {self.crop_background!r}")
         stages = self.stage_list()
@@ -258,8 +262,17 @@ class VfmFpfhBackend(Backend):
         timings["features"] = perf_counter() - t0
 
         t0 = perf_counter()
-        vfm_q, vfm_r = (self.image_features([query, ref], [pts_q, pts_r]) if opts.fusion_weight > 0
-                        else (None, None))
+        vfm_q = vfm_r = None
+        if opts.fusion_weight > 0:    # one view per backbone batch: a Reference's features are reused bit for bit
+            from regtool._threads import torch_threads
+            from regtool.reference import reference_cached
+
+            key = ("vfm_features", opts.backbone, opts.backbone_weights, opts.device, opts.stages, opts.crop_background,
+                   float(opts.crop_pad_rel), opts.num_threads, voxel, float(opts.normal_radius_mult),
+                   float(opts.feature_radius_mult), int(opts.feature_max_nn))
+            with torch_threads(opts.num_threads):
+                vfm_r = reference_cached(ref, key, lambda: self.image_features([ref], [pts_r])[0])
+                vfm_q = self.image_features([query], [pts_q])[0]
         timings["backbone"] = perf_counter() - t0
 
         t0 = perf_counter()

@@ -1,0 +1,52 @@
+"""Thread budgets: torch's intra-op threads during regtool's inference, and pool workers.
+
+On a CPU that other processes keep busy, torch's OpenMP threads stall at their barriers: the
+EfficientNet-Lite0 backbone took 4.2 s per batch of two crops with 2 threads and 0.07-0.11 s
+with 1 thread on the loaded 2-core machine of issue 13 (/tmp/i13/thr.py). regtool's learned
+backends therefore run torch with ``num_threads`` threads (default 1, as many pool members run
+concurrently on their own threads) and restore the caller's setting afterwards.
+"""
+from __future__ import annotations
+
+import os
+from contextlib import contextmanager
+
+DEFAULT_TORCH_THREADS = 1
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on (the affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def check_thread_count(value, name: str, allow_none: bool = True):
+    """None (when allowed) or a positive int, else an InputError naming ``name``."""
+    from regtool.errors import InputError
+
+    if value is None and allow_none:
+        return None
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise InputError(f"{name}: expected {'None or ' if allow_none else ''}a positive integer, got {value!r}")
+    return value
+
+
+@contextmanager
+def torch_threads(n: int | None):
+    """Inside the block torch uses ``n`` intra-op threads (None: leave torch's setting); the
+    previous count is restored on exit. Per calling thread for OpenMP builds, global otherwise."""
+    if n is None:
+        yield
+        return
+    import torch
+
+    before = torch.get_num_threads()
+    if before != n:
+        torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        if before != n:
+            torch.set_num_threads(before)
