@@ -32,6 +32,7 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "cvsi_defaul
 POOL_BACKENDS = ("vfm_fpfh", "fpfh_ransac", "fpfh_fgr", "ppf")
 SELECT_MAX_POINTS = 1000   # points of each cloud that score the candidates (regtool.verify)
 SELECT_AGREEMENT_WEIGHT = 0.0   # on the model's agreement, added to the verifier's score
+STOP_ABOVE = None               # default stop_above: see the Options
 
 
 def resolve_weights(weights) -> Path:
@@ -136,6 +137,12 @@ class CVSIRegistrar:
                       pools: list | None = None) -> list[BackendOutput]:
         """PreparedViews of B queries (one batch) -> B BackendOutputs against ``ref_enc``.
         pools: per query, {name: BackendOutput} of other backends' poses that join the selection."""
+        state = self.forward_many(query_views, ref_enc, seed)
+        return [self.select(state, b, (pools[b] if pools else None) or {}) for b in range(len(query_views))]
+
+    def forward_many(self, query_views: list, ref_enc: ReferenceEncoding, seed: int = 0) -> dict:
+        """The model's forward of B queries against ``ref_enc`` (no selection yet) -> a state for
+        ``select``: {out, batch, views, inputs, ref_enc, stage_timings (per query, s)}."""
         from regtool.models.inputs import collate
 
         t0 = perf_counter()
@@ -152,24 +159,37 @@ class CVSIRegistrar:
         stage_t["backbone"] = (out["timings"].get("backbone", 0.0) + ref_enc.timings.get("backbone_ref", 0.0)) / B
         stage_t["inputs"] = t_inputs / B + ref_enc.timings.get("inputs_ref", 0.0) / B
         stage_t["encode_ref"] = ref_enc.timings.get("encode_ref", 0.0) / B
-        results = []
-        for b, (view, inp) in enumerate(zip(query_views, q_inputs)):
-            t0 = perf_counter()
-            output = self._select(b, out, batch, view, inp, ref_enc, (pools[b] if pools else None) or {})
-            output.timings = {**stage_t, "select": perf_counter() - t0}
-            results.append(output)
-        return results
+        return {"out": out, "batch": batch, "views": query_views, "inputs": q_inputs, "ref_enc": ref_enc,
+                "stage_timings": stage_t, "learned_scores": {}}
 
-    def _select(self, b, out, batch, view, inp, ref_enc, pool: dict) -> BackendOutput:
+    def select(self, state: dict, b: int, pool: dict | None = None) -> BackendOutput:
+        """Query b of a ``forward_many`` state -> its BackendOutput, selected among its learned
+        candidates and the ``pool`` {name: BackendOutput}; the learned candidates' scores are
+        computed once per state (a second call with a pool scores only the pool's poses)."""
+        t0 = perf_counter()
+        output = self._select(b, state["out"], state["batch"], state["views"][b], state["inputs"][b],
+                              state["ref_enc"], pool or {}, state["learned_scores"])
+        output.timings = {**state["stage_timings"], "select": perf_counter() - t0}
+        return output
+
+    def _select(self, b, out, batch, view, inp, ref_enc, pool: dict, learned_cache: dict | None = None) -> BackendOutput:
         """Query b's output: the best by ``selection_scores`` of its learned candidates and the
-        ``pool`` backends' outputs (the first of equal maxima; no scoring for a single candidate)."""
+        ``pool`` backends' outputs (the first of equal maxima; no scoring for a single candidate).
+        Every score is a function of its own pose alone, so the learned and the pool poses are
+        scored apart (the learned ones once per query, kept in ``learned_cache[b]``)."""
         learned = self._learned_poses(b, out)
         names = [f"learned_{k}" for k in range(len(learned))] + list(pool)
         Ts = np.concatenate([learned, np.stack([o.transformation for o in pool.values()])]) if pool else learned
         if len(Ts) == 1:
             return self._output(b, out, view, inp, ref_enc, 0)
         matches = {k: v[b:b + 1] for k, v in out["coarse_match"].items()}
-        scores = self.selection_scores(Ts, view, ref_enc, batch["pts_c_q"][b:b + 1], matches)
+        learned_cache = {} if learned_cache is None else learned_cache
+        if b not in learned_cache:
+            learned_cache[b] = self.selection_scores(learned, view, ref_enc, batch["pts_c_q"][b:b + 1], matches)
+        scores = learned_cache[b]
+        if pool:
+            pooled = self.selection_scores(Ts[len(learned):], view, ref_enc, batch["pts_c_q"][b:b + 1], matches)
+            scores = {k: np.concatenate([scores[k], pooled[k]]) for k in scores}
         pick = int(np.argmax(scores["total"]))
         output = self._output(b, out, view, inp, ref_enc, int(np.argmax(scores["total"][:len(learned)])))
         if pick >= len(learned):
@@ -288,8 +308,19 @@ class CVSIBackend(Backend):
         score_rel: float = 0.03        # the verifier's depth tolerance (and fitness / coverage
                                        # distance), x the reference extent
         verifier: str | None = None    # verifier JSON; None: the shipped regtool/weights/verifier.json
+        stop_above: float | None = STOP_ABOVE   # the pool runs only when the best learned candidate's
+                                       # calibrated probability is below this (None: always)
+        workers: int | None = None     # pool members run on this many threads (None: the cores, at most the pool)
+        num_threads: int | None = 1    # torch intra-op threads (None: torch's own; regtool._threads)
 
         def __post_init__(self):
+            from regtool._threads import check_thread_count
+
+            check_thread_count(self.workers, "workers")
+            check_thread_count(self.num_threads, "num_threads")
+            if self.stop_above is not None and not (isinstance(self.stop_above, (int, float))
+                                                    and 0 <= self.stop_above <= 1):
+                raise InputError(f"stop_above: expected None or a probability in [0, 1], got {self.stop_above!r}")
             names = [] if self.pool is None else [self.pool] if isinstance(self.pool, str) else self.pool
             if not isinstance(names, (list, tuple)) or any(n not in POOL_BACKENDS for n in names) \
                     or len(set(names)) != len(names):
@@ -298,26 +329,95 @@ class CVSIBackend(Backend):
             self.pool = tuple(names)
 
     def __init__(self, options):
+        from regtool.backends.registry import get_backend
+
         super().__init__(options)
         self.registrar = CVSIRegistrar(options.weights, options.device, options.verify, options.score_rel,
                                        options.verifier)
+        self.pool_backends = {name: get_backend(name, {}) for name in options.pool}   # loaded now, once
+
+    def reference_encoding(self, ref, seed: int) -> tuple[ReferenceEncoding, bool]:
+        """(the model's encoding of the reference PreparedView ``ref``, whether it was computed
+        now). A regtool.Reference's view keeps it for later queries (regtool.reference)."""
+        from regtool.reference import reference_cached
+
+        built = []
+
+        def build():
+            built.append(True)
+            return self.registrar.encode_reference(ref, seed)
+
+        key = ("cvsi_encoding", id(self.registrar.model), str(self.options.weights), str(self.registrar.device),
+               int(seed), self.options.num_threads)
+        return reference_cached(ref, key, build), bool(built)
 
     def estimate(self, query, ref, seed: int) -> BackendOutput:
-        from regtool.backends.registry import BackendFailure, get_backend
+        """The model's candidates; when the best one's calibrated probability is below
+        ``stop_above`` (or it is None), the pool members too (concurrently, ``workers``
+        threads); the verifier's selection over all of them."""
+        from concurrent.futures import ThreadPoolExecutor
 
-        ref_enc = self.registrar.encode_reference(ref, seed)
-        t0 = perf_counter()
-        pool = {}
-        for name in self.options.pool:
-            try:
-                pool[name] = get_backend(name, {}).estimate(query, ref, seed)
-            except BackendFailure:
-                pass
-        t_pool = perf_counter() - t0
-        out = self.registrar.estimate_many([query], ref_enc, seed, pools=[pool])[0]
-        if self.options.pool:
-            out.timings["pool"] = t_pool
+        from regtool._threads import available_cores, torch_threads
+
+        opts = self.options
+        workers = min(opts.workers or available_cores(), max(1, len(self.pool_backends)))
+        with ThreadPoolExecutor(max_workers=workers) as executor, torch_threads(opts.num_threads):
+            ref_enc, fresh = self.reference_encoding(ref, seed)
+            if not fresh:   # encoded for an earlier query: no reference time in this one's stages
+                ref_enc = ReferenceEncoding(ref_enc.view, ref_enc.inputs, ref_enc.encoding, ref_enc.seed, {})
+            t0 = perf_counter()
+            early = opts.stop_above is not None and self.pool_backends
+            futures = {} if early else self._start_pool(executor, query, ref, seed)
+            state = self.registrar.forward_many([query], ref_enc, seed)
+            out = self.registrar.select(state, 0) if early else None
+            p_learned = _selected_probability(out)
+            stopped = early and p_learned is not None and p_learned >= opts.stop_above
+            if early and not stopped:
+                futures = self._start_pool(executor, query, ref, seed)
+            t1 = perf_counter()
+            pool, pool_t = self._collect_pool(futures)
+            t_pool = perf_counter() - t1
+            if not stopped:
+                out = self.registrar.select(state, 0, pool)
+        if self.pool_backends:
+            out.timings.update(pool=t_pool, **pool_t)
+            out.info.update(pool_run=not stopped, p_learned=p_learned)
+        out.timings["model_and_pool"] = perf_counter() - t0
         return out
+
+    def _start_pool(self, executor, query, ref, seed: int) -> dict:
+        """name -> Future of (BackendOutput or None when it failed, seconds)."""
+        from regtool.backends.registry import BackendFailure
+
+        def run(backend):
+            t0 = perf_counter()
+            try:
+                return backend.estimate(query, ref, seed), perf_counter() - t0
+            except BackendFailure:
+                return None, perf_counter() - t0
+
+        return {name: executor.submit(run, backend) for name, backend in self.pool_backends.items()}
+
+    @staticmethod
+    def _collect_pool(futures: dict) -> tuple[dict, dict]:
+        """-> ({name: BackendOutput} of the members that found a pose, in pool order;
+        {f"pool_{name}": seconds})."""
+        pool, timings = {}, {}
+        for name, future in futures.items():
+            output, seconds = future.result()
+            timings[f"pool_{name}"] = seconds
+            if output is not None:
+                pool[name] = output
+        return pool, timings
+
+
+def _selected_probability(output) -> float | None:
+    """The verifier's calibrated probability of the selected candidate, None when there was no
+    selection (a single candidate) or no output."""
+    if output is None or "selection_scores" not in output.info:
+        return None
+    scores = output.info["selection_scores"]
+    return float(scores["probability"][int(np.argmax(scores["total"]))])
 
 
 def _pool_output(pooled: BackendOutput, learned: BackendOutput) -> BackendOutput:
