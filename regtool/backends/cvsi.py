@@ -379,6 +379,7 @@ class CVSIBackend(Backend):
             t_pool = perf_counter() - t1
             if not stopped:
                 out = self.registrar.select(state, 0, pool)
+                p_learned = _selected_probability(out, learned_only=True)
         if self.pool_backends:
             out.timings.update(pool=t_pool, **pool_t)
             out.info.update(pool_run=not stopped, p_learned=p_learned)
@@ -411,13 +412,15 @@ class CVSIBackend(Backend):
         return pool, timings
 
 
-def _selected_probability(output) -> float | None:
-    """The verifier's calibrated probability of the selected candidate, None when there was no
-    selection (a single candidate) or no output."""
+def _selected_probability(output, learned_only: bool = False) -> float | None:
+    """The verifier's calibrated probability of the selected candidate (``learned_only``: of
+    the best learned one), None when there was no selection (a single candidate) or no output."""
     if output is None or "selection_scores" not in output.info:
         return None
     scores = output.info["selection_scores"]
-    return float(scores["probability"][int(np.argmax(scores["total"]))])
+    n = sum(name.startswith("learned_") for name in output.info["selection_candidates"]) if learned_only \
+        else len(scores["total"])
+    return float(scores["probability"][int(np.argmax(scores["total"][:n]))])
 
 
 def _pool_output(pooled: BackendOutput, learned: BackendOutput) -> BackendOutput:
