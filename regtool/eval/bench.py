@@ -226,9 +226,12 @@ def evaluate_pair(pair, index: int, method: str, spec: BenchSpec, meshes: MeshCa
     record.update(method=method, key=record_key(pair.pair_id, method), status="ok", error=None,
                   failure=None, confidence=0.0, fitness=None, inlier_rmse=None,
                   seconds=None, timings={}, T_est=None, errors=None)
-    try:
-        res = regtool.register(pair.query, pair.ref, method=method, refine=spec.refine,
-                               seed=spec.seed, **spec.options.get(method, {}))
+    from regtool.eval.peak_memory import peak_rss_during
+
+    try:   # seconds: timings["total"], the pair's time (loading is timings["load"], apart)
+        res, peak = peak_rss_during(lambda: regtool.register(pair.query, pair.ref, method=method, refine=spec.refine,
+                                                             seed=spec.seed, **spec.options.get(method, {})))
+        record["peak_rss_mb"] = peak / 2 ** 20
     except Exception as exc:  # a bad pair is a recorded failure, the run goes on
         record.update(status="error", error=f"{type(exc).__name__}: {exc}",
                       traceback=traceback.format_exc(limit=4))

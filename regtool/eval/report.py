@@ -94,9 +94,11 @@ def timing_stats(records: list[dict]) -> dict:
         for k, v in (r.get("timings") or {}).items():
             stages.setdefault(k, []).append(float(v))
     order = sorted(stages, key=lambda k: (k == "total", k))
+    peaks = [float(r["peak_rss_mb"]) for r in records if r.get("peak_rss_mb") is not None]
     return {"n_timed": int(secs.size),
             "median_s": float(np.median(secs)) if secs.size else None,
             "mean_s": float(np.mean(secs)) if secs.size else None,
+            "peak_rss_mb_max": max(peaks) if peaks else None,
             "stage_median_s": {k: float(np.median(stages[k])) for k in order}}
 
 
@@ -193,11 +195,12 @@ def timing_table(summary: dict) -> tuple[list[str], list[list[str]]]:
             if s not in stages:
                 stages.append(s)
     stages.sort(key=lambda k: (k == "total", k))
-    header = ["Method", "pairs timed", "median s/pair", "mean s/pair"] + [f"{s} (median s)" for s in stages]
+    header = ["Method", "pairs timed", "median s/pair", "mean s/pair", "peak RSS of one call (MB, max)"] \
+        + [f"{s} (median s)" for s in stages]
     rows = []
     for m in summary["methods"]:
         t = summary["timing"][m]
-        rows.append([m, t["n_timed"], _num(t["median_s"]), _num(t["mean_s"])]
+        rows.append([m, t["n_timed"], _num(t["median_s"]), _num(t["mean_s"]), _num(t.get("peak_rss_mb_max"))]
                     + [_num(t["stage_median_s"][s]) if s in t["stage_median_s"] else "-" for s in stages])
     return header, rows
 
