@@ -77,7 +77,9 @@ def register_samples(data=None, methods=DEFAULT_METHODS, refine=None, out="regto
         for pair in pairs:
             t0 = perf_counter()
             res = regtool.register(pair.query, pair.ref, method=method, refine=refine)
-            seconds = perf_counter() - t0
+            wall = perf_counter() - t0
+            seconds = res.timings.get("total", wall)     # the pair's time; loading is apart
+            load = res.timings.get("load", 0.0)
             T_est = invert_transform(res.transformation) @ pair.T_ref_m2c
             err = pose_errors(T_est, pair)
             ar = 0.5 * (ar_mssd([err["mssd"]], [pair.diameter]) + ar_mspd([err["mspd"]], [pair.query.width]))
@@ -87,21 +89,22 @@ def register_samples(data=None, methods=DEFAULT_METHODS, refine=None, out="regto
             fig.savefig(out / f"{pair.pair_id}_{method}_matches.png", dpi=80)
             plt.close(fig)
             rows.append({"pair": pair.pair_id, "method": method, "re_deg": err["re_deg"],
-                         "te_mm": 1000 * err["te_m"], "ar": ar, "seconds": seconds,
+                         "te_mm": 1000 * err["te_m"], "ar": ar, "seconds": seconds, "load_s": load,
                          "confidence": res.confidence})
     return rows
 
 
 def format_table(rows: list[dict]) -> str:
     """Per-method means: rotation error (deg), translation error (mm), AR (mean of AR_MSSD and
-    AR_MSPD), median seconds per pair."""
-    lines = ["| method | pairs | rot. err (deg) | trans. err (mm) | AR (MSSD+MSPD)/2 | s/pair |",
-             "|---|---|---|---|---|---|"]
+    AR_MSPD), median seconds per pair (``res.timings["total"]``) and, apart, the one-off loading
+    (imports, model weights: ``res.timings["load"]`` summed over the method's calls)."""
+    lines = ["| method | pairs | rot. err (deg) | trans. err (mm) | AR (MSSD+MSPD)/2 | s/pair | load s (once) |",
+             "|---|---|---|---|---|---|---|"]
     for method in dict.fromkeys(r["method"] for r in rows):
         rs = [r for r in rows if r["method"] == method]
         lines.append(f"| {method} | {len(rs)} | {np.mean([r['re_deg'] for r in rs]):.1f} | "
                      f"{np.mean([r['te_mm'] for r in rs]):.1f} | {np.mean([r['ar'] for r in rs]):.3f} | "
-                     f"{np.median([r['seconds'] for r in rs]):.2f} |")
+                     f"{np.median([r['seconds'] for r in rs]):.2f} | {sum(r.get('load_s', 0.0) for r in rs):.2f} |")
     return "\n".join(lines)
 
 

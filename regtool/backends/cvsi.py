@@ -32,7 +32,9 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "cvsi_defaul
 POOL_BACKENDS = ("vfm_fpfh", "fpfh_ransac", "fpfh_fgr", "ppf")
 SELECT_MAX_POINTS = 1000   # points of each cloud that score the candidates (regtool.verify)
 SELECT_AGREEMENT_WEIGHT = 0.0   # on the model's agreement, added to the verifier's score
-STOP_ABOVE = None               # default stop_above: see the Options
+STOP_ABOVE = 0.6                # default stop_above: on 20 view-pairs + 20 challenging pairs (seed 0,
+                                # examples/stop_above_study.py) the pool was skipped on 7 + 1 of them
+                                # for (AR_MSSD+AR_MSPD)/2 0.772 -> 0.767 and 0.550 -> 0.550
 
 
 def resolve_weights(weights) -> Path:
