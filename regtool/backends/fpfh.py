@@ -304,10 +304,18 @@ def geometric_scores(query_view, ref_view, poses: np.ndarray, *, query_down, ref
     return terms["fitness"] + terms["coverage"]
 
 
+def verifier_scores(query_view, ref_view, poses: np.ndarray, **_context) -> np.ndarray:
+    """Pose scorer "verify": the render-and-compare verifier's selection scores
+    (``regtool.verify.score_poses``, issue 17) of poses (K, 4, 4) T_ref_from_query."""
+    from regtool.verify import score_poses
+
+    return score_poses(query_view, ref_view, poses)[0]
+
+
 # Pose scorers: name -> scorer(query_view, ref_view, poses (K, 4, 4) T_ref_from_query, **context)
 # -> (K,) scores, higher better, deterministic, no ground truth. context: query_down, ref_down
-# (the voxelised clouds with normals), voxel (m). A verifier plugs in with register_pose_scorer.
-POSE_SCORERS = {"geometric": geometric_scores}
+# (the voxelised clouds with normals), voxel (m). Others plug in with register_pose_scorer.
+POSE_SCORERS = {"geometric": geometric_scores, "verify": verifier_scores}
 
 
 def register_pose_scorer(name: str, scorer) -> None:
