@@ -124,7 +124,8 @@ def test_bad_device_is_an_input_error(tiny_weights, box_pair):
 def test_pool_poses_join_the_selection_and_learned_only_is_available(coarse_weights, box_pair):
     """The pool backends' poses compete with the learned candidates by one selection score; with
     pool=None only the learned candidates compete, scored alike (the same numbers)."""
-    pooled = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights)
+    pooled = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights,
+                              stop_above=None)   # the pool always runs (no early stop)
     learned = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=None)
     names, total = pooled.info["selection_candidates"], pooled.info["selection_scores"]["total"]
     assert names[-2:] == ["vfm_fpfh", "ppf"] and pooled.info["selected"] == names[int(np.argmax(total))]
@@ -136,7 +137,8 @@ def test_pool_poses_join_the_selection_and_learned_only_is_available(coarse_weig
         assert np.allclose(pooled.transformation, learned.transformation)
     else:
         assert np.allclose(pooled.info["T_learned"], learned.transformation)
-    several = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool="ppf")
+    several = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool="ppf",
+                               stop_above=None)
     assert several.info["selection_candidates"][-1] == "ppf"
     for bad in ("magic", ["ppf", "ppf"], ["icp"]):
         with pytest.raises(regtool.InputError, match="pool"):
