@@ -3,7 +3,7 @@
 Camera convention: OpenCV pinhole, x right, y down, z forward; pixel (u, v) integer coordinates
 are pixel centres, so the ray of pixel (u, v) is K^-1 [u, v, 1] and, with that un-normalised
 direction (z = 1), the ray parameter of a hit IS its depth z in metres.
-Only the rays inside the image box of the objects are cast; the table plane is analytic.
+Only the rays inside the image box of some object are cast; the table plane is analytic.
 """
 from __future__ import annotations
 
@@ -49,6 +49,16 @@ def projected_roi(points_cam: np.ndarray, K: np.ndarray, width: int, height: int
     if x0 >= x1 or y0 >= y1:
         return None
     return x0, y0, x1, y1
+
+
+def union_pixels(rois: list[tuple[int, int, int, int]], width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels inside any of the image boxes (x0, y0, x1, y1) -> (v (N,), u (N,)) int64, row-major:
+    the subsequence of ``pixel_grid`` over the boxes' bounding box that lies in a box."""
+    inside = np.zeros((height, width), bool)
+    for x0, y0, x1, y1 in rois:
+        inside[y0:y1, x0:x1] = True
+    v, u = np.nonzero(inside)
+    return v.astype(np.int64, copy=False), u.astype(np.int64, copy=False)
 
 
 def _box_corners(vertices: np.ndarray) -> np.ndarray:
@@ -180,6 +190,19 @@ def _plane_basis(n):
     return e1, np.cross(n, e1)
 
 
+def _mod2_inplace(t: np.ndarray) -> None:
+    """t <- np.mod(t, 2.0) bit for bit, for finite float32 t, ~40x faster than np.mod.
+
+    t - 2 floor(t / 2) is exact for t >= 0 (Sterbenz) and for t < 0 is the same single rounding
+    of the same real number as np.mod's fmod(t, 2) + 2; t / 2 is exact except for subnormal t,
+    where a negative t can come out unchanged: np.mod gives t + 2 there, hence the fix-up."""
+    k = np.multiply(t, 0.5, dtype=t.dtype)
+    np.floor(k, out=k)
+    k *= 2
+    t -= k
+    np.add(t, 2.0, out=t, where=t < 0)
+
+
 def _render_plane(plane: Plane, K, W, H, lighting: Lighting, depth, rgb_lin, labels) -> None:
     """Analytic table plane written in place: exact depth per pixel; colour (texture and shading)
     evaluated on every second pixel and bilinearly upsampled (float32 broadcasting throughout)."""
@@ -190,7 +213,9 @@ def _render_plane(plane: Plane, K, W, H, lighting: Lighting, depth, rgb_lin, lab
     x = ((np.arange(W, dtype=np.float32) - np.float32(K[0, 2])) / np.float32(K[0, 0]))[None, :]
     y = ((np.arange(H, dtype=np.float32) - np.float32(K[1, 2])) / np.float32(K[1, 1]))[:, None]
     with np.errstate(divide="ignore", invalid="ignore"):
-        z = np.float32(plane.offset) / (nx * x + ny * y + nz)
+        z = nx * x + ny * y
+        z += nz
+        np.divide(np.float32(plane.offset), z, out=z)
     ok = np.isfinite(z) & (z > 0) & (z < plane.max_depth)
     np.copyto(depth, z, where=ok)
     np.copyto(labels, np.int16(LABEL_PLANE), where=ok)
@@ -204,8 +229,13 @@ def _render_plane(plane: Plane, K, W, H, lighting: Lighting, depth, rgb_lin, lab
         tv = (float(e2[0]) * xs + float(e2[1]) * ys + float(e2[2])) * zs * scale
         th, tw = plane.texture.shape[:2]
         # mirrored repeat (a triangle wave in [0, 1]) tiles any texture without seams
-        tu = (1 - np.abs(np.mod(tu, 2.0) - 1)) * tw - 0.5
-        tv = (1 - np.abs(np.mod(tv, 2.0) - 1)) * th - 0.5
+        for t, size in ((tu, tw), (tv, th)):  # (1 - |mod(t, 2) - 1|) * size - 0.5, in place
+            _mod2_inplace(t)
+            t -= 1
+            np.abs(t, out=t)
+            np.subtract(1, t, out=t)
+            t *= size
+            t -= 0.5
         alb = cv2.remap(np.ascontiguousarray(plane.texture, np.float32), tu, tv, cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_REFLECT)
     else:
@@ -225,7 +255,7 @@ def _render_plane(plane: Plane, K, W, H, lighting: Lighting, depth, rgb_lin, lab
             spec += float(lighting.specular * inten) * np.clip(hn, 0, None) ** float(lighting.shininess)
     col = alb * (light * np.asarray(lighting.color, np.float32)) + spec[..., None]
     col = cv2.resize(col.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR)
-    np.copyto(rgb_lin, col, where=ok[..., None])  # (boolean-index assignment is ~10x slower)
+    cv2.copyTo(col, ok.view(np.uint8), rgb_lin)  # in place; ~3x faster than np.copyto(where=)
 
 
 def render_scene(objects: list[SceneObject], K: np.ndarray, width: int, height: int,
@@ -252,13 +282,10 @@ def render_scene(objects: list[SceneObject], K: np.ndarray, width: int, height: 
     verts_cam = [o.asset.transformed_vertices(o.T_m2c) for o in objects]
     amodal = np.zeros((H, W), bool)
     visib = np.zeros((H, W), bool)
-    if objects:
-        corners = np.concatenate([_box_corners(vc) for vc in verts_cam])
-        roi = projected_roi(corners, K, W, H)
-    else:
-        roi = None
-    if roi is not None:
-        v, u = pixel_grid(roi)
+    # Rays only inside the image box of some object: a pixel outside every box misses every object.
+    rois = [roi for roi in (projected_roi(_box_corners(vc), K, W, H) for vc in verts_cam) if roi is not None]
+    if rois:
+        v, u = union_pixels(rois, W, H)
         dirs = ray_directions(K, u, v)
         hit = _cast(verts_cam, [o.asset.triangles for o in objects], dirs)
         t = hit["t_hit"]
@@ -306,7 +333,10 @@ def render_scene(objects: list[SceneObject], K: np.ndarray, width: int, height: 
                     amodal[tv[need][np.isfinite(th2)], tu[need][np.isfinite(th2)]] = True
     n_amodal = int(amodal.sum())
     visib_fract = float(visib.sum()) / n_amodal if n_amodal else 0.0
-    rgb = (np.clip(rgb_lin, 0, 1) * 255 + 0.5).astype(np.uint8)
+    np.clip(rgb_lin, 0, 1, out=rgb_lin)  # (clip(rgb, 0, 1) * 255 + 0.5) -> uint8, in place
+    rgb_lin *= 255
+    rgb_lin += 0.5
+    rgb = rgb_lin.astype(np.uint8)
     T_t = objects[target].T_m2c.copy() if objects else np.eye(4)
     return RenderedView(depth_m=depth, rgb=rgb, mask_visib=visib, mask_amodal=amodal, labels=labels,
                         visib_fract=visib_fract, K=K.copy(), T_m2c=T_t)
