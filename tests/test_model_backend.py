@@ -155,49 +155,48 @@ def _write_verifier(path, y):
 
 
 @pytest.mark.parametrize("p, fallback_below", [(0.9, 0.5), (0.3, 0.5), (0.3, 0.0)])
-def test_auto_runs_the_fallback_only_when_the_verified_probability_is_low(tiny_weights, box_pair, tmp_path,
+def test_auto_runs_the_fallback_only_when_the_verified_probability_is_low(coarse_weights, box_pair, tmp_path,
                                                                         p, fallback_below):
     """A constant calibration: the learned pose gets probability p, so the fallback backends run
-    iff p is below the threshold; then the pose of the highest selection score wins."""
+    iff p is below the threshold; then the highest selection score among all candidates wins."""
     cal = _write_verifier(tmp_path / "verifier.json", (p, p))
-    res = regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, calibration=cal,
+    res = regtool.register(box_pair.query, box_pair.ref, method="auto", weights=coarse_weights, calibration=cal,
                            fallback_below=fallback_below)
     assert res.info["p_cvsi"] == pytest.approx(p)
     ran = p < fallback_below
-    assert ("fallback_scores" in res.info) == ran
-    if ran:
-        scores = res.info["fallback_scores"]
-        assert set(scores) == {"cvsi", "vfm_fpfh", "ppf"} and res.info["chosen"] == max(scores, key=scores.get)
-    else:
-        assert res.info["chosen"] == "cvsi"
+    assert res.info["fallback_run"] == ran
+    names, total = res.info["selection_candidates"], np.array(res.info["selection_scores"]["total"])
+    assert ("ppf" in names and "vfm_fpfh" in names) == ran
+    best = names[int(np.argmax(total))]
+    assert res.info["chosen"] == ("cvsi" if best.startswith("learned_") else best)
 
 
-def test_auto_keeps_the_pose_the_verifier_ranks_first(tiny_weights, box_pair, tmp_path):
+def test_auto_keeps_the_pose_the_verifier_ranks_first(coarse_weights, box_pair, tmp_path):
     from regtool.preprocess import prepare_pair
     from regtool.verify import Verifier, score_poses
 
     cal = _write_verifier(tmp_path / "verifier.json", (0.0, 1.0))
-    res = regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, calibration=cal,
+    res = regtool.register(box_pair.query, box_pair.ref, method="auto", weights=coarse_weights, calibration=cal,
                            fallback_below=1.0, fallback="vfm_fpfh")
-    scores = res.info["fallback_scores"]
-    assert set(scores) == {"cvsi", "vfm_fpfh"} and res.info["chosen"] == max(scores, key=scores.get)
+    names = res.info["selection_candidates"]
+    assert names[-1] == "vfm_fpfh" and not any(n == "ppf" for n in names)
     q, r = prepare_pair(box_pair.query, box_pair.ref)
     own, _ = score_poses(q, r, res.transformation[None], Verifier.load(cal))
-    assert own[0] == pytest.approx(max(scores.values()))
+    assert own[0] == pytest.approx(max(res.info["selection_scores"]["verifier"]), abs=1e-9)
     with pytest.raises(regtool.InputError, match="fallback"):
-        regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, fallback=["icp"])
+        regtool.register(box_pair.query, box_pair.ref, method="auto", weights=coarse_weights, fallback=["icp"])
 
 
-def test_auto_without_a_calibration_file_is_an_input_error(tiny_weights, box_pair, tmp_path):
+def test_auto_without_a_calibration_file_is_an_input_error(coarse_weights, box_pair, tmp_path):
     import json
 
     with pytest.raises(regtool.InputError, match="verifier"):
-        regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights,
+        regtool.register(box_pair.query, box_pair.ref, method="auto", weights=coarse_weights,
                          calibration=str(tmp_path / "none.json"))
     path = tmp_path / "uncalibrated.json"
     path.write_text(json.dumps({"scorer": {"kind": "hand"}}))
     with pytest.raises(regtool.InputError, match="calibration"):
-        regtool.register(box_pair.query, box_pair.ref, method="auto", weights=tiny_weights, calibration=str(path))
+        regtool.register(box_pair.query, box_pair.ref, method="auto", weights=coarse_weights, calibration=str(path))
 
 
 def test_selection_keeps_the_learned_candidate_of_highest_score(coarse_weights, box_pair):

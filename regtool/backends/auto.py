@@ -1,21 +1,19 @@
-"""Backend "auto": the learned model, a verified confidence, and a training-free fallback.
+"""Backend "auto": the learned pose when the verifier finds it probably right, else also the
+training-free fallback backends.
 
-Algorithm: run ``cvsi`` (learned hypotheses only, selected by the verifier); score its pose with
-the render-and-compare verifier (``regtool.verify``) and map that score through the verifier's
-calibration (probability that MSSD < 0.1 x diameter, fitted on tuning pairs of validation
-objects); when that probability is below ``fallback_below``, run the ``fallback`` backends
-(default ``vfm_fpfh`` and ``ppf``, cvsi's default pool) too and keep the pose the verifier's
-selection score ranks first among the learned one and theirs: the default ``cvsi``'s choice, paid
-for only when the learned pose looks wrong. The verifier and its calibration ship as
-``regtool/weights/verifier.json`` (examples/calibrate_auto.py).
+Algorithm: ``cvsi`` with its early stop (``stop_above``): the model's candidates are selected by
+the render-and-compare verifier (``regtool.verify``); when the calibrated probability that the
+selected learned pose is right (MSSD < 0.1 x diameter) is below ``fallback_below``, the
+``fallback`` backends (default ``vfm_fpfh`` and ``ppf``, cvsi's pool) run too and the verifier's
+selection score picks among the learned candidates and their poses. It is the default ``cvsi``
+with its own threshold and fallback list, kept as a method name of its own. The verifier and its
+calibration ship as ``regtool/weights/verifier.json`` (examples/calibrate_auto.py).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
-from regtool.backends.registry import Backend, BackendFailure, BackendOutput, get_backend, register_backend
+from regtool.backends.registry import Backend, BackendOutput, get_backend, register_backend
 from regtool.errors import InputError
 
 FALLBACK_BACKENDS = ("vfm_fpfh", "fpfh_ransac", "fpfh_fgr", "ppf")
@@ -23,14 +21,14 @@ FALLBACK_BACKENDS = ("vfm_fpfh", "fpfh_ransac", "fpfh_fgr", "ppf")
 
 @register_backend("auto")
 class AutoBackend(Backend):
-    """cvsi, verified, with vfm_fpfh as the fallback (see the module docstring)."""
+    """cvsi whose pool runs only below a verified probability (see the module docstring)."""
 
     needs_image = True
 
     @dataclass
     class Options:
         weights: str | None = None          # cvsi checkpoint; None: the shipped one
-        calibration: str | None = None      # verifier JSON (scorer + calibration); None: the shipped one
+        calibration: str | None = None      # verifier JSON (scorers + calibration); None: the shipped one
         fallback_below: float = 0.5         # calibrated probability under which the fallback runs too
         fallback: str | list = ("vfm_fpfh", "ppf")   # training-free backend(s) run below it
         device: str = "cpu"
@@ -49,44 +47,16 @@ class AutoBackend(Backend):
         from regtool.verify import Verifier
 
         super().__init__(options)
-        self.verifier = Verifier.load(options.calibration)
-        if self.verifier.calibration is None:
+        if Verifier.load(options.calibration).calibration is None:
             raise InputError(f"calibration: {options.calibration or 'the shipped verifier'} has no calibration "
                              "(fit one with examples/calibrate_auto.py)")
-        self.learned = get_backend("cvsi", {"weights": options.weights, "device": options.device, "pool": None,
-                                            "verifier": options.calibration})
-        self.fallbacks = {name: get_backend(name, {"device": options.device} if name == "vfm_fpfh" else {})
-                          for name in options.fallback}
+        self.cvsi = get_backend("cvsi", {"weights": options.weights, "device": options.device,
+                                         "pool": list(options.fallback), "stop_above": options.fallback_below,
+                                         "verifier": options.calibration})
 
     def estimate(self, query, ref, seed: int) -> BackendOutput:
-        from time import perf_counter
-
-        from regtool.verify import PoseVerifier
-
-        out = self.learned.estimate(query, ref, seed)
-        verifier = PoseVerifier(query, ref)
-        terms = verifier.terms(out.transformation[None])
-        p_learned = float(self.verifier.probability_of(terms)[0])
-        info = {**out.info, "p_cvsi": p_learned, "chosen": "cvsi"}
-        best, p_best, timings = out, p_learned, dict(out.timings)
-        if p_learned < self.options.fallback_below:
-            outputs = {"cvsi": out}
-            for name, backend in self.fallbacks.items():
-                t0 = perf_counter()
-                try:
-                    outputs[name] = backend.estimate(query, ref, seed)
-                except BackendFailure as exc:
-                    info[f"fallback_failure_{name}"] = str(exc)
-                timings[f"fallback_{name}"] = perf_counter() - t0
-            names = list(outputs)
-            terms = verifier.terms(np.stack([o.transformation for o in outputs.values()]))
-            scores, probs = self.verifier.scorer(terms), self.verifier.probability_of(terms)
-            info.update({f"p_{n}": float(p) for n, p in zip(names, probs)},
-                        fallback_scores={n: float(s) for n, s in zip(names, scores)})
-            pick = int(np.argmax(scores))
-            if pick > 0:
-                best, p_best = outputs[names[pick]], float(probs[pick])
-                info.update({f"{names[pick]}_{k}": v for k, v in best.info.items() if k != "failure"},
-                            chosen=names[pick])
-        return BackendOutput(best.transformation, best.query_points, best.ref_points, best.correspondences,
-                             p_best, timings=timings, info=info)
+        out = self.cvsi.estimate(query, ref, seed)
+        selected = out.info.get("selected", "learned_0")
+        out.info.update(p_cvsi=out.info.get("p_learned"), fallback_run=bool(out.info.get("pool_run", False)),
+                        chosen="cvsi" if selected.startswith("learned_") else selected)
+        return out
