@@ -361,6 +361,7 @@ class FpfhRansac(_FpfhBackend):
         ransac_confidence: float = 0.999
         edge_similarity: float = 0.9
         mutual_filter: bool = False     # off: with few true matches (real depth) mutual drops too many
+        feature_max_nn: int = 50        # FPFH neighbours (100 elsewhere): sharper on partial views, faster
         n_candidates: int = 16          # distinct RANSAC hypotheses re-scored (1: the max-inlier pose)
         pose_scorer: str = "geometric"  # a POSE_SCORERS name; "inliers": most correspondence inliers
         distinct_rotation_deg: float = 5.0   # hypotheses closer than this AND 1 voxel are one
