@@ -80,13 +80,17 @@ def _estimation(method: str, kernel):
     return reg.TransformationEstimationForGeneralizedICP(1e-3, kernel)
 
 
-def _level_clouds(query_pcd, ref_pcd, voxel: float, radius: float):
-    """Both clouds at ``voxel`` with normals; None where a cloud has too few points even raw."""
+def _level_clouds(query_pcd, ref_pcd, voxel: float, radius: float, source_normals: bool = True):
+    """Both clouds at ``voxel`` with normals (the query's only when ``source_normals``: point-to-
+    point and point-to-plane ICP read the target's alone); None where a cloud has too few points
+    even raw."""
+    from regtool.geometry.sampling import voxel_downsample
+
     pair = []
-    for pcd in (query_pcd, ref_pcd):
-        down = downsample_with_normals(pcd, voxel, radius)
+    for pcd, normals in ((query_pcd, source_normals), (ref_pcd, True)):
+        down = downsample_with_normals(pcd, voxel, radius) if normals else voxel_downsample(pcd, voxel)
         if len(down.points) < MIN_REFINE_POINTS:
-            down = downsample_with_normals(pcd, voxel / 4.0, radius)
+            down = downsample_with_normals(pcd, voxel / 4.0, radius) if normals else voxel_downsample(pcd, voxel / 4.0)
         if len(down.points) < MIN_REFINE_POINTS:
             return None
         pair.append(down)
@@ -137,7 +141,8 @@ def refine_pose(query_view, ref_view, T_init, method: str = "point_to_plane",
     level_clouds = {}    # levels at one voxel share their clouds
     for voxel_rel, dist_rel in opts.levels:
         if voxel_rel not in level_clouds:
-            level_clouds[voxel_rel] = _level_clouds(query_pcd, ref_pcd, voxel_rel * extent, radius)
+            level_clouds[voxel_rel] = _level_clouds(query_pcd, ref_pcd, voxel_rel * extent, radius,
+                                                    source_normals=method in ("colored_icp", "gicp"))
         clouds = level_clouds[voxel_rel]
         if clouds is None:
             continue
