@@ -141,3 +141,91 @@ def test_texture_lookup_uses_barycentric_uvs_obj_convention():
     assert tuple(rgb[row_mid, col_left]) == (255, 0, 0)
     assert tuple(rgb[row_mid, col_right]) == (0, 0, 255)
     assert tuple(rgb[row_top, col_left]) == (255, 255, 0)
+
+
+# ------------------------------------------------------------------ speed-ups (issue 13)
+def test_fast_mod2_equals_numpy_mod_bit_for_bit():
+    from regtool.data.render import _mod2_inplace
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([(rng.standard_normal(200_000) * s).astype(np.float32) for s in (1e-3, 1.0, 30.0, 1e6)])
+    edge = [0.0, -0.0, 2.0, -2.0, 4.0, -4.0, 1.9999999, -1.9999999, -1e-9, 1e-45, -1e-45, -1e-40,
+            16777217.0, -16777215.0, 3.4e38, -3.4e38]
+    x = np.concatenate([x, np.array(edge, np.float32)])
+    y = x.copy()
+    _mod2_inplace(y)
+    expected = np.mod(x, 2.0)
+    assert y.dtype == np.float32
+    np.testing.assert_array_equal(y.view(np.int32), expected.view(np.int32))  # -0.0 vs 0.0 too
+    assert ((y >= 0) & (y <= 2)).all()
+
+
+def test_union_pixels_is_the_row_major_subsequence_of_the_bounding_box_grid():
+    from regtool.data.render import pixel_grid, union_pixels
+
+    rois = [(3, 2, 7, 5), (5, 4, 12, 9), (20, 1, 22, 3)]
+    v, u = union_pixels(rois, 30, 12)
+    gv, gu = pixel_grid((3, 1, 22, 9))  # the box around all three
+    inside = np.zeros(len(gv), bool)
+    for x0, y0, x1, y1 in rois:
+        inside |= (gu >= x0) & (gu < x1) & (gv >= y0) & (gv < y1)
+    np.testing.assert_array_equal(v, gv[inside])
+    np.testing.assert_array_equal(u, gu[inside])
+    assert len(v) == 4 * 3 + 7 * 5 - 2 * 1 + 2 * 2  # boxes 1 and 2 overlap in 2 x 1 pixels
+
+
+def test_far_apart_objects_render_as_a_full_image_ray_cast():
+    """Rays are cast only inside each object's image box: objects in opposite corners (the box
+    around both spans the image) must give the depth and labels of casting every pixel."""
+    a = procedural_object(11, detect_symmetry=False)
+    b = procedural_object(12, detect_symmetry=False)
+    from regtool.data.render import _box_corners, projected_roi, union_pixels
+
+    Ta = make_transform(random_rotation(np.random.default_rng(1)), [-0.2 * 0.6, -0.15 * 0.6, 0.6])
+    Tb = make_transform(random_rotation(np.random.default_rng(2)), [0.2 * 0.8, 0.15 * 0.8, 0.8])
+    objects = [SceneObject(a, Ta), SceneObject(b, Tb)]
+    rois = [projected_roi(_box_corners(o.asset.transformed_vertices(o.T_m2c)), K, W, H) for o in objects]
+    x0, y0 = min(r[0] for r in rois), min(r[1] for r in rois)
+    x1, y1 = max(r[2] for r in rois), max(r[3] for r in rois)
+    assert len(union_pixels(rois, W, H)[0]) < 0.7 * (x1 - x0) * (y1 - y0)  # the case this tests
+    view = render_scene(objects, K, W, H)
+    scene = o3d.t.geometry.RaycastingScene()
+    for o in objects:
+        scene.add_triangles(o3d.core.Tensor(o.asset.transformed_vertices(o.T_m2c).astype(np.float32)),
+                            o3d.core.Tensor(o.asset.triangles.astype(np.uint32)))
+    rays = np.zeros((H, W, 6), np.float32)
+    rays[..., 3:] = _rays(K, W, H)
+    ans = scene.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6)))
+    t = ans["t_hit"].numpy().reshape(H, W)
+    hit = np.isfinite(t)
+    assert {0, 1} <= set(np.unique(view.labels)) and hit.sum() > 200
+    np.testing.assert_array_equal(view.depth_m, np.where(hit, t, 0).astype(np.float32))
+    gid = ans["geometry_ids"].numpy().reshape(H, W).astype(np.int64)
+    np.testing.assert_array_equal(view.labels, np.where(hit, gid, -2))
+
+
+def test_render_cli_output_does_not_depend_on_the_worker_count(tmp_path):
+    """`regtool render --workers 2` (forked render processes, one writer thread) writes the same
+    bytes as rendering in the loop, and a resumed run the same as one run."""
+    import argparse
+
+    from regtool.data import cli
+
+    def render(out, workers, pairs=3):
+        parser = argparse.ArgumentParser()
+        cli.add_arguments(parser)
+        assert cli.run(parser.parse_args(["--out", str(out), "--pairs", str(pairs), "--protocol", "challenging",
+                                          "--objects", "2", "--width", "160", "--height", "120",
+                                          "--workers", str(workers)])) == 0
+
+    def files(root):
+        return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+    render(tmp_path / "serial", 1)
+    render(tmp_path / "parallel", 2)
+    render(tmp_path / "resumed", 2, pairs=1)
+    render(tmp_path / "resumed", 2)
+    serial = files(tmp_path / "serial")
+    assert len([f for f in serial if f.suffix == ".png"]) == 3 * 2 * 5  # rgb, depth, 2 masks, pair mask
+    assert files(tmp_path / "parallel") == serial
+    assert files(tmp_path / "resumed") == serial

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 from regtool.data.pairs import PROTOCOLS
@@ -31,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--random-size", action="store_true", help="draw each image size from 320x240 to 800x600")
     parser.add_argument("--fixed-intrinsics", action="store_true", help="no focal / principal point jitter")
     parser.add_argument("--clean", action="store_true", help="no sensor noise (exact depth, float)")
+    parser.add_argument("--workers", type=int, default=0,
+                        help="render processes (0: one per usable core, at most 4; 1: render in this process); "
+                             "the output does not depend on it")
 
 
 class _PairSink:
@@ -112,11 +116,106 @@ class _PairSink:
                 self.error = exc
 
 
+@dataclass
+class _RenderJob:
+    """What a render process needs (inherited through fork, never pickled)."""
+
+    protocol: str
+    targets: object
+    distractors: object
+    seed: int
+    scene_cfg: object
+    sensor_cfg: object
+
+
+def _render_one(job: _RenderJob, k: int):
+    from regtool.data.pairs import render_pair
+
+    return render_pair(k, job.protocol, job.targets, job.distractors, job.seed, job.scene_cfg,
+                       job.sensor_cfg, write_meshes=False)
+
+
+def _worker_main(job: _RenderJob, ks: list[int], results) -> None:
+    """Render process: pairs ``ks`` in order -> results queue of (k, pair, asset) or ("error", text)."""
+    import traceback
+
+    try:
+        for k in ks:
+            results.put((k, _render_one(job, k), job.targets[k % len(job.targets)]))
+    except BaseException:  # noqa: BLE001 - reported to the parent
+        results.put(("error", traceback.format_exc()))
+
+
+def _worker_count(requested: int, n_pending: int) -> int:
+    import os
+
+    if requested > 0:
+        n = requested
+    else:
+        try:
+            n = min(len(os.sched_getaffinity(0)), 4)
+        except AttributeError:  # not Linux
+            n = min(os.cpu_count() or 1, 4)
+    return max(1, min(n, n_pending))
+
+
+def _assign(pending: list[int], n_targets: int, n_workers: int) -> list[int]:
+    """Owner worker of each pending pair: by target object when there are enough objects, so
+    each worker builds (and detects the symmetries of) only its own objects; else round robin."""
+    if n_targets >= 2 * n_workers:
+        return [(k % n_targets) % n_workers for k in pending]
+    return [i % n_workers for i in range(len(pending))]
+
+
+def _parallel_pairs(job: _RenderJob, pending: list[int], n_workers: int, max_ahead: int = 3):
+    """Start ``n_workers`` forked render processes now; return a generator of (k, pair, asset)
+    for ``pending`` in order.
+
+    Pair k is a pure function of (seed, protocol, k), so the pairs are those of a serial run;
+    each worker runs at most ``max_ahead`` pairs ahead of the consumer (bounded memory)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    owners = _assign(pending, len(job.targets), n_workers)
+    queues = [ctx.Queue(maxsize=max_ahead) for _ in range(n_workers)]
+    procs = [ctx.Process(target=_worker_main, name=f"regtool-render-{w}", daemon=True,
+                         args=(job, [k for k, o in zip(pending, owners) if o == w], queues[w]))
+             for w in range(n_workers)]
+    for p in procs:
+        p.start()
+    return _collect(pending, owners, procs, queues)
+
+
+def _collect(pending, owners, procs, queues):
+    import queue as queue_mod
+
+    try:
+        for k, w in zip(pending, owners):
+            while True:
+                try:
+                    item = queues[w].get(timeout=1.0)
+                    break
+                except queue_mod.Empty:
+                    if not procs[w].is_alive() and queues[w].empty():
+                        raise RuntimeError(f"render worker {w} exited (code {procs[w].exitcode}) before pair {k}")
+            if item[0] == "error":
+                raise RuntimeError(f"render worker {w} failed on its pairs:\n{item[1]}")
+            if item[0] != k:  # cannot happen: each worker renders its pairs in order
+                raise RuntimeError(f"render worker {w}: expected pair {k}, got {item[0]}")
+            yield item
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join(timeout=10)
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from regtool.data.bop import BopWriter, PAIRS_FORMAT
-    from regtool.data.pairs import object_pool, render_pair
+    from regtool.data.pairs import object_pool
     from regtool.data.scene import SceneConfig
     from regtool.data.sensor import SensorConfig
 
@@ -137,17 +236,20 @@ def run(args: argparse.Namespace) -> int:
     sensor_cfg = SensorConfig.clean() if args.clean else SensorConfig()
     writer = BopWriter(out)
     names = {v.get("regtool_name"): int(k) for k, v in writer.models_info.items()}
+    pending = [k for k in range(args.pairs) if f"{args.protocol}_{args.seed}_{k:06d}" not in done]
+    job = _RenderJob(args.protocol, targets, distractors, args.seed, scene_cfg, sensor_cfg)
+    n_workers = _worker_count(args.workers, len(pending))
+    if n_workers > 1:  # fork the render processes before the writer thread starts
+        items = _parallel_pairs(job, pending, n_workers)
+    else:
+        items = ((k, _render_one(job, k), targets[k % len(targets)]) for k in pending)
     sink = _PairSink(writer, data, pairs_path, names)
     try:
-        for k in tqdm(range(args.pairs), desc=f"render {args.protocol}"):
-            pair_id = f"{args.protocol}_{args.seed}_{k:06d}"
-            if pair_id in done:
-                continue
-            asset = targets[k % len(targets)]
-            pair = render_pair(k, args.protocol, targets, distractors, args.seed, scene_cfg, sensor_cfg,
-                               write_meshes=False)
+        for k, pair, asset in tqdm(items, total=len(pending), desc=f"render {args.protocol}"):
             sink.submit(k, asset, pair)
     finally:
+        if hasattr(items, "close"):
+            items.close()  # stops the render processes on an error or interrupt
         sink.close()  # on an interrupt too: what was rendered is written and listed
     print(f"{len(data['pairs'])} pairs in {pairs_path}")
     return 0
