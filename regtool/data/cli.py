@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clean", action="store_true", help="no sensor noise (exact depth, float)")
     parser.add_argument("--workers", type=int, default=0,
                         help="render processes (0: one per usable core, at most 4; 1: render in this process); "
-                             "the output does not depend on it")
+                             "the output does not depend on it (--random-size always renders in this process)")
 
 
 class _PairSink:
@@ -136,12 +136,17 @@ def _render_one(job: _RenderJob, k: int):
 
 
 def _worker_main(job: _RenderJob, ks: list[int], results) -> None:
-    """Render process: pairs ``ks`` in order -> results queue of (k, pair, asset) or ("error", text)."""
+    """Render process: pairs ``ks`` in order -> results queue of (k, pair, asset or None when this
+    worker sent that asset before) or ("error", text)."""
     import traceback
 
+    sent = set()
     try:
         for k in ks:
-            results.put((k, _render_one(job, k), job.targets[k % len(job.targets)]))
+            pair = _render_one(job, k)
+            asset = job.targets[k % len(job.targets)]
+            results.put((k, pair, None if asset.obj_id in sent else asset))
+            sent.add(asset.obj_id)
     except BaseException:  # noqa: BLE001 - reported to the parent
         results.put(("error", traceback.format_exc()))
 
@@ -189,6 +194,7 @@ def _parallel_pairs(job: _RenderJob, pending: list[int], n_workers: int, max_ahe
 def _collect(pending, owners, procs, queues):
     import queue as queue_mod
 
+    assets = {}
     try:
         for k, w in zip(pending, owners):
             while True:
@@ -202,7 +208,10 @@ def _collect(pending, owners, procs, queues):
                 raise RuntimeError(f"render worker {w} failed on its pairs:\n{item[1]}")
             if item[0] != k:  # cannot happen: each worker renders its pairs in order
                 raise RuntimeError(f"render worker {w}: expected pair {k}, got {item[0]}")
-            yield item
+            k, pair, asset = item
+            if asset is not None:
+                assets[asset.obj_id] = asset
+            yield k, pair, assets[pair.obj_id]
     finally:
         for p in procs:
             if p.is_alive():
@@ -239,6 +248,11 @@ def run(args: argparse.Namespace) -> int:
     pending = [k for k in range(args.pairs) if f"{args.protocol}_{args.seed}_{k:06d}" not in done]
     job = _RenderJob(args.protocol, targets, distractors, args.seed, scene_cfg, sensor_cfg)
     n_workers = _worker_count(args.workers, len(pending))
+    if args.random_size:
+        # The sensor's shared noise bank grows with the largest image a process has seen, so with
+        # mixed image sizes a pair's noise depends on what its process rendered before: render in
+        # one process, in order, to keep the files those of a serial run.
+        n_workers = 1
     if n_workers > 1:  # fork the render processes before the writer thread starts
         items = _parallel_pairs(job, pending, n_workers)
     else:

@@ -3,7 +3,7 @@
 Camera convention: OpenCV pinhole, x right, y down, z forward; pixel (u, v) integer coordinates
 are pixel centres, so the ray of pixel (u, v) is K^-1 [u, v, 1] and, with that un-normalised
 direction (z = 1), the ray parameter of a hit IS its depth z in metres.
-Only the rays inside the image box of some object are cast; the table plane is analytic.
+Only the rays inside the projected convex hull of some object are cast; the table plane is analytic.
 """
 from __future__ import annotations
 
@@ -57,6 +57,41 @@ def union_pixels(rois: list[tuple[int, int, int, int]], width: int, height: int)
     inside = np.zeros((height, width), bool)
     for x0, y0, x1, y1 in rois:
         inside[y0:y1, x0:x1] = True
+    v, u = np.nonzero(inside)
+    return v.astype(np.int64, copy=False), u.astype(np.int64, copy=False)
+
+
+def silhouette_pixels(verts_cam: list[np.ndarray], K: np.ndarray, width: int, height: int,
+                      pad: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels whose ray may hit one of the meshes -> (v (N,), u (N,)) int64, row-major.
+
+    verts_cam: per mesh (V, 3) camera-frame vertices, metres. A ray through a pixel centre hits a
+    mesh only inside the projection of one of its triangles, hence inside the convex hull of the
+    projected vertices: that hull is rasterised (1/16 px vertex precision) and dilated by ``pad``
+    px, which covers the rasteriser's edge rule. A mesh with a vertex at or behind the camera
+    plane, or projecting beyond 2^15 px, falls back to its padded image box (projected_roi)."""
+    import cv2
+
+    inside = np.zeros((height, width), np.uint8)
+    for vc in verts_cam:
+        if len(vc) == 0:
+            continue
+        roi = projected_roi(_box_corners(vc), K, width, height, pad=pad)
+        if roi is None:
+            continue
+        uv = None
+        if np.all(vc[:, 2] > 1e-3):
+            uv = vc[:, :2] / vc[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+            if np.abs(uv).max() >= 2 ** 15:
+                uv = None
+        if uv is None:
+            x0, y0, x1, y1 = roi
+            inside[y0:y1, x0:x1] = 1
+            continue
+        hull = cv2.convexHull(np.round(uv * 16).astype(np.int32))
+        cv2.fillConvexPoly(inside, hull, 1, lineType=cv2.LINE_8, shift=4)
+    if pad > 0:
+        inside = cv2.dilate(inside, np.ones((2 * pad + 1, 2 * pad + 1), np.uint8))
     v, u = np.nonzero(inside)
     return v.astype(np.int64, copy=False), u.astype(np.int64, copy=False)
 
@@ -282,10 +317,9 @@ def render_scene(objects: list[SceneObject], K: np.ndarray, width: int, height: 
     verts_cam = [o.asset.transformed_vertices(o.T_m2c) for o in objects]
     amodal = np.zeros((H, W), bool)
     visib = np.zeros((H, W), bool)
-    # Rays only inside the image box of some object: a pixel outside every box misses every object.
-    rois = [roi for roi in (projected_roi(_box_corners(vc), K, W, H) for vc in verts_cam) if roi is not None]
-    if rois:
-        v, u = union_pixels(rois, W, H)
+    # Rays only inside some object's projected silhouette hull: the other pixels miss every object.
+    v, u = silhouette_pixels(verts_cam, K, W, H)
+    if len(v):
         dirs = ray_directions(K, u, v)
         hit = _cast(verts_cam, [o.asset.triangles for o in objects], dirs)
         t = hit["t_hit"]
