@@ -288,8 +288,12 @@ def _render_plane(plane: Plane, K, W, H, lighting: Lighting, depth, rgb_lin, lab
             hx, hy, hz = -(d[0] + xs * inv_len), -(d[1] + ys * inv_len), -(d[2] + inv_len)
             hn = (normal[0] * hx + normal[1] * hy + normal[2] * hz) / np.sqrt(hx * hx + hy * hy + hz * hz)
             spec += float(lighting.specular * inten) * np.clip(hn, 0, None) ** float(lighting.shininess)
-    col = alb * (light * np.asarray(lighting.color, np.float32)) + spec[..., None]
-    col = cv2.resize(col.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR)
+    # alb * (light * colour) + spec, with the colour tiled along rows (the same float32 products,
+    # ~3x faster than broadcasting over the length-3 channel axis)
+    gain = np.tile(light * np.asarray(lighting.color, np.float32), w2)
+    col = (np.reshape(alb, (h2, w2 * 3)) * gain).reshape(h2, w2, 3)
+    col += spec[..., None]
+    col = cv2.resize(np.ascontiguousarray(col, np.float32), (W, H), interpolation=cv2.INTER_LINEAR)
     cv2.copyTo(col, ok.view(np.uint8), rgb_lin)  # in place; ~3x faster than np.copyto(where=)
 
 
