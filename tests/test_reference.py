@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 import regtool
+from regtool.backends.registry import BUILTIN_BACKENDS
 from regtool.reference import is_cached_view, reference_cached
 
 # Open3D's own multi-threaded RANSAC is not reproducible even with its seed (documented in the
@@ -17,9 +18,10 @@ def pairs():
     return generate_pairs("view-pairs", 2, seed=0)
 
 
-# Open3D's multi-threaded point-to-plane ICP sums in a varying order: two register() calls on the
-# same Observations already differ by ~1e-15 (ppf_icp), so there the poses agree to 1e-9.
-LAST_BITS = {"ppf_icp"}
+# Open3D's multi-threaded ICP sums in a varying order: two register() calls on the same
+# Observations can already differ by ~1e-15 (ppf_icp; icp after other tests have run), so there
+# the poses agree to 1e-9.
+LAST_BITS = {"ppf_icp", "icp"}
 
 
 def _same_result(a, b):
@@ -34,7 +36,12 @@ def _same_result(a, b):
     assert np.array_equal(a.query_points, b.query_points) and np.array_equal(a.ref_points, b.ref_points)
 
 
-@pytest.mark.parametrize("method", sorted(set(regtool.methods()) - NOT_DETERMINISTIC))
+# the built-in methods (regtool.methods() at collection time would also list the backends that
+# other test modules register when they are imported)
+BUILTIN = sorted(set(BUILTIN_BACKENDS) - NOT_DETERMINISTIC)
+
+
+@pytest.mark.parametrize("method", BUILTIN)
 def test_register_with_a_reference_gives_the_observation_result_for_every_method(method, pairs):
     pair = pairs[0]
     fresh = regtool.register(pair.query, pair.ref, method=method)
