@@ -80,7 +80,8 @@ def _failure_output(query_view, ref_view, reason: str) -> BackendOutput:
 
 
 def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0,
-             threshold: float | None = None, preprocess=None, **options) -> RegistrationResult:
+             threshold: float | None = None, preprocess=None, refine_options: dict | None = None,
+             **options) -> RegistrationResult:
     """Estimate T_ref_from_query: the (4, 4) transform mapping QUERY camera points into the
     REFERENCE camera frame (``P_ref = P_query @ R.T + t``).
 
@@ -91,7 +92,9 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
     holds every method's score). refine: None or one of "icp", "point_to_plane", "colored_icp",
     "gicp" applied after the backend. seed: same inputs and seed give the same result. threshold:
     inlier distance (m) for fitness/inlier_rmse, default 0.02 x the reference extent. preprocess:
-    dict of PreprocessOptions. Other keyword options go to the backend(s) and are validated by
+    dict of PreprocessOptions. refine_options: dict of ``regtool.refine.RefineOptions`` for
+    ``refine`` (e.g. metric ICP levels ``{"levels_m": [(0.05, 0.1), (0.025, 0.025)]}`` for scenes).
+    Other keyword options go to the backend(s) and are validated by
     them (with a list of methods: ``{method_name: {option: value}}`` per method).
 
     Every result is verified by render-and-compare (``regtool.verify``): ``res.info["verification"]``
@@ -120,7 +123,12 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
     elif not (isinstance(threshold, numbers.Real) and np.isfinite(threshold) and threshold > 0):
         raise InputError(f"threshold: expected a positive distance in metres, got {threshold!r}")
 
-    runs = [_run_backend(name, backend, query_view, ref_view, int(seed), refine) for name, _, backend in backends]
+    if refine_options is not None and not isinstance(refine_options, dict):
+        raise InputError(f"refine_options: expected a dict of RefineOptions fields, got {type(refine_options).__name__}")
+    if refine_options and refine is None:
+        raise InputError("refine_options: given without refine=; name the refinement too")
+    runs = [_run_backend(name, backend, query_view, ref_view, int(seed), refine, refine_options)
+            for name, _, backend in backends]
     best = max(range(len(runs)), key=lambda i: (runs[i]["ok"], runs[i]["score"], -i))
     run = runs[best]
     out, T, info = run["out"], run["T"], run["info"]
@@ -170,7 +178,7 @@ def _split_options(names: list[str], options: dict) -> dict:
     return {name: dict(options.get(name, {})) for name in names}
 
 
-def _run_backend(name, backend, query_view, ref_view, seed: int, refine) -> dict:
+def _run_backend(name, backend, query_view, ref_view, seed: int, refine, refine_options=None) -> dict:
     """One backend's estimate (+ refine), verified: {name, ok, out, T, info, confidence, score, timings}."""
     from regtool.verify import verify_pose
 
@@ -193,7 +201,7 @@ def _run_backend(name, backend, query_view, ref_view, seed: int, refine) -> dict
         from regtool.refine import refine_pose
 
         t1 = perf_counter()
-        T_refined, refine_info = refine_pose(query_view, ref_view, T, method=refine)
+        T_refined, refine_info = refine_pose(query_view, ref_view, T, method=refine, **(refine_options or {}))
         if np.all(np.isfinite(T_refined)):
             T = T_refined
         info["refine"] = refine_info

@@ -193,3 +193,42 @@ def test_the_relative_default_on_a_room_says_which_scale_it_used(room_pair):
     assert scale["source"] == "relative"
     assert scale["voxel"] == pytest.approx(0.04 * res.info["ref_extent"]) and scale["voxel"] > 0.1
     assert "metric" in scale["note"]
+
+
+def test_metric_icp_levels_of_refine_equal_to_the_relative_ones_give_the_same_pose():
+    from regtool.refine.icp import REFINE_NORMAL_RADIUS_REL, RefineOptions
+
+    q, r = _object_pair()
+    default = regtool.register(q, r, method="fpfh_ransac", refine="point_to_plane")
+    extent = default.info["ref_extent"]
+    levels_m = [(v * extent, d * extent) for v, d in RefineOptions().levels]
+    res = regtool.register(q, r, method="fpfh_ransac", refine="point_to_plane",
+                           refine_options={"levels_m": levels_m, "normal_radius": REFINE_NORMAL_RADIUS_REL * extent})
+    np.testing.assert_allclose(res.transformation, default.transformation, atol=1e-9)
+    assert default.info["refine"]["scale"]["source"] == "relative"
+    assert res.info["refine"]["scale"]["source"] == "metric"
+    assert [lv["voxel"] for lv in res.info["refine"]["levels"]] == pytest.approx([v for v, _ in levels_m])
+    with pytest.raises(InputError, match="levels_m"):
+        regtool.register(q, r, method="fpfh_ransac", refine="point_to_plane", refine_options={"levels_m": [(0.01, -1)]})
+    with pytest.raises(InputError, match="refine_options"):
+        regtool.register(q, r, method="fpfh_ransac", refine_options={"levels_m": levels_m})
+
+
+def test_open3d_reference_takes_a_metric_voxel():
+    q, r = _object_pair()
+    res = regtool.register(q, r, method="open3d_reference", voxel=0.006)
+    assert res.info["voxel"] == pytest.approx(0.006)
+    with pytest.raises(InputError, match="voxel"):
+        regtool.register(q, r, method="open3d_reference", voxel=-1.0)
+
+
+def test_cvsi_score_in_metres_equals_its_relative_twin():
+    from regtool.data.pairs import generate_pairs
+
+    pair = generate_pairs("view-pairs", 1, seed=0)[0]
+    default = regtool.register(pair.query, pair.ref, method="cvsi", pool=None)
+    extent = default.info["ref_extent"]
+    res = regtool.register(pair.query, pair.ref, method="cvsi", pool=None, score=0.03 * extent)
+    np.testing.assert_allclose(res.transformation, default.transformation, atol=1e-9)
+    with pytest.raises(InputError, match="score"):
+        regtool.register(pair.query, pair.ref, method="cvsi", score=0.0)

@@ -84,7 +84,8 @@ class CVSIRegistrar:
     of fitness and coverage, x the reference extent; verifier: a verifier JSON (None: the shipped one).
     """
 
-    def __init__(self, model=None, device="cpu", verify: int = 32, score_rel: float = 0.03, verifier=None):
+    def __init__(self, model=None, device="cpu", verify: int = 32, score_rel: float = 0.03, verifier=None,
+                 score: float | None = None):
         from regtool.models.model import CVSIRegistrationModel, load_checkpoint
 
         if not isinstance(verify, int) or isinstance(verify, bool) or verify < 1:
@@ -92,6 +93,7 @@ class CVSIRegistrar:
         if not 0 < score_rel < 1:
             raise InputError(f"score_rel: expected a fraction in (0, 1), got {score_rel}")
         self.verify, self.score_rel, self.verifier_path = verify, score_rel, verifier
+        self.score = score            # metres: replaces score_rel x the reference extent (regtool.scales)
         self.device = resolve_device(device)
         if isinstance(model, CVSIRegistrationModel):
             self.model = model.to(self.device).eval()
@@ -224,7 +226,8 @@ class CVSIRegistrar:
         from regtool.verify import PoseVerifier, Verifier
 
         verifier = Verifier.load(self.verifier_path)
-        terms = PoseVerifier(view, ref_enc.view, tau_rel=self.score_rel, max_points=SELECT_MAX_POINTS).terms(Ts)
+        tau_rel = self.score_rel if self.score is None else self.score / float(ref_enc.view.extent)
+        terms = PoseVerifier(view, ref_enc.view, tau_rel=tau_rel, max_points=SELECT_MAX_POINTS).terms(Ts)
         enc = ref_enc.encoding
         matched_r = gather_points(enc["pts_c"][:1], matches["match_idx"])
         T = torch.as_tensor(Ts, dtype=pts_c_q.dtype, device=pts_c_q.device)[None]
@@ -309,6 +312,7 @@ class CVSIBackend(Backend):
         verify: int = 32               # distinct learned hypotheses in the selection (1: the model's pick)
         score_rel: float = 0.03        # the verifier's depth tolerance (and fitness / coverage
                                        # distance), x the reference extent
+        score: float | None = None     # the same in metres (wins over score_rel; regtool.scales)
         verifier: str | None = None    # verifier JSON; None: the shipped regtool/weights/verifier.json
         stop_above: float | None = STOP_ABOVE   # the pool runs only when the best learned candidate's
                                        # calibrated probability is below this (None: always)
@@ -318,6 +322,9 @@ class CVSIBackend(Backend):
         def __post_init__(self):
             from regtool._threads import check_thread_count
 
+            from regtool.scales import check_metric_options
+
+            check_metric_options(self, ("score",))
             check_thread_count(self.workers, "workers")
             check_thread_count(self.num_threads, "num_threads")
             if self.stop_above is not None and not (isinstance(self.stop_above, (int, float))
@@ -335,7 +342,7 @@ class CVSIBackend(Backend):
 
         super().__init__(options)
         self.registrar = CVSIRegistrar(options.weights, options.device, options.verify, options.score_rel,
-                                       options.verifier)
+                                       options.verifier, options.score)
         self.pool_backends = {name: get_backend(name, {}) for name in options.pool}   # loaded now, once
 
     def reference_encoding(self, ref, seed: int) -> tuple[ReferenceEncoding, bool]:

@@ -28,6 +28,7 @@ import numpy as np
 
 from regtool._o3d import o3d
 from regtool.backends.registry import Backend, BackendFailure, BackendOutput, register_backend
+from regtool.scales import check_metric_options
 
 # regtool's preprocessing switched off: the plain back-projection of the masked valid depth
 PREPROCESS = {"erosion_px": 0, "edge_threshold_rel": 0.0, "median_gate_rel": 0.0,
@@ -50,13 +51,15 @@ def plain_features(pcd, voxel: float, normal_mult: float = 2.0, feature_mult: fl
 
 
 def plain_open3d_registration(query_pcd, ref_pcd, icp: bool, seed: int = 0, voxel_rel: float = 0.04,
-                              max_iterations: int = 100_000, confidence: float = 0.999):
+                              max_iterations: int = 100_000, confidence: float = 0.999,
+                              voxel: float | None = None):
     """The plain script. query_pcd, ref_pcd: Open3D PointClouds (metres, camera frames).
     Returns (T_ref_from_query (4, 4), RANSAC result, ICP result or None, voxel (m),
-    timings dict (s), (query_down, ref_down) the downsampled clouds)."""
+    timings dict (s), (query_down, ref_down) the downsampled clouds). ``voxel`` (m), when given,
+    replaces voxel_rel x the reference's bounding-box diagonal."""
     reg = o3d.pipelines.registration
     t0 = perf_counter()
-    voxel = voxel_rel * bbox_diagonal(ref_pcd)
+    voxel = float(voxel) if voxel is not None else voxel_rel * bbox_diagonal(ref_pcd)
     query_down, feat_query = plain_features(query_pcd, voxel)
     ref_down, feat_ref = plain_features(ref_pcd, voxel)
     t1 = perf_counter()
@@ -89,12 +92,14 @@ class Open3dReference(Backend):
     @dataclass
     class Options:
         voxel_rel: float = 0.04          # of the reference cloud's bounding-box diagonal
+        voxel: float | None = None       # metres (wins over voxel_rel; regtool.scales)
         max_iterations: int = 100_000
         confidence: float = 0.999
 
         def __post_init__(self):
             if not (isinstance(self.voxel_rel, (int, float)) and np.isfinite(self.voxel_rel) and self.voxel_rel > 0):
                 raise ValueError(f"voxel_rel: expected a positive number, got {self.voxel_rel!r}")
+            check_metric_options(self, ("voxel",))
             if int(self.max_iterations) < 1:
                 raise ValueError(f"max_iterations: expected a positive integer, got {self.max_iterations!r}")
             if not 0 < float(self.confidence) < 1:
@@ -104,7 +109,7 @@ class Open3dReference(Backend):
         opts = self.options
         T, ransac, icp_result, voxel, timings, (query_down, ref_down) = plain_open3d_registration(
             query.point_cloud(), ref.point_cloud(), self.run_icp, seed, float(opts.voxel_rel),
-            int(opts.max_iterations), float(opts.confidence))
+            int(opts.max_iterations), float(opts.confidence), opts.voxel)
         if len(query_down.points) < MIN_POINTS or len(ref_down.points) < MIN_POINTS:
             raise BackendFailure(f"fewer than {MIN_POINTS} points after voxelising at {voxel:.4g} m")
         corr = np.asarray(ransac.correspondence_set, dtype=np.int64).reshape(-1, 2)

@@ -22,6 +22,7 @@ import numpy as np
 
 from regtool.errors import InputError
 from regtool.geometry.normals import downsample_with_normals
+from regtool.scales import check_metric_options
 
 REFINE_METHODS = ("icp", "point_to_point", "point_to_plane", "colored_icp", "gicp")
 KERNELS = ("tukey", "huber", "none")
@@ -36,7 +37,9 @@ REFINE_NORMAL_RADIUS_REL = 0.08
 class RefineOptions:
     """levels: (voxel_rel, max_distance_rel) pairs, fractions of the reference extent, coarse to
     fine; kernel: "tukey" | "huber" | "none"; max_iterations per level; normal_radius_rel: normal
-    radius as a fraction of the reference extent (estimated only where the cloud has none)."""
+    radius as a fraction of the reference extent (estimated only where the cloud has none).
+    Metric twins (metres, ``regtool.scales``): ``levels_m`` (voxel, max_distance) pairs replace
+    ``levels`` and ``normal_radius`` replaces ``normal_radius_rel`` when given (scenes)."""
 
     levels: tuple = ((0.04, 0.08), (0.04, 0.04), (0.02, 0.02))
     kernel: str = "tukey"
@@ -44,6 +47,8 @@ class RefineOptions:
     normal_radius_rel: float = REFINE_NORMAL_RADIUS_REL
     relative_fitness: float = 1e-6
     relative_rmse: float = 1e-6
+    levels_m: tuple | None = None
+    normal_radius: float | None = None
 
     def __post_init__(self):
         if self.kernel not in KERNELS:
@@ -52,6 +57,17 @@ class RefineOptions:
         if not levels or any(len(lv) != 2 or not (lv[0] > 0 and lv[1] > 0) for lv in levels):
             raise InputError(f"levels: expected (voxel_rel, max_distance_rel) pairs of positive numbers, got {self.levels!r}")
         self.levels = levels
+        if self.levels_m is not None:
+            levels_m = tuple(tuple(float(x) for x in level) for level in self.levels_m)
+            if not levels_m or any(len(lv) != 2 or not (np.isfinite(lv).all() and lv[0] > 0 and lv[1] > 0)
+                                   for lv in levels_m):
+                raise InputError(f"levels_m: expected (voxel, max_distance) pairs of positive lengths in metres, "
+                                 f"got {self.levels_m!r}")
+            self.levels_m = levels_m
+        try:
+            check_metric_options(self, ("normal_radius",))
+        except ValueError as exc:
+            raise InputError(str(exc)) from exc
         if int(self.max_iterations) < 1:
             raise InputError(f"max_iterations: expected a positive integer, got {self.max_iterations}")
 
@@ -129,7 +145,13 @@ def refine_pose(query_view, ref_view, T_init, method: str = "point_to_plane",
         method = "point_to_plane"
         info["note"] = "colored_icp needs colours on both views; used point_to_plane instead"
     extent = float(ref_view.extent)
-    radius = opts.normal_radius_rel * extent
+    radius = opts.normal_radius if opts.normal_radius is not None else opts.normal_radius_rel * extent
+    if opts.levels_m is not None:
+        levels = opts.levels_m
+    else:
+        levels = tuple((v * extent, d * extent) for v, d in opts.levels)
+    info["scale"] = {"extent": extent, "source": "metric" if opts.levels_m is not None else "relative",
+                     "normal_radius": float(radius)}
     query_pcd, ref_pcd = query_view.point_cloud(), ref_view.point_cloud()
     if len(query_pcd.points) < MIN_REFINE_POINTS or len(ref_pcd.points) < MIN_REFINE_POINTS \
             or _is_degenerate(query_pcd) or _is_degenerate(ref_pcd):
@@ -139,15 +161,14 @@ def refine_pose(query_view, ref_view, T_init, method: str = "point_to_plane",
 
     result = None
     level_clouds = {}    # levels at one voxel share their clouds
-    for voxel_rel, dist_rel in opts.levels:
-        if voxel_rel not in level_clouds:
-            level_clouds[voxel_rel] = _level_clouds(query_pcd, ref_pcd, voxel_rel * extent, radius,
-                                                    source_normals=method in ("colored_icp", "gicp"))
-        clouds = level_clouds[voxel_rel]
+    for voxel, max_dist in levels:
+        if voxel not in level_clouds:
+            level_clouds[voxel] = _level_clouds(query_pcd, ref_pcd, voxel, radius,
+                                                source_normals=method in ("colored_icp", "gicp"))
+        clouds = level_clouds[voxel]
         if clouds is None:
             continue
         src, tgt = clouds
-        max_dist = dist_rel * extent
         criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
             opts.relative_fitness, opts.relative_rmse, int(opts.max_iterations))
         estimation = _estimation(method, _kernel(opts.kernel, max_dist))
@@ -161,7 +182,7 @@ def refine_pose(query_view, ref_view, T_init, method: str = "point_to_plane",
         # a level that found no correspondences leaves the pose as it was
         if np.all(np.isfinite(T_level)) and len(result.correspondence_set) >= 3:
             T = T_level.copy()
-        info["levels"].append({"voxel": voxel_rel * extent, "max_distance": max_dist,
+        info["levels"].append({"voxel": voxel, "max_distance": max_dist,
                                "fitness": float(result.fitness), "inlier_rmse": float(result.inlier_rmse),
                                "correspondences": int(len(result.correspondence_set))})
     if result is None:
