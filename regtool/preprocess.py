@@ -107,17 +107,12 @@ def depth_edge_mask(depth_m: np.ndarray, threshold_rel: float) -> np.ndarray:
     threshold_rel x their depth. These are object boundaries' flying pixels."""
     d = depth_m
     edge = np.zeros(d.shape, dtype=bool)
-    for axis in (0, 1):
-        diff = np.abs(np.diff(d, axis=axis))
-        ref = np.minimum(np.take(d, range(d.shape[axis] - 1), axis=axis),
-                         np.take(d, range(1, d.shape[axis]), axis=axis))
-        jump = (diff > threshold_rel * np.maximum(ref, 1e-6)) | (ref <= 0)
-        if axis == 0:
-            edge[:-1] |= jump
-            edge[1:] |= jump
-        else:
-            edge[:, :-1] |= jump
-            edge[:, 1:] |= jump
+    for lo, hi, lo_edge, hi_edge in ((d[:-1], d[1:], edge[:-1], edge[1:]),
+                                     (d[:, :-1], d[:, 1:], edge[:, :-1], edge[:, 1:])):
+        ref = np.minimum(lo, hi)
+        jump = (np.abs(hi - lo) > threshold_rel * np.maximum(ref, 1e-6)) | (ref <= 0)
+        lo_edge |= jump
+        hi_edge |= jump
     return edge
 
 
@@ -130,8 +125,14 @@ def _select(obs, depth_m: np.ndarray, options: PreprocessOptions) -> np.ndarray:
         eroded = cv2.erode(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
         if eroded.sum() >= MIN_POINTS:
             mask = eroded
-    if options.edge_threshold_rel > 0:
-        kept = mask & ~depth_edge_mask(depth_m, options.edge_threshold_rel)
+    if options.edge_threshold_rel > 0 and mask.any():
+        # a pixel's edge test reads its 4-neighbours only: the mask's box grown by one pixel suffices
+        rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+        r0, r1 = max(rows[0] - 1, 0), min(rows[-1] + 2, mask.shape[0])
+        c0, c1 = max(cols[0] - 1, 0), min(cols[-1] + 2, mask.shape[1])
+        edge = np.zeros_like(mask)
+        edge[r0:r1, c0:c1] = depth_edge_mask(depth_m[r0:r1, c0:c1], options.edge_threshold_rel)
+        kept = mask & ~edge
         if kept.sum() >= MIN_POINTS:
             mask = kept
     return mask
@@ -166,8 +167,16 @@ def _mask_core(view: PreparedView) -> np.ndarray:
     A dilated mask's outer ring holds the background; its core holds the object."""
     import cv2
 
-    dist = cv2.distanceTransform(np.pad(view.mask, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
-    d = dist[view.pixels[:, 1].astype(int), view.pixels[:, 0].astype(int)]
+    u, v = view.pixels[:, 0].astype(int), view.pixels[:, 1].astype(int)
+    if len(u) == 0:
+        return np.zeros(0, dtype=bool)
+    # distances to the nearest pixel off the mask (the image border counts as off): the mask's box
+    # with a one-pixel ring of zeros gives the same chamfer distances as the whole padded image
+    rows, cols = np.flatnonzero(view.mask.any(axis=1)), np.flatnonzero(view.mask.any(axis=0))
+    r0, c0 = rows[0], cols[0]
+    box = np.pad(view.mask[r0:rows[-1] + 1, c0:cols[-1] + 1], 1).astype(np.uint8)
+    dist = cv2.distanceTransform(box, cv2.DIST_L2, 3)
+    d = dist[v - r0 + 1, u - c0 + 1]
     return d >= np.median(d)
 
 
