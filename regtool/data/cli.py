@@ -140,6 +140,14 @@ def _worker_main(job: _RenderJob, ks: list[int], results) -> None:
     worker sent that asset before) or ("error", text)."""
     import traceback
 
+    import cv2
+
+    from regtool.data import render
+
+    # one thread per worker: the workers already share the cores (each ray and pixel is
+    # computed alone, so the results do not depend on the thread counts)
+    cv2.setNumThreads(1)
+    render.CAST_THREADS = 1
     sent = set()
     try:
         for k in ks:

@@ -16,6 +16,7 @@ from regtool.data.asset import MeshAsset
 
 LABEL_NONE = -2
 LABEL_PLANE = -1
+CAST_THREADS = 0  # threads of one ray cast (0: Open3D's default, all cores); results do not depend on it
 
 
 # ----------------------------------------------------------------------------- rays
@@ -109,7 +110,7 @@ def _cast(mesh_vertices: list[np.ndarray], mesh_triangles: list[np.ndarray], dir
                             o3d.core.Tensor(np.ascontiguousarray(tris, np.uint32)))
     rays = np.zeros((len(directions), 6), np.float32)
     rays[:, 3:] = directions
-    ans = scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)
+    ans = scene.cast_rays(o3d.core.Tensor(rays), nthreads=CAST_THREADS)
     return {k: ans[k].numpy() for k in ("t_hit", "geometry_ids", "primitive_ids", "primitive_uvs")}
 
 
