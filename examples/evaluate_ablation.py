@@ -58,9 +58,9 @@ def main() -> None:
         for short, _ in PROTOCOLS.values():
             for refine in ("none", "icp"):
                 out = args.out / f"{variant}_{short}_{refine}"
-                extra = ["--refine", "icp"] if refine == "icp" else []
+                refine_args = ["--refine", "icp"] if refine == "icp" else []
                 run(regtool + ["bench", "--no-progress", "--data", str(args.out / "data" / short), "--methods", "cvsi",
-                               "--options", options, "--out", str(out), "--gallery", "0", *extra])
+                               "--options", options, "--out", str(out), "--gallery", "0", *refine_args])
     lines = ["| variant | " + " | ".join(f"{p} {r}" for p in PROTOCOLS for r in ("learned", "+ icp")) + " |",
              "|---|" + "---|" * 4]
     for variant in variants + list(extra):
