@@ -107,3 +107,14 @@ def test_configs_written_before_the_fixes_rebuild_the_first_release_model():
     cfg = ModelConfig.from_dict(old)
     assert cfg.cvsi_gate_init is None and not cfg.cvsi_input_norm and cfg.ragc_frame == "camera"
     assert ModelConfig.from_dict(ModelConfig().to_dict()) == ModelConfig()
+
+
+def test_resume_check_compares_a_pre_fix_checkpoint_config_at_its_legacy_values():
+    from regtool.models.config import LEGACY_VALUES, ModelConfig
+    from regtool.train.task import CvsiTask
+
+    saved = ModelConfig.preset("tiny").to_dict()
+    for key in LEGACY_VALUES:
+        saved.pop(key)
+    normalised = CvsiTask.normalised_model_config(saved)
+    assert normalised == ModelConfig.preset("tiny").replace(**LEGACY_VALUES).to_dict()

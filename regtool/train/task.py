@@ -73,6 +73,14 @@ class CvsiTask:
     def model_config_dict(self) -> dict:
         return self.model_config.to_dict()
 
+    @staticmethod
+    def normalised_model_config(values: dict) -> dict:
+        """A checkpoint's model config with the fields added since it was written at the values
+        that rebuild its model (``ModelConfig.from_dict``), for the resume check."""
+        from regtool.models.config import ModelConfig
+
+        return ModelConfig.from_dict(values).to_dict()
+
     def forward(self, model, batch):
         if model.training:
             cfg = self.model_config

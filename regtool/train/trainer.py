@@ -322,7 +322,9 @@ class Trainer:
 
     def load(self, path: str | Path) -> None:
         payload = ckpt.load_checkpoint(path)
-        saved, current = payload["model_config"], self.task.model_config_dict()
+        normalise = getattr(self.task, "normalised_model_config", None)   # fills fields added since
+        saved = normalise(payload["model_config"]) if normalise else payload["model_config"]
+        current = self.task.model_config_dict()
         changed = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
         if changed:
             raise InputError(f"resume: the model config differs from the checkpoint's ({path}) in "
