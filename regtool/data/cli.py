@@ -140,13 +140,11 @@ def _worker_main(job: _RenderJob, ks: list[int], results) -> None:
     worker sent that asset before) or ("error", text)."""
     import traceback
 
-    import cv2
-
     from regtool.data import render
 
-    # one thread per worker: the workers already share the cores (each ray and pixel is
-    # computed alone, so the results do not depend on the thread counts)
-    cv2.setNumThreads(1)
+    # one ray-casting thread per worker: the workers already share the cores (each ray is cast
+    # alone, so the results do not depend on it). cv2.setNumThreads is not called here: after a
+    # fork it can wait forever on the parent's thread pool.
     render.CAST_THREADS = 1
     sent = set()
     try:
@@ -187,6 +185,7 @@ def _parallel_pairs(job: _RenderJob, pending: list[int], n_workers: int, max_ahe
     Pair k is a pure function of (seed, protocol, k), so the pairs are those of a serial run;
     each worker runs at most ``max_ahead`` pairs ahead of the consumer (bounded memory)."""
     import multiprocessing as mp
+    import sys
 
     ctx = mp.get_context("fork")
     owners = _assign(pending, len(job.targets), n_workers)
@@ -194,24 +193,31 @@ def _parallel_pairs(job: _RenderJob, pending: list[int], n_workers: int, max_ahe
     procs = [ctx.Process(target=_worker_main, name=f"regtool-render-{w}", daemon=True,
                          args=(job, [k for k, o in zip(pending, owners) if o == w], queues[w]))
              for w in range(n_workers)]
+    for stream in (sys.stdout, sys.stderr):  # else a child flushes a copy of what is buffered
+        stream.flush()
     for p in procs:
         p.start()
     return _collect(pending, owners, procs, queues)
 
 
-def _collect(pending, owners, procs, queues):
+def _collect(pending, owners, procs, queues, stall_s: float = 900.0):
     import queue as queue_mod
 
     assets = {}
     try:
         for k, w in zip(pending, owners):
+            waited = 0.0
             while True:
                 try:
                     item = queues[w].get(timeout=1.0)
                     break
                 except queue_mod.Empty:
+                    waited += 1.0
                     if not procs[w].is_alive() and queues[w].empty():
                         raise RuntimeError(f"render worker {w} exited (code {procs[w].exitcode}) before pair {k}")
+                    if waited >= stall_s:
+                        raise RuntimeError(f"render worker {w}: no pair for {stall_s:.0f} s (stuck?); "
+                                           "rerun with --workers 1 (the run resumes)")
             if item[0] == "error":
                 raise RuntimeError(f"render worker {w} failed on its pairs:\n{item[1]}")
             if item[0] != k:  # cannot happen: each worker renders its pairs in order
