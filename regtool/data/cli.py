@@ -2,8 +2,10 @@
 
     regtool render --out DIR --pairs N --protocol {view-pairs,challenging,first-frame,mild}
                    --seed S [--meshes DIR] [--split val|train] [--objects K] [--width W --height H]
+                   [--workers N]
 
-Pair k is a pure function of (seed, protocol, k), so an interrupted run resumes where it stopped
+Pairs are written by a background thread (PNG encoding overlaps rendering); --workers N renders in
+N forked processes. Pair k is a pure function of (seed, protocol, k), so an interrupted run resumes where it stopped
 (pairs already in DIR/pairs.json are kept) and a second protocol can be appended to the same DIR.
 """
 from __future__ import annotations
@@ -32,9 +34,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--random-size", action="store_true", help="draw each image size from 320x240 to 800x600")
     parser.add_argument("--fixed-intrinsics", action="store_true", help="no focal / principal point jitter")
     parser.add_argument("--clean", action="store_true", help="no sensor noise (exact depth, float)")
-    parser.add_argument("--workers", type=int, default=0,
-                        help="render processes (0: one per usable core, at most 4; 1: render in this process); "
-                             "the output does not depend on it (--random-size always renders in this process)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="render processes, forked (1: render in this process, the default; 0: one per usable "
+                             "core, at most 4); the output does not depend on it (--random-size always renders in "
+                             "this process)")
 
 
 class _PairSink:
