@@ -116,6 +116,18 @@ def render_view(mesh, T_model_to_cam: np.ndarray, K=K_TEST, shape=SHAPE_HW, nois
     return depth, rgb, mask
 
 
+def rendered_observations(mesh, poses, rng, noise: float = 0.0005) -> list:
+    """One regtool.Observation per (4, 4) model-to-camera pose in ``poses``: ``render_view``
+    depth (float metres, noise ``noise`` m), RGB and mask with K_TEST, in order."""
+    import regtool
+
+    views = []
+    for T in poses:
+        depth, rgb, mask = render_view(mesh, T, noise=noise, rng=rng)
+        views.append(regtool.Observation(rgb=rgb, depth=depth, K=K_TEST, mask=mask, depth_scale=1.0))
+    return views
+
+
 def object_pose(R: np.ndarray, distance: float = 0.5) -> np.ndarray:
     """(4, 4) model-to-camera pose: rotation R, object centred on the optical axis."""
     return make_transform(R, [0.0, 0.0, distance])

@@ -9,17 +9,14 @@ import regtool
 from regtool.backends.open3d_reference import PREPROCESS, bbox_diagonal
 from regtool.geometry.se3 import invert_transform, random_rotation
 from regtool.preprocess import PreprocessOptions, prepare_view
-from tests._classical_shapes import K_TEST, asymmetric_mesh, cloud, object_pose, pose_errors, render_view
+from tests._classical_shapes import asymmetric_mesh, cloud, object_pose, pose_errors, rendered_observations
 
 
 def _views(rng, angle_deg):
     mesh = asymmetric_mesh()
     T_q = object_pose(random_rotation(rng), 0.5)
     T_r = object_pose(random_rotation(rng, angle_deg, angle_deg - 5.0) @ T_q[:3, :3], 0.53)
-    views = []
-    for T in (T_q, T_r):
-        depth, rgb, mask = render_view(mesh, T, noise=0.0005, rng=rng)
-        views.append(regtool.Observation(rgb=rgb, depth=depth, K=K_TEST, mask=mask, depth_scale=1.0))
+    views = rendered_observations(mesh, (T_q, T_r), rng)
     return views, T_r @ invert_transform(T_q)
 
 

@@ -22,10 +22,9 @@ from tests._classical_shapes import (
     moved_pair,
     object_pose,
     pose_errors,
-    render_view,
+    rendered_observations,
     rotation_about,
     symmetric_box_mesh,
-    K_TEST,
 )
 
 CLASSICAL = ("fpfh_ransac", "fpfh_fgr", "ppf", "ppf_icp", "icp")
@@ -106,10 +105,7 @@ def test_pose_convention_gt_from_two_absolute_poses_on_rendered_partial_views():
     for _ in range(3):
         T_q = object_pose(random_rotation(rng), 0.5)
         T_r = object_pose(random_rotation(rng, 30.0, 20.0) @ T_q[:3, :3], 0.55) @ make_transform(np.eye(3), [0.01, 0, 0])
-        views = []
-        for T in (T_q, T_r):
-            depth, rgb, mask = render_view(mesh, T, noise=0.0005, rng=rng)
-            views.append(regtool.Observation(rgb=rgb, depth=depth, K=K_TEST, mask=mask, depth_scale=1.0))
+        views = rendered_observations(mesh, (T_q, T_r), rng)
         res = regtool.register(views[0], views[1], method="fpfh_ransac", refine="point_to_plane")
         T_gt = T_r @ invert_transform(T_q)
         pts_q = prepare_view(views[0]).points
@@ -129,10 +125,7 @@ def test_other_backends_recover_rendered_partial_views_at_small_motions(method):
     mesh = asymmetric_mesh()
     T_q = object_pose(random_rotation(rng), 0.5)
     T_r = object_pose(random_rotation(rng, 15.0, 10.0) @ T_q[:3, :3], 0.52)
-    views = []
-    for T in (T_q, T_r):
-        depth, rgb, mask = render_view(mesh, T, noise=0.0005, rng=rng)
-        views.append(regtool.Observation(rgb=rgb, depth=depth, K=K_TEST, mask=mask, depth_scale=1.0))
+    views = rendered_observations(mesh, (T_q, T_r), rng)
     res = regtool.register(views[0], views[1], method=method, refine="point_to_plane")
     T_gt = T_r @ invert_transform(T_q)
     assert _success(res.transformation, T_gt, prepare_view(views[0]).points, 5.0, 0.005), method

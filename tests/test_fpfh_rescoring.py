@@ -78,16 +78,13 @@ def test_rescored_pose_is_reproducible():
 
 
 def test_the_render_and_compare_verifier_plugs_in_as_pose_scorer_verify():
-    from tests._classical_shapes import K_TEST, object_pose, render_view
+    from tests._classical_shapes import object_pose, rendered_observations
 
     rng = np.random.default_rng(6)
     mesh = asymmetric_mesh()
     T_q = object_pose(random_rotation(rng), 0.5)
     T_r = object_pose(random_rotation(rng, 30.0, 20.0) @ T_q[:3, :3], 0.52)
-    views = []
-    for T in (T_q, T_r):
-        depth, rgb, mask = render_view(mesh, T, noise=0.0005, rng=rng)
-        views.append(regtool.Observation(rgb=rgb, depth=depth, K=K_TEST, mask=mask, depth_scale=1.0))
+    views = rendered_observations(mesh, (T_q, T_r), rng)
     res = regtool.register(views[0], views[1], method="fpfh_ransac", pose_scorer="verify")
     cand = res.info["candidates"]
     assert cand["scorer"] == "verify" and len(cand["scores"]) == cand["n"] > 1
