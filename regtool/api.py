@@ -107,6 +107,10 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
         raise InputError(f"seed: expected a non-negative integer, got {seed!r}")
     if refine is not None and refine not in REFINE_METHODS:
         raise InputError(f"refine: expected None or one of {list(REFINE_METHODS)}, got {refine!r}")
+    if refine_options is not None and not isinstance(refine_options, dict):
+        raise InputError(f"refine_options: expected a dict of RefineOptions fields, got {type(refine_options).__name__}")
+    if refine_options and refine is None:
+        raise InputError("refine_options: given without refine=; name the refinement too")
     names = _method_names(method)
     per_method_options = _split_options(names, options)
     t0 = perf_counter()   # imports, model loading and warm-up (first call only): timings["load"], not "total"
@@ -123,10 +127,6 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
     elif not (isinstance(threshold, numbers.Real) and np.isfinite(threshold) and threshold > 0):
         raise InputError(f"threshold: expected a positive distance in metres, got {threshold!r}")
 
-    if refine_options is not None and not isinstance(refine_options, dict):
-        raise InputError(f"refine_options: expected a dict of RefineOptions fields, got {type(refine_options).__name__}")
-    if refine_options and refine is None:
-        raise InputError("refine_options: given without refine=; name the refinement too")
     runs = [_run_backend(name, backend, query_view, ref_view, int(seed), refine, refine_options)
             for name, _, backend in backends]
     best = max(range(len(runs)), key=lambda i: (runs[i]["ok"], runs[i]["score"], -i))
