@@ -26,10 +26,8 @@ def cosine_affinity(tokens: torch.Tensor) -> torch.Tensor:
     return x @ x.transpose(1, 2)
 
 
-def _pair_mask(foreground: torch.Tensor | None, shape) -> torch.Tensor:
-    B, M = shape[0], shape[1]
-    if foreground is None:
-        return torch.ones(B, M, M, dtype=torch.bool)
+def _pair_mask(foreground: torch.Tensor) -> torch.Tensor:
+    """(B, M) bool object tokens -> (B, M, M) bool: the pairs of two object tokens."""
     fg = foreground.bool()
     return fg[:, :, None] & fg[:, None, :]
 
@@ -63,7 +61,7 @@ def ivsp_view_loss(teacher: torch.Tensor, student: torch.Tensor, foreground: tor
     None -> scalar."""
     a_d = cosine_affinity(teacher.detach())
     a_s = cosine_affinity(student).clamp_min(0.0)
-    return ivsp_affinity_loss(a_d, a_s, None if foreground is None else _pair_mask(foreground, a_d.shape), form)
+    return ivsp_affinity_loss(a_d, a_s, None if foreground is None else _pair_mask(foreground), form)
 
 
 def ivsp_loss(teacher_q, student_q, teacher_r, student_r, foreground_q=None, foreground_r=None,
@@ -77,7 +75,7 @@ def teacher_copy_value(teacher: torch.Tensor, foreground: torch.Tensor | None = 
     """The loss of a student that copies the teacher's affinities (teacher (B, M, C)) -> scalar:
     0 for "mse"; for "paper", how far the collapsed minimum lies below the teacher."""
     a_d = cosine_affinity(teacher.detach())
-    pairs = None if foreground is None else _pair_mask(foreground, a_d.shape)
+    pairs = None if foreground is None else _pair_mask(foreground)
     return ivsp_affinity_loss(a_d, a_d.clamp_min(0.0), pairs, form)
 
 
