@@ -192,3 +192,17 @@ def test_compact_calibration_is_the_same_function():
     assert len(small.x) < len(cal.x)
     grid = np.linspace(-4, 4, 2001)
     assert np.allclose(small(grid), cal(grid))
+
+
+def test_the_verifier_of_a_pair_is_built_once_and_scores_as_a_fresh_one(scene):
+    qv, rv = prepare_pair(scene["q"], scene["r"])
+    Ts = np.stack([scene["T_gt"], scene["T_gt"] @ rotation_about(qv.centre, rotation_matrix([0, 1, 0], 30.0))])
+    kept = PoseVerifier.of_pair(qv, rv)
+    assert PoseVerifier.of_pair(qv, rv) is kept
+    assert PoseVerifier.of_pair(qv, rv, tau_rel=0.05) is not kept          # other settings: its own
+    fresh = PoseVerifier(qv, rv).terms(Ts)
+    assert all(np.array_equal(kept.terms(Ts)[k], fresh[k]) for k in fresh)
+    qv2, rv2 = prepare_pair(scene["q"], scene["r"])                           # other view objects
+    assert PoseVerifier.of_pair(qv2, rv2) is not kept
+    assert PoseVerifier.of_pair(qv2, rv2).ref is not kept.ref
+    assert PoseVerifier.of_pair(qv, rv2).ref is PoseVerifier.of_pair(qv2, rv2).ref   # images kept per view

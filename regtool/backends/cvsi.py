@@ -227,7 +227,7 @@ class CVSIRegistrar:
 
         verifier = Verifier.load(self.verifier_path)
         tau_rel = self.score_rel if self.score is None else self.score / float(ref_enc.view.extent)
-        terms = PoseVerifier(view, ref_enc.view, tau_rel=tau_rel, max_points=SELECT_MAX_POINTS).terms(Ts)
+        terms = PoseVerifier.of_pair(view, ref_enc.view, tau_rel=tau_rel, max_points=SELECT_MAX_POINTS).terms(Ts)
         enc = ref_enc.encoding
         matched_r = gather_points(enc["pts_c"][:1], matches["match_idx"])
         T = torch.as_tensor(Ts, dtype=pts_c_q.dtype, device=pts_c_q.device)[None]

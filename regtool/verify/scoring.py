@@ -173,7 +173,7 @@ def score_poses(query_view, ref_view, poses, verifier: Verifier | None = None) -
     shipped one; ``verifier.probability_of(terms)`` gives each pose's calibrated P(MSSD < 0.1 d).
     """
     verifier = verifier or Verifier.load()
-    terms = PoseVerifier(query_view, ref_view).terms(np.asarray(poses, float).reshape(-1, 4, 4))
+    terms = PoseVerifier.of_pair(query_view, ref_view).terms(np.asarray(poses, float).reshape(-1, 4, 4))
     return verifier.scorer(terms), terms
 
 
