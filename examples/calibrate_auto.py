@@ -20,6 +20,11 @@ cvsi's selection and auto's fallback): writes regtool/weights/verifier.json.
    pairs' returned poses of cvsi (pooled and learned-only, as the chosen selection scorer picks
    them), vfm_fpfh, ppf, fpfh_ransac and fpfh_fgr together: a protocol and method mix. The
    reported validation pairs are never used here.
+4. Consensus (the confidence of a pose picked among candidates, ``regtool.verify.consensus``):
+   logistic regression of success on the pick's confidence score, mode mass, margin and source
+   agreement, over cvsi's picks (pooled and learned-only) of the training-object pairs; kept when
+   its AUROC on the tuning pairs' cvsi picks beats the pick's own confidence score, with its own
+   isotonic calibration on those picks.
 """
 import argparse
 import json
@@ -29,11 +34,12 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from selection_study import DEFAULT_POOL, load_cache, method_pose_index, pick  # noqa: E402
+from selection_study import DEFAULT_POOL, load_cache, method_pose_index, pick, pick_consensus  # noqa: E402
 
 from regtool.verify import Verifier, fit_isotonic  # noqa: E402
 from regtool.verify.render_compare import DIRECTIONS, TERM_NAMES  # noqa: E402
-from regtool.verify.scoring import HandScorer, LinearScorer, feature_matrix  # noqa: E402
+from regtool.verify.consensus import CONSENSUS_TERMS  # noqa: E402
+from regtool.verify.scoring import CONSENSUS_FEATURES, HandScorer, LinearScorer, feature_matrix  # noqa: E402
 
 FEATURES = list(TERM_NAMES) + [f"{d}_consistent_colour" for d in DIRECTIONS]
 CALIBRATION_METHODS = ("cvsi", "cvsi_learned", "vfm_fpfh", "ppf", "fpfh_ransac", "fpfh_fgr")
@@ -131,6 +137,29 @@ def returned_poses(recs, selection, confidence):
     return np.array(scores), np.array(ok)
 
 
+def cvsi_picks(recs, selection, confidence):
+    """(K, len(CONSENSUS_FEATURES)) consensus features and (K,) successes of cvsi's picks
+    (learned-only and pooled with the default pool) on ``recs``, picked by ``selection``."""
+    rule = lambda r: selection(r["terms"])  # noqa: E731
+    X, ok = [], []
+    for r in recs:
+        if "query_points" not in r:
+            raise SystemExit(f"{r['pair_id']}: no query points in the cache; rerun selection_study.py --refresh-terms")
+        conf = confidence(r["terms"])
+        for pool in ([], DEFAULT_POOL):
+            i, consensus = pick_consensus(r, rule, pool)
+            X.append([conf[i], *(consensus[k] for k in CONSENSUS_TERMS)])
+            ok.append(bool(r["success"][i]))
+    return np.array(X, float), np.array(ok)
+
+
+def consensus_scorer(train, selection, confidence, l2: float) -> LinearScorer:
+    X, ok = cvsi_picks(train, selection, confidence)
+    mean, std = X.mean(axis=0), np.maximum(X.std(axis=0), 1e-6)
+    w, b = fit_logistic((X - mean) / std, ok.astype(float), l2)
+    return LinearScorer(CONSENSUS_FEATURES, mean, std, w, b)
+
+
 def main():
     from regtool.eval.recalls import auroc
 
@@ -163,9 +192,22 @@ def main():
     chosen_conf = max(confidences, key=lambda n: summary["confidence"][n]["auroc_returned_poses"])
     s, ok = returned_poses(tune, selection, confidences[chosen_conf])
     calibration = fit_isotonic(s, ok).compact()
+    consensus = consensus_scorer(train, selection, confidences[chosen_conf], args.l2)
+    X_tune, ok_tune = cvsi_picks(tune, selection, confidences[chosen_conf])
+    consensus_tune = consensus.linear({f: X_tune[:, k] for k, f in enumerate(CONSENSUS_FEATURES)})
+    summary["consensus"] = {"auroc_cvsi_picks": auroc(consensus_tune, ok_tune),
+                            "auroc_cvsi_picks_own_confidence": auroc(X_tune[:, 0], ok_tune),
+                            "weights": dict(zip(CONSENSUS_FEATURES, consensus.weights.round(3).tolist()))}
+    print(f"consensus: AUROC of the tuning pairs' cvsi picks {summary['consensus']['auroc_cvsi_picks']:.3f} "
+          f"vs their own confidence {summary['consensus']['auroc_cvsi_picks_own_confidence']:.3f} "
+          f"({len(ok_tune)} picks); weights {summary['consensus']['weights']}")
+    keep_consensus = summary["consensus"]["auroc_cvsi_picks"] > summary["consensus"]["auroc_cvsi_picks_own_confidence"]
+    verifier = Verifier(selection, calibration, confidences[chosen_conf],
+                        consensus if keep_consensus else None,
+                        fit_isotonic(consensus_tune, ok_tune).compact() if keep_consensus else None)
     out = {"success": "MSSD < 0.1 x diameter",
-           **Verifier(selection, calibration, confidences[chosen_conf]).to_dict(),
-           "chosen": {"selection": chosen_sel, "confidence": chosen_conf},
+           **verifier.to_dict(),
+           "chosen": {"selection": chosen_sel, "confidence": chosen_conf, "consensus": keep_consensus},
            "trained_on": [str(cache / f"{n}.jsonl") for n in args.train],
            "calibrated_on": [str(cache / f"{n}.jsonl") for n in args.tune],
            "calibration_methods": list(CALIBRATION_METHODS),

@@ -31,23 +31,33 @@ SUCCESS_MSSD_FRACTION = 0.1
 
 
 # ----------------------------------------------------------------------------- collection
-def candidates_of(pair, weights, verify: int = 32) -> dict:
-    """One pair -> JSON-ready record of its cvsi candidates with ground-truth scores."""
+def candidates_of(pair, weights, verify: int = 32, pool_record: dict | None = None) -> dict:
+    """One pair -> JSON-ready record of its cvsi candidates with ground-truth scores.
+    ``pool_record``: this pair's record from another model's cache: the model then runs
+    learned-only and the pool candidates (training-free, the same for every model) are taken from
+    that record, with its ground-truth scores (their "agreement" is the other model's)."""
     import regtool
     from regtool.eval.bench import group_of
     from regtool.eval.compare import pair_ar
 
-    res = regtool.register(pair.query, pair.ref, method="cvsi", weights=weights, verify=verify, pool=POOL)
+    pool = None if pool_record is not None else POOL
+    res = regtool.register(pair.query, pair.ref, method="cvsi", weights=weights, verify=verify, pool=pool)
     names, Ts = res.info["selection_candidates"], np.array(res.info["selection_poses"])
     sel = res.info["selection_scores"]
     record = {"diameter": float(pair.diameter), "image_width": int(pair.query.width)}
     mssd, mspd = candidate_errors(Ts, pair)
     ar = [pair_ar({**record, "errors": {"mssd": a, "mspd": b}}) for a, b in zip(mssd, mspd)]
-    return {"pair_id": pair.pair_id, "group": group_of(pair), "obj_id": str(pair.obj_id), **record,
-            "names": names, "poses": Ts.tolist(), "ar": ar, "mssd": mssd,
-            "agreement": sel["agreement"], "fitness": sel["fitness"], "coverage": sel["coverage"],
-            "cvsi_seconds": float(res.timings["total"]),
-            "pool_seconds": {k: float(v) for k, v in res.timings.items() if k.startswith("pool")}}
+    out = {"pair_id": pair.pair_id, "group": group_of(pair), "obj_id": str(pair.obj_id), **record,
+           "names": names, "poses": Ts.tolist(), "ar": ar, "mssd": mssd,
+           "agreement": sel["agreement"], "fitness": sel["fitness"], "coverage": sel["coverage"],
+           "cvsi_seconds": float(res.timings["total"]),
+           "pool_seconds": {k: float(v) for k, v in res.timings.items() if k.startswith("pool")}}
+    if pool_record is not None:
+        keep = [k for k, n in enumerate(pool_record["names"]) if not n.startswith("learned_")]
+        for key in ("names", "poses", "ar", "mssd", "agreement", "fitness", "coverage"):
+            out[key] = list(out[key]) + [pool_record[key][k] for k in keep]
+        out["pool_seconds"] = pool_record["pool_seconds"]
+    return out
 
 
 def candidate_errors(Ts: np.ndarray, pair, n_coarse: int = 100, n_refine: int = 64) -> tuple[list, list]:
@@ -88,9 +98,11 @@ def candidate_errors(Ts: np.ndarray, pair, n_coarse: int = 100, n_refine: int = 
     return mssd, mspd
 
 
-def collect(data: str, cache: Path, weights=None, verify: int = 32, n_pairs: int | None = None) -> list[dict]:
+def collect(data: str, cache: Path, weights=None, verify: int = 32, n_pairs: int | None = None,
+            pool_from: Path | None = None) -> list[dict]:
     """Records of every pair in ``data`` (a `regtool render` folder), cached in cache/NAME.jsonl,
-    each with its verifier terms (``terms``); resumes where it stopped."""
+    each with its verifier terms (``terms``); resumes where it stopped. ``pool_from``: a cache
+    folder of another model whose pool candidates are reused (``candidates_of``)."""
     from tqdm import tqdm
 
     from regtool.data.pairs import load_pairs
@@ -106,17 +118,34 @@ def collect(data: str, cache: Path, weights=None, verify: int = 32, n_pairs: int
                 r = json.loads(line)
                 done[r["pair_id"]] = r
     pairs = load_pairs(data, n_pairs)
+    pool_records = {}
+    if pool_from is not None:
+        pool_records = {json.loads(line)["pair_id"]: json.loads(line)
+                        for line in (Path(pool_from) / path.name).read_text().splitlines() if line.strip()}
     with path.open("a") as f:
         for pair in tqdm(pairs, desc=f"candidates {Path(data).name}"):
             if pair.pair_id in done:
                 continue
-            rec = candidates_of(pair, weights, verify)
+            if pool_from is not None and pair.pair_id not in pool_records:
+                raise SystemExit(f"{pair.pair_id}: not in {pool_from / path.name} (--pool-from)")
+            rec = candidates_of(pair, weights, verify, pool_records.get(pair.pair_id))
             q, r = prepare_pair(pair.query, pair.ref)
             rec["terms"] = {k: v.tolist() for k, v in PoseVerifier(q, r).terms(np.array(rec["poses"])).items()}
+            rec.update(view_geometry(q, r))
             done[pair.pair_id] = rec
             f.write(json.dumps(rec) + "\n")
             f.flush()
     return [done[p.pair_id] for p in pairs]
+
+
+def view_geometry(query_view, ref_view) -> dict:
+    """What the consensus terms need of a pair (``regtool.verify.consensus``): the query points
+    that measure pose displacement (query camera, m) and the reference extent (m)."""
+    from regtool.verify.consensus import SAMPLE_POINTS
+    from regtool.verify.fit import even_indices
+
+    pts = query_view.points[even_indices(len(query_view.points), SAMPLE_POINTS)]
+    return {"query_points": np.round(pts, 6).tolist(), "ref_extent": float(ref_view.extent)}
 
 
 def refresh_terms(data: str, cache: Path, n_pairs: int | None = None):
@@ -135,6 +164,7 @@ def refresh_terms(data: str, cache: Path, n_pairs: int | None = None):
         rec = recs[pair.pair_id]
         q, r = prepare_pair(pair.query, pair.ref)
         rec["terms"] = {k: v.tolist() for k, v in PoseVerifier(q, r).terms(np.array(rec["poses"])).items()}
+        rec.update(view_geometry(q, r))
         lines.append(json.dumps(rec))
     path.write_text("\n".join(lines) + "\n")
 
@@ -149,6 +179,8 @@ def load_cache(path) -> list[dict]:
         for k in ("ar", "mssd", "agreement", "fitness", "coverage"):
             r[k] = np.asarray(r[k], float)
         r["poses"] = np.asarray(r["poses"], float)
+        if "query_points" in r:
+            r["query_points"] = np.asarray(r["query_points"], float).reshape(-1, 3)
         r["terms"] = {k: np.asarray(v, float) for k, v in r["terms"].items()}
         r["success"] = r["mssd"] < SUCCESS_MSSD_FRACTION * r["diameter"]
         out.append(r)
@@ -246,16 +278,30 @@ def confidence_table(recs, verifier, methods=("cvsi", "cvsi_learned", "auto", "v
     return "\n".join([head, *rows])
 
 
+def pick_consensus(rec, rule, pool) -> tuple[int, dict]:
+    """(index of the pick by ``rule`` among the learned and ``pool`` candidates, its consensus
+    terms among them, as cvsi computes them: ``regtool.verify.consensus``)."""
+    from regtool.verify.consensus import consensus_terms
+
+    idx = np.flatnonzero(allowed(rec, pool))
+    scores = rule(rec)[idx]
+    j = int(np.argmax(scores))
+    return int(idx[j]), consensus_terms(rec["poses"][idx], scores, j, rec["query_points"], rec["ref_extent"],
+                                        [rec["names"][k] for k in idx])
+
+
 def emulate(rec, method: str, verifier, rule, fallback_below: float = 0.5):
     """(candidate index, calibrated verifier probability) of ``method``'s returned pose, emulated
-    from the candidates: auto = cvsi learned-only, and when that probability is below
-    ``fallback_below`` the best by ``rule`` among it and the default pool's poses (vfm_fpfh, ppf)."""
+    from the candidates: cvsi's pick with its consensus probability (``Verifier.probability_in_set``);
+    auto = cvsi learned-only, and when that pick's own probability is below ``fallback_below`` the
+    best by ``rule`` among it and the default pool's poses (vfm_fpfh, ppf)."""
     probs = verifier.probability_of(rec["terms"])
-    if method == "auto":
-        i = method_pose_index(rec, "cvsi_learned", rule)
-        if probs[i] < fallback_below:
-            i = method_pose_index(rec, "cvsi", rule)
-        return i, float(probs[i])
+    if method in ("cvsi", "cvsi_learned", "auto"):
+        pool = [] if method in ("cvsi_learned", "auto") else DEFAULT_POOL
+        i, consensus = pick_consensus(rec, rule, pool)
+        if method == "auto" and probs[i] < fallback_below:
+            i, consensus = pick_consensus(rec, rule, DEFAULT_POOL)
+        return i, verifier.probability_in_set(float(verifier.confidence_scorer(rec["terms"])[i]), consensus)
     i = method_pose_index(rec, method, rule)
     return i, (None if i is None else float(probs[i]))
 
@@ -269,12 +315,14 @@ def main():
     ap.add_argument("--verifier", default=None, help="verifier JSON (default: the shipped one)")
     ap.add_argument("--pairs", type=int, default=None, help="the first N pairs of each folder (default: all)")
     ap.add_argument("--collect-only", action="store_true")
+    ap.add_argument("--pool-from", type=Path, default=None,
+                    help="cache folder of another model: run the model learned-only and reuse its pool candidates")
     ap.add_argument("--refresh-terms", action="store_true", help="recompute the cached verifier terms first")
     args = ap.parse_args()
     for data in args.data:
         if args.refresh_terms:
             refresh_terms(data, Path(args.cache), args.pairs)
-        collect(data, Path(args.cache), args.weights, args.verify, args.pairs)
+        collect(data, Path(args.cache), args.weights, args.verify, args.pairs, args.pool_from)
     if args.collect_only:
         return
     from regtool.verify import Verifier

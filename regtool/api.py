@@ -208,7 +208,7 @@ def _run_backend(name, backend, query_view, ref_view, seed: int, refine, refine_
         timings["refine"] = perf_counter() - t1
 
     t1 = perf_counter()
-    probability, terms = verify_pose(query_view, ref_view, T)
+    probability, terms = verify_pose(query_view, ref_view, T, consensus=info.get("consensus"))
     timings["verify"] = perf_counter() - t1
     geometric_only = "q2r_consistent" not in terms
     info["verification"] = terms

@@ -180,7 +180,12 @@ class CVSIRegistrar:
         """Query b's output: the best by ``selection_scores`` of its learned candidates and the
         ``pool`` backends' outputs (the first of equal maxima; no scoring for a single candidate).
         Every score is a function of its own pose alone, so the learned and the pool poses are
-        scored apart (the learned ones once per query, kept in ``learned_cache[b]``)."""
+        scored apart (the learned ones once per query, kept in ``learned_cache[b]``). The
+        confidence is the verifier's probability of the pick given its rivals (info["consensus"],
+        ``regtool.verify.consensus``)."""
+        from regtool.verify import Verifier
+        from regtool.verify.consensus import consensus_terms
+
         learned = self._learned_poses(b, out)
         names = [f"learned_{k}" for k in range(len(learned))] + list(pool)
         Ts = np.concatenate([learned, np.stack([o.transformation for o in pool.values()])]) if pool else learned
@@ -198,9 +203,10 @@ class CVSIRegistrar:
         output = self._output(b, out, view, inp, ref_enc, int(np.argmax(scores["total"][:len(learned)])))
         if pick >= len(learned):
             output = _pool_output(pool[names[pick]], output)
-        output.confidence = float(scores["probability"][pick])
+        consensus = consensus_terms(Ts, scores["total"], pick, view.points, ref_enc.view.extent, names)
+        output.confidence = Verifier.load(self.verifier_path).probability_in_set(scores["confidence_score"][pick], consensus)
         output.info.update(selected=names[pick], selection_candidates=names, selection_poses=Ts.tolist(),
-                           selection_scores={k: [float(x) for x in v] for k, v in scores.items()})
+                           selection_scores={k: [float(x) for x in v] for k, v in scores.items()}, consensus=consensus)
         return output
 
     def _learned_poses(self, b, out) -> np.ndarray:
@@ -217,7 +223,7 @@ class CVSIRegistrar:
         -> dict of (K,) arrays: verifier (the render-and-compare selection score of
         ``regtool.verify``: both views' points seen by the other camera, depth consistency,
         free-space violations, silhouette, colour), probability (the verifier's calibrated
-        P(MSSD < 0.1 d) of each pose), fitness and coverage
+        P(MSSD < 0.1 d) of each pose, from its confidence_score), fitness and coverage
         (two of the verifier's terms, 3-D neighbours at score_rel x the reference extent),
         agreement (the weighted fraction of the model's coarse best matches that the pose maps
         within the model's inlier distance of each other) and total = verifier +
@@ -233,7 +239,9 @@ class CVSIRegistrar:
         T = torch.as_tensor(Ts, dtype=pts_c_q.dtype, device=pts_c_q.device)[None]
         agreement, _ = score_hypotheses(T, pts_c_q, matched_r, matches["weight"],
                                         self.config.inlier_rel * enc["radius"][:1])
-        scores = {"verifier": verifier.scorer(terms), "probability": verifier.probability_of(terms),
+        confidence_score = verifier.confidence_scorer(terms)
+        scores = {"verifier": verifier.scorer(terms), "confidence_score": confidence_score,
+                  "probability": verifier.probability(confidence_score),
                   "fitness": terms["fitness"], "coverage": terms["coverage"],
                   "agreement": agreement[0].double().cpu().numpy()}
         scores["total"] = scores["verifier"] + SELECT_AGREEMENT_WEIGHT * scores["agreement"]
@@ -278,7 +286,7 @@ class CVSIRegistrar:
                 thr = threshold or FITNESS_THRESHOLD_REL * ref_enc.view.extent
                 fitness, rmse = evaluate_fit(view, ref_enc.view, o.transformation, thr)
                 t1 = perf_counter()
-                probability, terms = verify_pose(view, ref_enc.view, o.transformation, verifier)
+                probability, terms = verify_pose(view, ref_enc.view, o.transformation, verifier, o.info.get("consensus"))
                 timings = {"preprocess": t_pre, **o.timings, "verify": perf_counter() - t1}
                 timings["total"] = sum(timings.values())
                 results.append(RegistrationResult(

@@ -19,8 +19,12 @@ Scorers share one interface, ``scorer(terms) -> (K,) score`` (higher = better):
 A ``Verifier`` holds a selection scorer (ranks one pair's candidates: cvsi's selection, a list
 of methods, ``score_poses``), a confidence scorer and the isotonic map of the confidence score to
 P(MSSD < 0.1 d), fitted on TUNING pairs of validation objects (a mix of protocols and methods),
-never on reported pairs. ``regtool/weights/verifier.json`` = {"selection": {...}, "confidence":
-{...}, "calibration": {x, y, n_pairs}, ...}; each scorer is {"kind": "hand"} or a linear one.
+never on reported pairs. Optionally a CONSENSUS scorer for a pose picked among candidates
+(cvsi's selection): a linear function of the pose's confidence score and how much its rivals
+agree with it (``regtool.verify.consensus``), with its own isotonic calibration.
+``regtool/weights/verifier.json`` = {"selection": {...}, "confidence": {...}, "calibration": {x, y,
+n_pairs}, "consensus": {"scorer": {...}, "calibration": {...}}, ...}; each scorer is {"kind": "hand"}
+or a linear one.
 """
 from __future__ import annotations
 
@@ -32,6 +36,7 @@ import numpy as np
 
 from regtool.errors import InputError
 from regtool.verify.calibration import IsotonicCalibration
+from regtool.verify.consensus import CONSENSUS_TERMS
 from regtool.verify.render_compare import DIRECTIONS, TERM_NAMES, PoseVerifier
 
 DEFAULT_VERIFIER = Path(__file__).resolve().parents[1] / "weights" / "verifier.json"
@@ -67,7 +72,7 @@ class LinearScorer:
 
     def __init__(self, features, mean, std, weights, bias: float):
         self.features = list(features)
-        unknown = set(self.features) - set(TERM_NAMES) - set(_DERIVED)
+        unknown = set(self.features) - set(TERM_NAMES) - set(_DERIVED) - set(CONSENSUS_FEATURES)
         if unknown:
             raise InputError(f"verifier: unknown scorer features {sorted(unknown)}")
         self.mean, self.std = np.asarray(mean, float), np.asarray(std, float)
@@ -82,6 +87,10 @@ class LinearScorer:
     def __call__(self, terms: dict) -> np.ndarray:
         if "q2r_consistent" not in terms:        # point-cloud input: the hand score of what exists
             return HandScorer()(terms)
+        return self.linear(terms)
+
+    def linear(self, terms: dict) -> np.ndarray:
+        """terms {name: (K,)} holding every feature -> (K,) the linear score."""
         return self.matrix(terms) @ self.weights + self.bias
 
     def to_dict(self) -> dict:
@@ -89,6 +98,7 @@ class LinearScorer:
                 "std": self.std.tolist(), "weights": self.weights.tolist(), "bias": self.bias}
 
 
+CONSENSUS_FEATURES = ("confidence_score",) + CONSENSUS_TERMS   # the consensus scorer's inputs
 _DERIVED = {f"{d}_consistent_colour": (lambda t, d=d: np.asarray(t[f"{d}_consistent"]) * np.asarray(t[f"{d}_colour"]))
             for d in DIRECTIONS}
 
@@ -114,12 +124,18 @@ def scorer_from_dict(d: dict):
 class Verifier:
     """A selection scorer, a confidence scorer and the isotonic calibration of the confidence
     score (None: uncalibrated). ``scorer`` (the selection scorer) defaults to the hand-set one,
-    ``confidence_scorer`` to the selection scorer."""
+    ``confidence_scorer`` to the selection scorer. ``consensus_scorer`` (a LinearScorer over
+    CONSENSUS_FEATURES) with ``consensus_calibration``: the confidence of a pose picked among
+    candidates (None: the pose's own confidence is used)."""
 
-    def __init__(self, scorer=None, calibration: IsotonicCalibration | None = None, confidence_scorer=None):
+    def __init__(self, scorer=None, calibration: IsotonicCalibration | None = None, confidence_scorer=None,
+                 consensus_scorer: LinearScorer | None = None, consensus_calibration: IsotonicCalibration | None = None):
         self.scorer = scorer or HandScorer()
         self.confidence_scorer = confidence_scorer or self.scorer
         self.calibration = calibration
+        if (consensus_scorer is None) != (consensus_calibration is None):
+            raise InputError("verifier: a consensus scorer needs its calibration and the reverse")
+        self.consensus_scorer, self.consensus_calibration = consensus_scorer, consensus_calibration
 
     @classmethod
     def load(cls, path=None) -> "Verifier":
@@ -140,10 +156,30 @@ class Verifier:
             return np.asarray(self.calibration(scores), float).reshape(scores.shape)
         return 1.0 / (1.0 + np.exp(-np.clip(scores, -30, 30)))
 
+    def consensus_score(self, confidence_score: float, consensus: dict) -> float | None:
+        """A picked pose's confidence score and its consensus terms {mode_mass, margin, sources}
+        (``regtool.verify.consensus``) -> the consensus scorer's score (None without one)."""
+        if self.consensus_scorer is None:
+            return None
+        features = {"confidence_score": np.array([float(confidence_score)]),
+                    **{k: np.array([float(consensus[k])]) for k in CONSENSUS_TERMS}}
+        return float(self.consensus_scorer.linear(features)[0])
+
+    def probability_in_set(self, confidence_score: float, consensus: dict) -> float:
+        """Calibrated P(MSSD < 0.1 d) of a pose picked among candidates (its confidence score and
+        consensus terms); the pose's own probability when this verifier has no consensus scorer."""
+        score = self.consensus_score(confidence_score, consensus)
+        if score is None:
+            return float(self.probability(np.array([confidence_score]))[0])
+        return float(np.asarray(self.consensus_calibration(np.array([score])), float).reshape(-1)[0])
+
     def to_dict(self) -> dict:
         out = {"selection": self.scorer.to_dict(), "confidence": self.confidence_scorer.to_dict()}
         if self.calibration is not None:
             out["calibration"] = self.calibration.to_dict()
+        if self.consensus_scorer is not None:
+            out["consensus"] = {"scorer": self.consensus_scorer.to_dict(),
+                                "calibration": self.consensus_calibration.to_dict()}
         return out
 
 
@@ -156,7 +192,13 @@ def _load(path: str) -> Verifier:
     cal = data.get("calibration")
     selection = scorer_from_dict(data.get("selection", data.get("scorer", {"kind": "hand"})))
     confidence = scorer_from_dict(data["confidence"]) if "confidence" in data else None
-    return Verifier(selection, IsotonicCalibration.from_dict(cal) if cal else None, confidence)
+    consensus, consensus_cal = None, None
+    if "consensus" in data:
+        consensus = scorer_from_dict(data["consensus"]["scorer"])
+        if not isinstance(consensus, LinearScorer) or consensus.features != list(CONSENSUS_FEATURES):
+            raise InputError(f"verifier: the consensus scorer must be linear over {list(CONSENSUS_FEATURES)}")
+        consensus_cal = IsotonicCalibration.from_dict(data["consensus"]["calibration"])
+    return Verifier(selection, IsotonicCalibration.from_dict(cal) if cal else None, confidence, consensus, consensus_cal)
 
 
 def _default_verifier() -> Verifier:
@@ -177,13 +219,21 @@ def score_poses(query_view, ref_view, poses, verifier: Verifier | None = None) -
     return verifier.scorer(terms), terms
 
 
-def verify_pose(query_view, ref_view, T: np.ndarray, verifier: Verifier | None = None) -> tuple[float, dict]:
+def verify_pose(query_view, ref_view, T: np.ndarray, verifier: Verifier | None = None,
+                consensus: dict | None = None) -> tuple[float, dict]:
     """One pose (4, 4) T_ref_from_query -> (calibrated P(MSSD < 0.1 d), {term: float} with
     "score" (selection) and "confidence_score" (what the calibration maps)); ``verifier``: None
-    for the shipped one."""
+    for the shipped one. ``consensus``: the pose's consensus terms when it was picked among
+    candidates (``regtool.verify.consensus``): with a verifier that has a consensus scorer, the
+    probability is that scorer's (the terms and "consensus_score" join the dict)."""
     verifier = verifier or Verifier.load()
     scores, terms = score_poses(query_view, ref_view, np.asarray(T, float)[None], verifier)
     out = {k: float(v[0]) for k, v in terms.items()}
-    confidence_score = verifier.confidence_scorer(terms)
-    out["score"], out["confidence_score"] = float(scores[0]), float(confidence_score[0])
-    return float(verifier.probability(confidence_score)[0]), out
+    confidence_score = float(verifier.confidence_scorer(terms)[0])
+    out["score"], out["confidence_score"] = float(scores[0]), confidence_score
+    probability = float(verifier.probability(np.array([confidence_score]))[0])
+    if consensus is not None and "q2r_consistent" in terms and verifier.consensus_scorer is not None:
+        out.update({k: float(consensus[k]) for k in CONSENSUS_TERMS})
+        out["consensus_score"] = verifier.consensus_score(confidence_score, consensus)
+        probability = verifier.probability_in_set(confidence_score, consensus)
+    return probability, out
