@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Validation of a cvsi checkpoint against the baselines, as reported in regtool/weights/MODEL_CARD.md.
 #
-#   examples/evaluate_weights.sh WEIGHTS.pt OUT_DIR [PAIRS]
+#   examples/evaluate_weights.sh WEIGHTS.pt OUT_DIR [PAIRS]      # TRAIN_PAIRS=125 per training-object set
 #
 # Renders (once) validation pairs of objects the training never sees (view-pairs, challenging, and
 # separate "mild" and challenging sets for calibration and tuning), then benches on them, each
@@ -32,7 +32,7 @@ for s in vp ch; do
 done
 for spec in "train_vp view-pairs 500" "train_ch challenging 600" "train_mild mild 700"; do
   set -- $spec
-  [ -f "$DATA/$1/pairs.json" ] || regtool render --out "$DATA/$1" --pairs "$N" --protocol "$2" --split train --objects 30 --seed "$3"
+  [ -f "$DATA/$1/pairs.json" ] || regtool render --out "$DATA/$1" --pairs "${TRAIN_PAIRS:-125}" --protocol "$2" --split train --objects 30 --seed "$3"
 done
 # the verifier (regtool/weights/verifier.json): scorers learned on training-object pairs, calibrated on the tuning pairs
 python examples/selection_study.py --collect-only --weights "$W" --cache "$OUT/candidates" \

@@ -217,7 +217,12 @@ def test_selection_keeps_the_learned_candidate_of_highest_score(coarse_weights, 
     assert poses.shape == (16, 4, 4) and np.allclose(poses[verified.info["learned_candidate"]], verified.transformation)
     assert all(((scores[k] >= 0) & (scores[k] <= 1)).all() for k in ("fitness", "coverage", "agreement", "probability"))
     pick = int(np.argmax(scores["total"]))
-    assert verified.confidence == pytest.approx(scores["probability"][pick])
+    # the confidence of a pick weighs its rivals (regtool.verify.consensus) when the verifier has a consensus scorer
+    from regtool.verify import Verifier
+
+    consensus = verified.info["consensus"]
+    assert verified.confidence == pytest.approx(Verifier.load().probability_in_set(scores["confidence_score"][pick], consensus))
+    assert verified.info["verification"]["mode_mass"] == pytest.approx(consensus["mode_mass"])
     assert verified.info["verification"]["score"] == pytest.approx(scores["verifier"][pick])
     with pytest.raises(regtool.InputError, match="verify"):
         regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, verify=0)
