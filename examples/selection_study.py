@@ -7,8 +7,11 @@ Step 1 (``collect``, cached in ``--cache``, resumes): per pair, cvsi runs once w
 backends; its info holds every candidate (the learned hypotheses, then vfm_fpfh, ppf, fpfh_ransac,
 fpfh_fgr; the pool backends' poses are exactly what those methods return alone) with the model's
 agreement and the fitness / coverage at 3%. Each candidate gets its ground-truth per-pair AR
-((MSSD recall + MSPD recall) / 2) and success (MSSD < 0.1 d). Step 2: the verifier's terms of every
-candidate (``regtool.verify.PoseVerifier``, cached too). Step 3, the tables, per protocol:
+((MSSD recall + MSPD recall) / 2) and success (MSSD < 0.1 d). ``--pool-from OTHER_CACHE``: the model
+runs learned-only and the (training-free) pool candidates come from another model's records of
+the same pairs. Step 2: the verifier's terms of every candidate (``regtool.verify.PoseVerifier``,
+cached too, with the query points and reference extent that the consensus terms need). Step 3,
+the tables, per protocol:
 - selection: mean AR (%) of the candidate each rule picks, learned-only and pooled (vfm_fpfh +
   ppf, cvsi's default), the share of the oracle gap each rule closes, and the paired bootstrap CI
   of (verifier - current rule);
