@@ -195,12 +195,11 @@ class PoseVerifier:
         call with the same two view objects and settings (cvsi's selection, then ``register``'s
         verification of the returned pose) reuses it. Each view's images are kept on the view
         itself, so a ``regtool.Reference``'s view builds its own once for every query."""
-        key = ("pair", id(ref_view), float(tau_rel), int(max_points))
-        ref_and_verifier = _cached(query_view, key, lambda: (ref_view, cls(query_view, ref_view, tau_rel, max_points)))
-        if ref_and_verifier[0] is not ref_view:     # an id reused by a newer object: rebuild
-            ref_and_verifier = (ref_view, cls(query_view, ref_view, tau_rel, max_points))
-            _view_cache(query_view)[key] = ref_and_verifier
-        return ref_and_verifier[1]
+        cache, key = _view_cache(query_view), ("pair", id(ref_view), float(tau_rel), int(max_points))
+        kept = cache.get(key)
+        if kept is None or kept[0] is not ref_view:     # none yet, or an id reused by a newer object
+            kept = cache[key] = (ref_view, cls(query_view, ref_view, tau_rel, max_points))
+        return kept[1]
 
     def terms(self, Ts: np.ndarray) -> dict:
         """Ts (K, 4, 4) T_ref_from_query -> {term: (K,) float64}."""
