@@ -68,15 +68,20 @@ class PpfOptions:
 
 # ---------------------------------------------------------------------------- features
 def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Angle in [0, pi] between (..., 3) vectors (robust atan2 form)."""
-    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
+    """Angle in [0, pi] between (..., 3) vectors, broadcast (robust atan2 form; the cross and dot
+    products spelled out per component: the arithmetic of np.cross and np.linalg.norm, faster)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    c0, c1, c2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+    return np.arctan2(np.sqrt(c0 * c0 + c1 * c1 + c2 * c2), a0 * b0 + a1 * b1 + a2 * b2)
 
 
 def point_pair_features(p_r, n_r, p_i, n_i) -> np.ndarray:
-    """(P, 3) points/normals of reference and second points -> (P, 4) features
+    """(..., 3) points/normals of reference and second points (broadcast) -> (..., 4) features
     (distance m, angle(n_r, d), angle(n_i, d), angle(n_r, n_i)) in radians, d = p_i - p_r."""
     d = p_i - p_r
-    return np.stack([np.linalg.norm(d, axis=1), _angle(n_r, d), _angle(n_i, d), _angle(n_r, n_i)], axis=1)
+    dist = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
+    return np.stack([dist, _angle(n_r, d), _angle(n_i, d), _angle(n_r, n_i)], axis=-1)
 
 
 def quantise_features(F: np.ndarray, distance_step: float, angle_bins: int) -> np.ndarray:
@@ -105,13 +110,6 @@ def local_frames(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     return T
 
 
-def pair_alpha(T_local: np.ndarray, p_i: np.ndarray) -> np.ndarray:
-    """(P, 4, 4) local frames of the reference points, (P, 3) second points -> (P,) angle alpha
-    in (-pi, pi] of the second point about +x in the local frame."""
-    q = np.einsum("pij,pj->pi", T_local[:, :3, :3], p_i) + T_local[:, :3, 3]
-    return np.arctan2(q[:, 2], q[:, 1])
-
-
 def rotation_x(alpha: np.ndarray) -> np.ndarray:
     """(P,) angles (rad) -> (P, 4, 4) rotations about +x."""
     c, s = np.cos(alpha), np.sin(alpha)
@@ -124,7 +122,8 @@ def rotation_x(alpha: np.ndarray) -> np.ndarray:
 @dataclass
 class PpfModel:
     """Hashed model table: keys sorted (P,), and per entry the model reference point index and
-    alpha_m; plus the model's points, normals, local frames and diameter (m)."""
+    alpha_m; plus the model's points, normals, local frames and diameter (m). key_starts
+    (max key + 2,): the entries of key k are keys[key_starts[k]:key_starts[k + 1]]."""
 
     keys: np.ndarray
     ref_index: np.ndarray
@@ -133,6 +132,7 @@ class PpfModel:
     normals: np.ndarray
     frames: np.ndarray
     diameter: float
+    key_starts: np.ndarray
 
 
 def thin_frequent_keys(sorted_keys: np.ndarray, max_per_key: int) -> np.ndarray:
@@ -150,15 +150,29 @@ def build_model(points: np.ndarray, normals: np.ndarray, distance_step: float, a
     """Every ordered pair (r, i), r != i, of the model points (M, 3) with unit normals (M, 3);
     at most ``max_per_key`` pairs per hash key."""
     M = len(points)
-    r, i = np.nonzero(~np.eye(M, dtype=bool))
-    keys = quantise_features(point_pair_features(points[r], normals[r], points[i], normals[i]),
-                             distance_step, angle_bins)
+    off_diagonal = ~np.eye(M, dtype=bool)
+    r, i = np.nonzero(off_diagonal)
+    features = point_pair_features(points[:, None], normals[:, None], points[None], normals[None])   # (M, M, 4)
+    keys = quantise_features(features[off_diagonal], distance_step, angle_bins)
     frames = local_frames(points, normals)
-    alpha = pair_alpha(frames[r], points[i])
+    alpha = alpha_grid(frames, points)[off_diagonal]
     order = np.argsort(keys, kind="stable")
     order = order[thin_frequent_keys(keys[order], max_per_key)]
-    diameter = float(np.max(np.linalg.norm(points[r] - points[i], axis=1)))
-    return PpfModel(keys[order], r[order], alpha[order], points, normals, frames, diameter)
+    diameter = float(np.max(features[..., 0]))
+    keys = keys[order]
+    key_starts = np.searchsorted(keys, np.arange(int(keys[-1]) + 2)) if len(keys) else np.zeros(1, np.int64)
+    return PpfModel(keys, r[order], alpha[order], points, normals, frames, diameter, key_starts)
+
+
+def alpha_grid(frames: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(R, 4, 4) local frames of reference points, (N, 3) second points -> (R, N) angle alpha in
+    (-pi, pi] of every second point about +x in every reference point's frame (the angle of the
+    pair's second point once the reference point sits at the origin with its normal along +x)."""
+    R, t = frames[:, :3, :3], frames[:, :3, 3]
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    q1 = R[:, 1, 0, None] * x + R[:, 1, 1, None] * y + R[:, 1, 2, None] * z + t[:, 1, None]
+    q2 = R[:, 2, 0, None] * x + R[:, 2, 1, None] * y + R[:, 2, 2, None] * z + t[:, 2, None]
+    return np.arctan2(q2, q1)
 
 
 def vote(model: PpfModel, scene_points, scene_normals, scene_refs: np.ndarray, distance_step: float,
@@ -166,33 +180,30 @@ def vote(model: PpfModel, scene_points, scene_normals, scene_refs: np.ndarray, d
     """Hough voting of the scene reference points ``scene_refs`` (R,) over (model point, alpha).
 
     Returns (poses (R * peaks, 4, 4) T_model_from_scene, votes (R * peaks,) float)."""
-    n_scene = len(scene_points)
-    ref_local = np.repeat(np.arange(len(scene_refs)), n_scene)
-    r = scene_refs[ref_local]
-    i = np.tile(np.arange(n_scene), len(scene_refs))
-    dist = np.linalg.norm(scene_points[i] - scene_points[r], axis=1)
-    keep = (r != i) & (dist <= model.diameter)
-    ref_local, r, i = ref_local[keep], r[keep], i[keep]
-    keys = quantise_features(point_pair_features(scene_points[r], scene_normals[r], scene_points[i],
-                                                 scene_normals[i]), distance_step, angle_bins)
+    R, M = len(scene_refs), len(model.points)
+    features = point_pair_features(scene_points[scene_refs, None], scene_normals[scene_refs, None],
+                                   scene_points[None], scene_normals[None])            # (R, N, 4)
+    keep = features[..., 0] <= model.diameter
+    keep[np.arange(R), scene_refs] = False
+    ref_local = np.nonzero(keep)[0]
+    keys = quantise_features(features[keep], distance_step, angle_bins)
     frames_scene = local_frames(scene_points[scene_refs], scene_normals[scene_refs])
-    alpha_s = pair_alpha(frames_scene[ref_local], scene_points[i])
+    alpha_s = alpha_grid(frames_scene, scene_points)[keep]
 
-    lo = np.searchsorted(model.keys, keys, side="left")
-    counts = np.searchsorted(model.keys, keys, side="right") - lo
-    pair_of_match = np.repeat(np.arange(len(keys)), counts)
-    offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    entry = np.repeat(lo, counts) + offsets
+    known = keys < len(model.key_starts) - 1
+    lo = np.where(known, model.key_starts[np.minimum(keys, len(model.key_starts) - 2)], 0)
+    counts = np.where(known, model.key_starts[np.minimum(keys + 1, len(model.key_starts) - 1)] - lo, 0)
+    entry = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts - lo, counts)
 
-    alpha = np.mod(model.alpha[entry] - alpha_s[pair_of_match] + np.pi, 2 * np.pi)
-    alpha_bin = np.minimum((alpha / (2 * np.pi) * alpha_bins).astype(np.int64), alpha_bins - 1)
-    M, R = len(model.points), len(scene_refs)
-    cell = (ref_local[pair_of_match] * M + model.ref_index[entry]) * alpha_bins + alpha_bin
-    acc = np.bincount(cell, minlength=R * M * alpha_bins).reshape(R, M * alpha_bins).astype(np.float64)
+    # alpha = alpha_m - alpha_s, binned over [-pi, pi) (the angle taken modulo 2 pi)
+    turns = (model.alpha[entry] - np.repeat(alpha_s, counts) + np.pi) * (alpha_bins / (2 * np.pi))
+    alpha_bin = np.floor(turns).astype(np.int64) % alpha_bins
+    cell = np.repeat(ref_local * (M * alpha_bins), counts) + model.ref_index[entry] * alpha_bins + alpha_bin
+    acc = np.bincount(cell, minlength=R * M * alpha_bins).reshape(R, M * alpha_bins)
 
     k = min(peaks_per_ref, M * alpha_bins)
     peak = np.argpartition(-acc, k - 1, axis=1)[:, :k]
-    votes = np.take_along_axis(acc, peak, axis=1).reshape(-1)
+    votes = np.take_along_axis(acc, peak, axis=1).reshape(-1).astype(np.float64)
     model_index, peak_alpha = np.divmod(peak.reshape(-1), alpha_bins)
     alpha_value = (peak_alpha + 0.5) * (2 * np.pi / alpha_bins) - np.pi
     frames_s = np.repeat(frames_scene, k, axis=0)
@@ -208,7 +219,8 @@ def cluster_poses(poses: np.ndarray, votes: np.ndarray, rotation_deg: float, tra
     order = np.argsort(-votes, kind="stable")
     poses, votes = poses[order], votes[order]
     R = poses[:, :3, :3]
-    cos = (np.einsum("aij,bij->ab", R, R) - 1.0) / 2.0
+    flat = R.reshape(len(R), 9)
+    cos = (flat @ flat.T - 1.0) / 2.0       # cosine of the relative rotation angle, trace(R_a^T R_b)
     close_rot = cos > np.cos(np.radians(rotation_deg))
     moved_centre = np.einsum("nij,j->ni", R, centre) + poses[:, :3, 3]
     close_trans = np.linalg.norm(moved_centre[:, None] - moved_centre[None], axis=2) < translation
