@@ -6,6 +6,7 @@ reference's extent around the query's robust centre. Scales derive from the REFE
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -84,6 +85,50 @@ class PreparedView:
         if self.normals is not None:
             pcd.normals = o3d.utility.Vector3dVector(self.normals[sel])
         return pcd
+
+
+class KeyedCache:
+    """key -> value, each built once (one lock per key, so different keys build concurrently)."""
+
+    def __init__(self):
+        self._values: dict = {}
+        self._locks: dict = {}
+        self._lock = threading.Lock()
+
+    def keys(self) -> list:
+        with self._lock:
+            return list(self._values)
+
+    def get(self, key, build):
+        with self._lock:
+            if key in self._values:
+                return self._values[key]
+            key_lock = self._locks.setdefault(key, threading.Lock())
+        with key_lock:
+            with self._lock:
+                if key in self._values:
+                    return self._values[key]
+            value = build()
+            with self._lock:
+                self._values[key] = value
+        return value
+
+
+_VIEW_CACHE_ATTR = "_regtool_view_cache"
+_VIEW_CACHE_LOCK = threading.Lock()
+
+
+def view_cached(view, key, build):
+    """``build()`` once per (PreparedView, key), kept on the view: what is derived from a view
+    alone (crops, backbone features, the verifier's images), shared by every method that gets
+    the same view object in one ``register`` call (cvsi and its pool) and, on a Reference's
+    view, by every later query. Views never change once prepared. key: a hashable naming the
+    value and every option it depends on. Thread-safe."""
+    cache = view.__dict__.get(_VIEW_CACHE_ATTR)
+    if cache is None:
+        with _VIEW_CACHE_LOCK:
+            cache = view.__dict__.setdefault(_VIEW_CACHE_ATTR, KeyedCache())
+    return cache.get(key, build)
 
 
 def backproject(depth_m: np.ndarray, K: np.ndarray, select: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

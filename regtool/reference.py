@@ -23,6 +23,7 @@ from __future__ import annotations
 import threading
 
 from regtool.errors import InputError
+from regtool.preprocess import KeyedCache
 
 _CACHE_ATTR = "_reference_cache"
 
@@ -63,7 +64,7 @@ class Reference:
         if view is None:
             view = (view_from_point_cloud(self.observation, "ref") if options is None
                     else prepare_view(self.observation, options, name="ref"))
-            setattr(view, _CACHE_ATTR, _Cache())
+            setattr(view, _CACHE_ATTR, KeyedCache())
             with self._lock:
                 view = self._views.setdefault(key, view)
         return view
@@ -77,33 +78,6 @@ class Reference:
     def __repr__(self) -> str:
         kind = "PointCloud" if self.is_point_cloud else "Observation"
         return f"Reference({kind}, {len(self.cache_keys())} cached items)"
-
-
-class _Cache:
-    """key -> value, each built once (one lock per key, so different keys build concurrently)."""
-
-    def __init__(self):
-        self._values: dict = {}
-        self._locks: dict = {}
-        self._lock = threading.Lock()
-
-    def keys(self) -> list:
-        with self._lock:
-            return list(self._values)
-
-    def get(self, key, build):
-        with self._lock:
-            if key in self._values:
-                return self._values[key]
-            key_lock = self._locks.setdefault(key, threading.Lock())
-        with key_lock:
-            with self._lock:
-                if key in self._values:
-                    return self._values[key]
-            value = build()
-            with self._lock:
-                self._values[key] = value
-        return value
 
 
 def reference_cached(view, key, build):

@@ -241,7 +241,7 @@ def test_selection_scores_rank_the_true_pose_first(tiny_weights, box_pair):
     wrong = [make_transform(random_rotation(np.random.default_rng(k), 60, 50), T_true[:3, 3] + 0.02) for k in (1, 2)]
     registrar = CVSIRegistrar(tiny_weights, verify=3)
     ref_enc = registrar.encode_reference(r)
-    pts_q = registrar._inputs(q, 0)["pts_c"][None]
+    pts_q = registrar._inputs(q, 0)[0]["pts_c"][None]
     moved = pts_q[0].double().numpy() @ T_true[:3, :3].T + T_true[:3, 3]
     dist, idx = cKDTree(ref_enc.encoding["pts_c"][0].double().numpy()).query(moved)
     matches = {"match_idx": torch.as_tensor(idx)[None], "weight": torch.as_tensor(dist < 0.004).float()[None]}
@@ -263,3 +263,21 @@ def test_training_validation_poses_are_those_of_method_cvsi(coarse_weights, box_
     T_val = task.predicted_poses(model, None, batch, [box_pair])[0]
     res = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=None)
     assert np.allclose(T_val, res.transformation)
+
+
+def test_cvsi_and_its_vfm_fpfh_pool_member_run_the_backbone_once_per_view(coarse_weights, box_pair, monkeypatch):
+    """Both encode the same masked crop with the same backbone: its maps are kept on each view,
+    and vfm_fpfh's pose is the one it finds on its own (the maps are the same numbers)."""
+    from regtool.models.backbone import FrozenBackbone
+
+    calls = []
+    original = FrozenBackbone.stage_maps
+    monkeypatch.setattr(FrozenBackbone, "stage_maps", lambda self, images: calls.append(len(images)) or original(self, images))
+    res = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool="vfm_fpfh",
+                           stop_above=None)
+    assert res.info["pool_run"] and calls == [1, 1]                  # the reference's crop, the query's
+    calls.clear()
+    alone = regtool.register(box_pair.query, box_pair.ref, method="vfm_fpfh")
+    assert calls == [1, 1]
+    pooled = res.info["selection_poses"][res.info["selection_candidates"].index("vfm_fpfh")]
+    np.testing.assert_array_equal(np.asarray(pooled), alone.transformation)

@@ -118,23 +118,35 @@ class CVSIRegistrar:
         return query
 
     def _inputs(self, view, seed):
+        """The model's inputs of one view (regtool.models.inputs.view_inputs) with its backbone
+        tokens (C, h, w) under "tokens" instead of the crop, and the seconds the backbone took
+        (0 when its maps were already kept on the view: ``view_stage_maps``, shared with a pool
+        member on the same crop)."""
+        from regtool.models.backbone import view_stage_maps
+        from regtool.models.crops import cached_crop
         from regtool.models.inputs import view_inputs
 
         if view.rgb is None or view.pixels is None:
             raise InputError("query/ref.rgb: method 'cvsi' needs RGB-D Observations with rgb")
-        return view_inputs(view, self.config, seed)
+        size, backbone = self.config.crop_size, self.model.backbone
+        inputs = view_inputs(view, self.config, seed, crop=cached_crop(view, size))
+        t0 = perf_counter()
+        maps = view_stage_maps(view, backbone, self.config.backbone_weights, size, device=self.device)
+        inputs["tokens"] = backbone.fuse_stages(maps)[0]
+        inputs.pop("crop")
+        return inputs, perf_counter() - t0
 
     # --------------------------------------------------------------- API
     def encode_reference(self, ref, seed: int = 0) -> ReferenceEncoding:
         """ref: Observation or PreparedView -> ReferenceEncoding (reuse it for many queries)."""
         t0 = perf_counter()
         view = self._ref_view(ref)
-        inputs = self._inputs(view, seed)
-        t1 = perf_counter()
-        batch = {f"{k}_r": v[None].to(self.device) for k, v in inputs.items() if not k.startswith("idx")}
         with torch.inference_mode():
+            inputs, t_backbone = self._inputs(view, seed)
+            t1 = perf_counter()
+            batch = {f"{k}_r": v[None].to(self.device) for k, v in inputs.items() if not k.startswith("idx")}
             enc = self.model.encode_reference(batch)
-        timings = {"inputs_ref": t1 - t0, **enc["timings"]}
+        timings = {**enc["timings"], "inputs_ref": t1 - t0 - t_backbone, "backbone_ref": t_backbone}
         return ReferenceEncoding(view, inputs, enc, seed, timings)
 
     def estimate_many(self, query_views: list, ref_enc: ReferenceEncoding, seed: int = 0,
@@ -150,20 +162,21 @@ class CVSIRegistrar:
         from regtool.models.inputs import collate
 
         t0 = perf_counter()
-        q_inputs = [self._inputs(v, seed) for v in query_views]
-        batch = collate([{f"{k}_q": v for k, v in d.items() if not k.startswith("idx")} for d in q_inputs])
+        with torch.inference_mode():
+            q_inputs, t_backbone = zip(*[self._inputs(v, seed) for v in query_views])
+            batch = collate([{f"{k}_q": v for k, v in d.items() if not k.startswith("idx")} for d in q_inputs])
         batch = {k: v.to(self.device) for k, v in batch.items()}
-        t_inputs = perf_counter() - t0
+        t_inputs = perf_counter() - t0 - sum(t_backbone)
         with torch.inference_mode():
             out = self.model.forward_query(batch, ref_enc.encoding, compute_poses=True, seed=seed,
                                            n_candidates=1 if self.model.fine is not None else self.verify)
         B = len(query_views)
         stage_t = {k: v / B for k, v in out["timings"].items()
                    if k in ("cvsi", "decoder", "hypotheses", "fine")}
-        stage_t["backbone"] = (out["timings"].get("backbone", 0.0) + ref_enc.timings.get("backbone_ref", 0.0)) / B
+        stage_t["backbone"] = (sum(t_backbone) + ref_enc.timings.get("backbone_ref", 0.0)) / B
         stage_t["inputs"] = t_inputs / B + ref_enc.timings.get("inputs_ref", 0.0) / B
         stage_t["encode_ref"] = ref_enc.timings.get("encode_ref", 0.0) / B
-        return {"out": out, "batch": batch, "views": query_views, "inputs": q_inputs, "ref_enc": ref_enc,
+        return {"out": out, "batch": batch, "views": query_views, "inputs": list(q_inputs), "ref_enc": ref_enc,
                 "stage_timings": stage_t, "learned_scores": {}}
 
     def select(self, state: dict, b: int, pool: dict | None = None) -> BackendOutput:

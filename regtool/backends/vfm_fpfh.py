@@ -211,23 +211,21 @@ class VfmFpfhBackend(Backend):
 
     def token_maps(self, views: list) -> tuple[list, list]:
         """PreparedViews -> (crops (ViewCrop per view), token maps: list of (B, C_s, h_s, w_s) tensors,
-        one per selected stage, batch index = view index)."""
+        one per selected stage, batch index = view index). Each view's backbone maps are computed
+        once and kept on the view (``regtool.models.backbone.view_stage_maps``): cvsi, whose pool
+        this backend joins, runs the same backbone on the same crop."""
         import torch
 
-        from regtool.models.backbone import EfficientNetLite0Tokens
-        from regtool.models.crops import crop_view
+        from regtool.models.backbone import EfficientNetLite0Tokens, view_stage_maps
+        from regtool.models.crops import cached_crop
 
         opts = self.options
-        crops = [crop_view(v, pad_rel=opts.crop_pad_rel, background=opts.crop_background) for v in views]
-        images = torch.stack([c.image for c in crops]).to(opts.device)
-        bb = self.backbone
-        with torch.inference_mode():
-            if isinstance(bb, EfficientNetLite0Tokens):
-                bb._check_images(images)
-                stages = dict(zip(EFFNET_STAGES, bb.stage_features((images - bb.mean) / bb.std)))
-                maps = [stages[s] for s in opts.stage_list()]
-            else:
-                maps = [bb(images)]
+        crops = [cached_crop(v, pad_rel=opts.crop_pad_rel, background=opts.crop_background) for v in views]
+        per_view = [view_stage_maps(v, self.backbone, opts.backbone_weights, pad_rel=opts.crop_pad_rel,
+                                    background=opts.crop_background, device=opts.device) for v in views]
+        maps = [torch.cat(stage) for stage in zip(*per_view)]
+        if isinstance(self.backbone, EfficientNetLite0Tokens):
+            maps = [dict(zip(EFFNET_STAGES, maps))[s] for s in opts.stage_list()]
         return crops, maps
 
     def image_features(self, views: list, points: list) -> list[np.ndarray]:

@@ -112,10 +112,22 @@ class FrozenBackbone(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """images (B, 3, H, W) float RGB in [0, 1] -> tokens (B, out_dim, H // stride, W // stride)."""
+        return self.fuse_stages(self.stage_maps(images))
+
+    def stage_maps(self, images: torch.Tensor) -> list[torch.Tensor]:
+        """images (B, 3, H, W) float RGB in [0, 1] -> the token maps that ``fuse_stages`` turns
+        into the tokens: EfficientNet-Lite0's three stages, a ViT's one patch-token map."""
         self._check_images(images)
         with torch.no_grad():
             x = (images.to(self.mean.dtype) - self.mean) / self.std
-            return self.tokens(x)
+            return self.stages_of_normalised(x)
+
+    def stages_of_normalised(self, x: torch.Tensor) -> list[torch.Tensor]:
+        return [self.tokens(x)]
+
+    def fuse_stages(self, maps: list[torch.Tensor]) -> torch.Tensor:
+        """``stage_maps`` output -> tokens (B, out_dim, H // stride, W // stride)."""
+        return maps[0]
 
     def tokens(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - interface
         raise NotImplementedError
@@ -144,8 +156,16 @@ class EfficientNetLite0Tokens(FrozenBackbone):
                 feats.append(x)
         return feats
 
+    def stages_of_normalised(self, x: torch.Tensor) -> list[torch.Tensor]:
+        return self.stage_features(x)
+
     def tokens(self, x: torch.Tensor) -> torch.Tensor:
-        s8, s16, s32 = self.stage_features(x)
+        return self.fuse_stages(self.stage_features(x))
+
+    def fuse_stages(self, maps: list[torch.Tensor]) -> torch.Tensor:
+        """[s8, s16, s32] stage maps -> (B, 472, H/16, W/16): s8 average-pooled and s32 upsampled
+        to the s16 grid, each L2-normalised per token (``normalize_stages``), concatenated."""
+        s8, s16, s32 = maps
         grid = s16.shape[-2:]
         s8 = F.adaptive_avg_pool2d(s8, grid)
         s32 = F.interpolate(s32, size=grid, mode="bilinear", align_corners=False)
@@ -308,3 +328,23 @@ def get_backbone(name: str = DEFAULT_BACKBONE, weights: str | Path | None = None
                  normalize_stages: bool = True) -> FrozenBackbone:
     """Like build_backbone, but one shared (CPU) instance per (name, weights): load once, reuse."""
     return _cached(name, None if weights is None else str(weights), normalize_stages)
+
+
+def view_stage_maps(view, backbone: FrozenBackbone, weights, size: int = 224, pad_rel: float = 0.1,
+                    background: str = "zero", device="cpu") -> list[torch.Tensor]:
+    """PreparedView -> the backbone's ``stage_maps`` of the view's masked square crop
+    (``regtool.models.crops.cached_crop``), each (1, C_s, h_s, w_s) on ``device``: computed once per
+    (view, backbone name and weights, crop settings, device) and kept on the view, so ``cvsi`` and
+    its ``vfm_fpfh`` pool member run the backbone once per view. weights: the backbone's weights
+    option (None: the packaged ones), part of the cache key."""
+    from regtool.models.crops import cached_crop
+    from regtool.preprocess import view_cached
+
+    def build():
+        crop = cached_crop(view, size, pad_rel, background)
+        with torch.inference_mode():
+            return backbone.stage_maps(crop.image[None].to(device))
+
+    key = ("backbone_stage_maps", backbone.name, None if weights is None else str(weights), int(size),
+           float(pad_rel), background, str(device))
+    return view_cached(view, key, build)

@@ -111,6 +111,15 @@ def crop_view(view, size: int = CROP_SIZE, pad_rel: float = 0.1, background: str
     return crop
 
 
+def cached_crop(view, size: int = CROP_SIZE, pad_rel: float = 0.1, background: str = "zero") -> ViewCrop:
+    """``crop_view`` of a PreparedView, made once per (view, settings) and kept on the view
+    (``regtool.preprocess.view_cached``); read-only for its users."""
+    from regtool.preprocess import view_cached
+
+    return view_cached(view, ("crop", int(size), float(pad_rel), background),
+                       lambda: crop_view(view, size=size, pad_rel=pad_rel, background=background))
+
+
 def sample_point_features(tokens: torch.Tensor, uv_crop: torch.Tensor, crop_size=CROP_SIZE) -> torch.Tensor:
     """tokens (B, C, h, w), uv_crop (B, N, 2) crop pixels (u, v) -> (B, N, C) bilinear samples.
 

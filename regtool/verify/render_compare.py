@@ -39,6 +39,7 @@ from __future__ import annotations
 import numpy as np
 
 from regtool.errors import InputError
+from regtool.preprocess import view_cached
 from regtool.verify.fit import FitScorer, even_indices
 
 TAU_REL = 0.03            # depth tolerance, x the reference extent
@@ -186,8 +187,9 @@ class PoseVerifier:
         self.geometric_only = any(getattr(v, f) is None for v in (query_view, ref_view)
                                   for f in ("depth_m", "K", "mask", "pixels"))
         if not self.geometric_only:
-            self.query = _cached(query_view, ("images", max_points), lambda: ViewImages(query_view, max_points, "query"))
-            self.ref = _cached(ref_view, ("images", max_points), lambda: ViewImages(ref_view, max_points, "ref"))
+            self.query = view_cached(query_view, ("verifier_images", max_points),
+                                     lambda: ViewImages(query_view, max_points, "query"))
+            self.ref = view_cached(ref_view, ("verifier_images", max_points), lambda: ViewImages(ref_view, max_points, "ref"))
 
     @classmethod
     def of_pair(cls, query_view, ref_view, tau_rel: float = TAU_REL, max_points: int = MAX_POINTS) -> "PoseVerifier":
@@ -195,11 +197,11 @@ class PoseVerifier:
         call with the same two view objects and settings (cvsi's selection, then ``register``'s
         verification of the returned pose) reuses it. Each view's images are kept on the view
         itself, so a ``regtool.Reference``'s view builds its own once for every query."""
-        cache, key = _view_cache(query_view), ("pair", id(ref_view), float(tau_rel), int(max_points))
-        kept = cache.get(key)
-        if kept is None or kept[0] is not ref_view:     # none yet, or an id reused by a newer object
-            kept = cache[key] = (ref_view, cls(query_view, ref_view, tau_rel, max_points))
-        return kept[1]
+        key = ("verifier_pair", id(ref_view), float(tau_rel), int(max_points))
+        kept_ref, verifier = view_cached(query_view, key, lambda: (ref_view, cls(query_view, ref_view, tau_rel, max_points)))
+        if kept_ref is not ref_view:     # an id reused by a newer object: build, uncached
+            return cls(query_view, ref_view, tau_rel, max_points)
+        return verifier
 
     def terms(self, Ts: np.ndarray) -> dict:
         """Ts (K, 4, 4) T_ref_from_query -> {term: (K,) float64}."""
@@ -216,25 +218,6 @@ class PoseVerifier:
             for term, value in direction_terms(src, dst, T, self.tau).items():
                 out[f"{name}_{term}"] = value
         return {k: out[k] for k in TERM_NAMES}
-
-
-_CACHE_ATTR = "_regtool_verifier_cache"
-
-
-def _view_cache(view) -> dict:
-    """The verifier's cache kept on a PreparedView: what is derived from a view once prepared
-    (the views are never changed after ``prepare_pair``)."""
-    cache = view.__dict__.get(_CACHE_ATTR)
-    if cache is None:
-        cache = view.__dict__[_CACHE_ATTR] = {}
-    return cache
-
-
-def _cached(view, key, build):
-    cache = _view_cache(view)
-    if key not in cache:
-        cache[key] = build()
-    return cache[key]
 
 
 def invert_many(Ts: np.ndarray) -> np.ndarray:
