@@ -129,7 +129,7 @@ class CVSIRegistrar:
         if view.rgb is None or view.pixels is None:
             raise InputError("query/ref.rgb: method 'cvsi' needs RGB-D Observations with rgb")
         size, backbone = self.config.crop_size, self.model.backbone
-        inputs = view_inputs(view, self.config, seed, crop=cached_crop(view, size))
+        inputs = view_inputs(view, self.config, seed, crop=cached_crop(view, size), fine=self.model.fine is not None)
         t0 = perf_counter()
         maps = view_stage_maps(view, backbone, self.config.backbone_weights, size, device=self.device)
         inputs["tokens"] = backbone.fuse_stages(maps)[0]

@@ -27,14 +27,16 @@ def sample_indices(points: np.ndarray, n: int, seed: int) -> np.ndarray:
     return idx.astype(np.int64)
 
 
-def view_inputs(view, config: ModelConfig, seed: int = 0, crop=None) -> dict:
+def view_inputs(view, config: ModelConfig, seed: int = 0, crop=None, fine: bool = True) -> dict:
     """PreparedView (points metres camera frame, pixels, rgb, mask) -> dict with
     crop (3, S, S) float32 in [0, 1], pts_c (N_c, 3) float32 metres, uv_c (N_c, 2) crop pixels,
-    idx_c (N_c,) indices into view.points, and pts_f / uv_f / idx_f for the fine stage.
+    idx_c (N_c,) indices into view.points, and pts_f / uv_f / idx_f for the fine stage (unless
+    ``fine`` is False: a coarse-only model at inference needs none).
     ``crop``: a precomputed ViewCrop of this view (else made here)."""
     crop = crop if crop is not None else crop_view(view, size=config.crop_size)
     out = {"crop": crop.image}
-    for stage, n, s in (("c", config.n_coarse, seed), ("f", config.n_fine, seed + 1)):
+    stages = (("c", config.n_coarse, seed),) + ((("f", config.n_fine, seed + 1),) if fine else ())
+    for stage, n, s in stages:
         idx = sample_indices(view.points, n, s)
         out[f"idx_{stage}"] = torch.from_numpy(idx)
         out[f"pts_{stage}"] = torch.from_numpy(view.points[idx]).float()
