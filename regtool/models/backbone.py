@@ -122,15 +122,13 @@ class FrozenBackbone(nn.Module):
             x = (images.to(self.mean.dtype) - self.mean) / self.std
             return self.stages_of_normalised(x)
 
-    def stages_of_normalised(self, x: torch.Tensor) -> list[torch.Tensor]:
-        return [self.tokens(x)]
+    def stages_of_normalised(self, x: torch.Tensor) -> list[torch.Tensor]:  # pragma: no cover - interface
+        """Normalised images (B, 3, H, W) -> the stage maps."""
+        raise NotImplementedError
 
     def fuse_stages(self, maps: list[torch.Tensor]) -> torch.Tensor:
         """``stage_maps`` output -> tokens (B, out_dim, H // stride, W // stride)."""
         return maps[0]
-
-    def tokens(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - interface
-        raise NotImplementedError
 
 
 class EfficientNetLite0Tokens(FrozenBackbone):
@@ -158,9 +156,6 @@ class EfficientNetLite0Tokens(FrozenBackbone):
 
     def stages_of_normalised(self, x: torch.Tensor) -> list[torch.Tensor]:
         return self.stage_features(x)
-
-    def tokens(self, x: torch.Tensor) -> torch.Tensor:
-        return self.fuse_stages(self.stage_features(x))
 
     def fuse_stages(self, maps: list[torch.Tensor]) -> torch.Tensor:
         """[s8, s16, s32] stage maps -> (B, 472, H/16, W/16): s8 average-pooled and s32 upsampled
@@ -192,12 +187,13 @@ class ViTPatchTokens(FrozenBackbone):
         self.out_dim = int(net.embed_dim)
         self.stage_dims = (self.out_dim,)
 
-    def tokens(self, x: torch.Tensor) -> torch.Tensor:
+    def stages_of_normalised(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Normalised images -> [patch tokens (B, C, H / patch, W / patch)]."""
         b, _, h, w = x.shape
         feats = self.net.forward_features(x)                      # (B, prefix + h*w, C), normed
         patches = feats[:, self.net.num_prefix_tokens:]
         gh, gw = h // self.stride, w // self.stride
-        return patches.transpose(1, 2).reshape(b, self.out_dim, gh, gw)
+        return [patches.transpose(1, 2).reshape(b, self.out_dim, gh, gw)]
 
 
 # ----------------------------------------------------------------------------- weights
