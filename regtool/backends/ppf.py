@@ -28,7 +28,6 @@ from regtool.geometry.se3 import transform_points
 from regtool.scales import check_metric_options, resolve_lengths
 
 MIN_POINTS = 10
-NORMAL_GRID_FRACTION = 0.25   # ppf_cloud's normals: on the cloud averaged at this x the voxel
 METRIC_LENGTHS = ("voxel", "normal_radius", "cluster_translation")   # each also as <name>_rel
 COARSE_ICP_LEVELS = ((0.03, 0.1),)   # ppf_icp's quick ICP of each candidate (x reference extent)
 FULL_CONFIDENCE_CLUSTER = 3   # winning cluster size (poses) at which size stops limiting confidence
@@ -247,15 +246,10 @@ def cluster_poses(poses: np.ndarray, votes: np.ndarray, rotation_deg: float, tra
 
 # ---------------------------------------------------------------------------- backends
 def ppf_cloud(view, voxel: float, normal_radius: float):
-    """PreparedView -> voxelised (points (N, 3), unit normals (N, 3)); normals estimated towards
-    the camera (unless the cloud has its own) on the cloud first averaged on a grid of
-    NORMAL_GRID_FRACTION x ``voxel`` (a dense depth view holds ~10x more points than the normal
-    fit needs), then voxel-averaged."""
-    from regtool.geometry.sampling import voxel_downsample
-
+    """PreparedView -> voxelised (points (N, 3), unit normals (N, 3)); normals estimated on the
+    full cloud towards the camera (unless it has its own), then voxel-averaged."""
     pcd = view.point_cloud()
     if not pcd.has_normals():
-        pcd = voxel_downsample(pcd, NORMAL_GRID_FRACTION * voxel)
         estimate_normals_towards_camera(pcd, normal_radius)
     down = downsample_with_normals(pcd, voxel, normal_radius)
     if len(down.points) < MIN_POINTS:
