@@ -124,11 +124,16 @@ def view_cached(view, key, build):
     the same view object in one ``register`` call (cvsi and its pool) and, on a Reference's
     view, by every later query. Views never change once prepared. key: a hashable naming the
     value and every option it depends on. Thread-safe."""
+    return view_cache(view).get(key, build)
+
+
+def view_cache(view) -> KeyedCache:
+    """The KeyedCache kept on a PreparedView (made on first use)."""
     cache = view.__dict__.get(_VIEW_CACHE_ATTR)
     if cache is None:
         with _VIEW_CACHE_LOCK:
             cache = view.__dict__.setdefault(_VIEW_CACHE_ATTR, KeyedCache())
-    return cache.get(key, build)
+    return cache
 
 
 def backproject(depth_m: np.ndarray, K: np.ndarray, select: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -5,9 +5,10 @@
     results = regtool.register_many([q1, q2], ref) # later queries reuse the reference's work
 
 A ``Reference`` holds the Observation (or open3d PointCloud) and caches, lazily, what backends
-derive from the reference alone: the PreparedView per preprocessing option set, and per
-PreparedView a dict keyed by (what, the options it depends on) -> value: voxelised clouds with
-normals and FPFH (fpfh_ransac, fpfh_fgr, vfm_fpfh), backbone features at the reference's points
+derive from the reference alone: the PreparedView per preprocessing option set, and on each
+such view its own cache (``regtool.preprocess.view_cache``, the one ``view_cached`` fills with
+crops, backbone maps and the verifier's images) keyed by (what, the options it depends on) ->
+value: voxelised clouds with normals and FPFH (fpfh_ransac, fpfh_fgr, vfm_fpfh), backbone features at the reference's points
 (vfm_fpfh), the PPF model's hash table (ppf, ppf_icp), the CVSI model's reference encoding
 (cvsi). Each backend asks for its reference-side state with ``reference_cached(ref_view, key,
 build)``: on a view that belongs to a Reference it is built on first use and reused, bit for
@@ -23,9 +24,9 @@ from __future__ import annotations
 import threading
 
 from regtool.errors import InputError
-from regtool.preprocess import KeyedCache
+from regtool.preprocess import view_cache
 
-_CACHE_ATTR = "_reference_cache"
+_REFERENCE_VIEW_ATTR = "_regtool_reference_view"   # marks a view that belongs to a Reference
 
 
 class Reference:
@@ -64,7 +65,7 @@ class Reference:
         if view is None:
             view = (view_from_point_cloud(self.observation, "ref") if options is None
                     else prepare_view(self.observation, options, name="ref"))
-            setattr(view, _CACHE_ATTR, KeyedCache())
+            setattr(view, _REFERENCE_VIEW_ATTR, True)
             with self._lock:
                 view = self._views.setdefault(key, view)
         return view
@@ -73,7 +74,7 @@ class Reference:
         """The (preprocess options, cache key) pairs built so far."""
         with self._lock:
             views = dict(self._views)
-        return [(k, key) for k, v in views.items() for key in getattr(v, _CACHE_ATTR).keys()]
+        return [(k, key) for k, v in views.items() for key in view_cache(v).keys()]
 
     def __repr__(self) -> str:
         kind = "PointCloud" if self.is_point_cloud else "Observation"
@@ -84,13 +85,12 @@ def reference_cached(view, key, build):
     """``build()`` once per (reference view, key) when ``view`` belongs to a Reference, else
     ``build()``. key: a hashable naming the value and every option it depends on; build: () ->
     the value, a deterministic function of the reference view and those options."""
-    cache = getattr(view, _CACHE_ATTR, None)
-    return build() if cache is None else cache.get(key, build)
+    return view_cache(view).get(key, build) if is_cached_view(view) else build()
 
 
 def is_cached_view(view) -> bool:
     """Whether ``view`` belongs to a Reference (its reference-side work is cached)."""
-    return getattr(view, _CACHE_ATTR, None) is not None
+    return getattr(view, _REFERENCE_VIEW_ATTR, False)
 
 
 def prepare_reference(ref) -> Reference:

@@ -151,7 +151,7 @@ def build_model(points: np.ndarray, normals: np.ndarray, distance_step: float, a
     at most ``max_per_key`` pairs per hash key."""
     M = len(points)
     off_diagonal = ~np.eye(M, dtype=bool)
-    r, i = np.nonzero(off_diagonal)
+    r = np.nonzero(off_diagonal)[0]
     features = point_pair_features(points[:, None], normals[:, None], points[None], normals[None])   # (M, M, 4)
     keys = quantise_features(features[off_diagonal], distance_step, angle_bins)
     frames = local_frames(points, normals)
