@@ -11,6 +11,8 @@
 #   B3_sep     B3 with one CVSI block stack per direction
 #   B3_paper   B3 with the paper's linear IVSP form (still foreground-only and detached)
 #   B3_l01     B3 with lambda_IVSP = 0.1 (a tenth of the IVSP weight)
+#   B2_sep     B2 with one CVSI block stack per direction (no IVSP)
+#   B3_sep_l01 B3_sep with lambda_IVSP = 0.1
 #
 # Each run goes to OUT_ROOT/VARIANT (default runs/ablation) through examples/train_default.sh
 # (background, resumable). Budget: STEPS (default 1500) with one torch thread, so two variants
@@ -29,7 +31,9 @@ case "$VARIANT" in
   B3_sep)   SW=(model.use_cvsi=true model.use_ragc=true model.use_ivsp=true model.cvsi_shared=false) ;;
   B3_paper) SW=(model.use_cvsi=true model.use_ragc=true model.use_ivsp=true model.ivsp_form=paper) ;;
   B3_l01)   SW=(model.use_cvsi=true model.use_ragc=true model.use_ivsp=true model.lambda_ivsp=0.1) ;;
-  *) echo "unknown variant $VARIANT (B0 B1 B2 B3 B3_sep B3_paper B3_l01)"; exit 2 ;;
+  B2_sep)   SW=(model.use_cvsi=true model.use_ragc=true model.use_ivsp=false model.cvsi_shared=false) ;;
+  B3_sep_l01) SW=(model.use_cvsi=true model.use_ragc=true model.use_ivsp=true model.cvsi_shared=false model.lambda_ivsp=0.1) ;;
+  *) echo "unknown variant $VARIANT (B0 B1 B2 B3 B3_sep B3_paper B3_l01 B2_sep B3_sep_l01)"; exit 2 ;;
 esac
 OMP_NUM_THREADS=1 examples/train_default.sh "$ROOT/$VARIANT" "${SW[@]}" max_steps="$STEPS" val_every=500 \
   num_threads=1 diag_every=50 name="$VARIANT" data.view_cache_dir=cache/views "$@"
