@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import regtool
-from regtool.backends import cvsi as cvsi_backend
+from regtool.backends import cvsi as cvsi_backend, registry
 from regtool.backends.cvsi import CVSIRegistrar
 from regtool.geometry.se3 import make_transform, random_rotation
 from regtool.models.config import ModelConfig
@@ -110,6 +110,8 @@ def test_reference_encoding_is_reused_and_batched_queries_match_single_ones(tiny
 
 def test_missing_weights_is_an_input_error_naming_the_option(monkeypatch, box_pair, tmp_path):
     monkeypatch.setattr(cvsi_backend, "DEFAULT_WEIGHTS", tmp_path / "absent.pt")
+    # an earlier test may have loaded the shipped weights into the cached default instance
+    monkeypatch.setattr(registry, "_INSTANCES", {})
     with pytest.raises(regtool.InputError, match="weights=PATH"):
         regtool.register(box_pair.query, box_pair.ref, method="cvsi")
     with pytest.raises(regtool.InputError, match="does not exist"):
