@@ -2,6 +2,8 @@
 import numpy as np
 import pytest
 
+import regtool
+
 from regtool._o3d import o3d
 from regtool.data.asset import MeshAsset
 from regtool.data.objects import procedural_object
@@ -202,6 +204,33 @@ def test_far_apart_objects_render_as_a_full_image_ray_cast():
     np.testing.assert_array_equal(view.depth_m, np.where(hit, t, 0).astype(np.float32))
     gid = ans["geometry_ids"].numpy().reshape(H, W).astype(np.int64)
     np.testing.assert_array_equal(view.labels, np.where(hit, gid, -2))
+
+
+def test_render_cli_default_workers_fork_only_for_enough_pairs(monkeypatch):
+    """The default (None) forks one process per core only once there are AUTO_PAIRS_PER_WORKER
+    pairs per process; an explicit count is kept (never more processes than pairs)."""
+    import os
+
+    from regtool.data import cli
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3, 4, 5}, raising=False)
+    per = cli.AUTO_PAIRS_PER_WORKER
+    assert cli._worker_count(None, per - 1) == 1
+    assert cli._worker_count(None, 2 * per) == 2
+    assert cli._worker_count(None, 100 * per) == 4          # at most 4
+    assert cli._worker_count(0, 3) == 3 and cli._worker_count(0, 100) == 4
+    assert cli._worker_count(1, 100) == 1 and cli._worker_count(3, 2) == 2
+
+
+def test_render_cli_rejects_negative_workers(tmp_path):
+    import argparse
+
+    from regtool.data import cli
+
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    with pytest.raises(regtool.InputError, match="--workers"):
+        cli.run(parser.parse_args(["--out", str(tmp_path), "--workers", "-1"]))
 
 
 def test_render_cli_output_does_not_depend_on_the_worker_count(tmp_path):

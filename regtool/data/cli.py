@@ -5,7 +5,7 @@
                    [--workers N]
 
 Pairs are written by a background thread (PNG encoding overlaps rendering); --workers N renders in
-N forked processes. Pair k is a pure function of (seed, protocol, k), so an interrupted run resumes where it stopped
+N forked processes (by default one per usable core, up to 4, once there are enough pairs to share). Pair k is a pure function of (seed, protocol, k), so an interrupted run resumes where it stopped
 (pairs already in DIR/pairs.json are kept) and a second protocol can be appended to the same DIR.
 """
 from __future__ import annotations
@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from regtool.data.pairs import PROTOCOLS
+
+AUTO_PAIRS_PER_WORKER = 8   # the default --workers forks a process only per this many pairs
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,10 +36,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--random-size", action="store_true", help="draw each image size from 320x240 to 800x600")
     parser.add_argument("--fixed-intrinsics", action="store_true", help="no focal / principal point jitter")
     parser.add_argument("--clean", action="store_true", help="no sensor noise (exact depth, float)")
-    parser.add_argument("--workers", type=int, default=1,
-                        help="render processes, forked (1: render in this process, the default; 0: one per usable "
-                             "core, at most 4); the output does not depend on it (--random-size always renders in "
-                             "this process)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="render processes, forked (1: render in this process; 0: one per usable core, at most "
+                             f"4; default: as 0, but at most one per {AUTO_PAIRS_PER_WORKER} pairs to render, so small "
+                             "renders stay in this process); the output does not depend on it (--random-size always "
+                             "renders in this process)")
 
 
 class _PairSink:
@@ -160,16 +163,19 @@ def _worker_main(job: _RenderJob, ks: list[int], results) -> None:
         results.put(("error", traceback.format_exc()))
 
 
-def _worker_count(requested: int, n_pending: int) -> int:
+def _worker_count(requested: int | None, n_pending: int) -> int:
+    """--workers (None: the default) and the number of pairs to render -> render processes."""
     import os
 
-    if requested > 0:
+    if requested is not None and requested > 0:
         n = requested
     else:
         try:
             n = min(len(os.sched_getaffinity(0)), 4)
         except AttributeError:  # not Linux
             n = min(os.cpu_count() or 1, 4)
+        if requested is None:
+            n = min(n, n_pending // AUTO_PAIRS_PER_WORKER)
     return max(1, min(n, n_pending))
 
 
@@ -245,6 +251,10 @@ def run(args: argparse.Namespace) -> int:
     from regtool.data.scene import SceneConfig
     from regtool.data.sensor import SensorConfig
 
+    if args.workers is not None and args.workers < 0:
+        from regtool.errors import InputError
+
+        raise InputError(f"--workers: expected 0 (one per core), 1 (this process) or more, got {args.workers}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     pairs_path = out / "pairs.json"

@@ -17,11 +17,14 @@ from regtool.data.asset import MeshAsset
 
 CONTINUOUS_TEST_DEG = (23.0, 67.0, 131.0, 197.0)
 DISCRETE_ORDERS = (2, 3, 4, 5, 6, 8)
+PROBE_POINTS = (24, 200)      # nested rejection probes before the full test (points)
 
 
 def rotation_about(axis: np.ndarray, angle_rad: float, center: np.ndarray) -> np.ndarray:
     """(4, 4) rotation by angle about the line through ``center`` along ``axis``."""
-    R = Rotation.from_rotvec(np.asarray(axis, float) / np.linalg.norm(axis) * angle_rad).as_matrix()
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    R = np.eye(3) + np.sin(angle_rad) * K + (1.0 - np.cos(angle_rad)) * (K @ K)   # Rodrigues
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = center - R @ center
@@ -65,10 +68,12 @@ class _SymmetryTester:
         self.color_tol = color_tol
 
     def is_symmetry(self, T: np.ndarray) -> bool:
-        # cheap rejection on a few points first: most candidates are not symmetries
-        probe = (self.pts[:200] @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
-        if self.scene.compute_distance(o3d.core.Tensor(probe)).numpy().max() > 3 * self.tol:
-            return False
+        # cheap rejection on a few points first: most candidates are not symmetries. The probes
+        # are nested prefixes of the sample, so a smaller probe rejects only what a larger would.
+        for n in PROBE_POINTS:
+            probe = (self.pts[:n] @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+            if self.scene.compute_distance(o3d.core.Tensor(probe)).numpy().max() > 3 * self.tol:
+                return False
         moved = (self.pts @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
         q = o3d.core.Tensor(moved)
         dist = self.scene.compute_distance(q).numpy()
