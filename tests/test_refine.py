@@ -73,6 +73,43 @@ def test_refinement_keeps_an_already_correct_pose():
     assert rot < 0.5 and disp < 0.001
 
 
+def test_a_refined_pose_the_verifier_rates_lower_is_not_kept(monkeypatch):
+    """verify=True (the default) returns the initial pose when the verifier's selection score of
+    the refined one is lower, and the refined one when it is at least as high; verify=False always
+    returns the refined pose."""
+    import regtool.verify
+
+    rng = np.random.default_rng(7)
+    qv, rv, T = _pair(rng)
+    T_init = make_transform(random_rotation(rng, 5.0, 5.0), [0.004, 0.0, 0.0]) @ T
+    T_free, info_free = refine_pose(qv, rv, T_init, method="point_to_plane", verify=False)
+    assert "kept" not in info_free and not np.allclose(T_free, T_init)
+
+    def rigged(initial_score, refined_score):
+        return lambda q, r, poses, verifier=None: (np.array([initial_score, refined_score]), {})
+
+    monkeypatch.setattr(regtool.verify, "score_poses", rigged(1.0, 0.5))
+    T_kept, info = refine_pose(qv, rv, T_init, method="point_to_plane")
+    np.testing.assert_array_equal(T_kept, T_init)
+    assert info["kept"] is False and info["verifier_scores"] == {"initial": 1.0, "refined": 0.5}
+    monkeypatch.setattr(regtool.verify, "score_poses", rigged(0.5, 0.5))
+    T_kept, info = refine_pose(qv, rv, T_init, method="point_to_plane")
+    np.testing.assert_allclose(T_kept, T_free)
+    assert info["kept"] is True
+
+
+def test_the_verified_refinement_follows_the_real_verifier():
+    rng = np.random.default_rng(8)
+    qv, rv, T = _pair(rng)
+    T_init = make_transform(random_rotation(rng, 8.0, 8.0), [0.005, 0.002, 0.0]) @ T
+    T_out, info = refine_pose(qv, rv, T_init, method="point_to_plane")
+    T_free, _ = refine_pose(qv, rv, T_init, method="point_to_plane", verify=False)
+    scores = info["verifier_scores"]
+    assert info["kept"] == (scores["refined"] >= scores["initial"])
+    np.testing.assert_allclose(T_out, T_free if info["kept"] else T_init)
+    assert info["kept"] and pose_errors(T_out, T, qv.points)[0] < 1.0   # from 8 degrees off: ICP wins
+
+
 def test_register_refine_option_improves_a_coarse_backend():
     rng = np.random.default_rng(5)
     mesh = asymmetric_mesh()

@@ -10,6 +10,8 @@ never handed an empty or degenerate cloud.
 Default levels (issue 16): two point-to-plane passes on 4%-voxel clouds (within 8%, then 4% of
 the extent: the coarse basin of plain Open3D's 1-voxel ICP) and a fine one at 2% within 2%, with
 normals over 8% of the extent (2 coarse voxels). Levels at the same voxel share their clouds.
+By default the refined pose is kept only if the pose verifier scores it at least as high as the
+initial pose (``RefineOptions.verify``).
 From the same fpfh_ransac poses this is level with or above plain Open3D point-to-plane ICP
 (1 voxel, 4% of the bounding-box diagonal) and the earlier 2% / 1.5% / 1% levels with 5%
 normals, at about a third of the earlier time.
@@ -39,7 +41,11 @@ class RefineOptions:
     fine; kernel: "tukey" | "huber" | "none"; max_iterations per level; normal_radius_rel: normal
     radius as a fraction of the reference extent (estimated only where the cloud has none).
     Metric twins (metres, ``regtool.scales``): ``levels_m`` (voxel, max_distance) pairs replace
-    ``levels`` and ``normal_radius`` replaces ``normal_radius_rel`` when given (scenes)."""
+    ``levels`` and ``normal_radius`` replaces ``normal_radius_rel`` when given (scenes).
+    verify: keep the refined pose only when the pose verifier (``regtool.verify.score_poses``,
+    its selection score) rates it at least as high as the initial one; else return the initial
+    pose (info["kept"] False). ICP slides partial views along each other; the verifier sees
+    what both cameras observed and catches it."""
 
     levels: tuple = ((0.04, 0.08), (0.04, 0.04), (0.02, 0.02))
     kernel: str = "tukey"
@@ -49,6 +55,7 @@ class RefineOptions:
     relative_rmse: float = 1e-6
     levels_m: tuple | None = None
     normal_radius: float | None = None
+    verify: bool = True
 
     def __post_init__(self):
         if self.kernel not in KERNELS:
@@ -191,4 +198,17 @@ def refine_pose(query_view, ref_view, T_init, method: str = "point_to_plane",
         return T, info
     info["fitness"] = info["levels"][-1]["fitness"]
     info["inlier_rmse"] = info["levels"][-1]["inlier_rmse"]
+    if opts.verify:
+        return _verified(query_view, ref_view, np.asarray(T_init, dtype=np.float64), T, info)
     return T, info
+
+
+def _verified(query_view, ref_view, T_init: np.ndarray, T_refined: np.ndarray, info: dict) -> tuple[np.ndarray, dict]:
+    """The refined pose when the verifier's selection score of it is >= the initial pose's, else
+    the initial pose; info gains "kept" and "verifier_scores" {"initial", "refined"}."""
+    from regtool.verify import score_poses
+
+    scores, _ = score_poses(query_view, ref_view, np.stack([T_init, T_refined]))
+    info["verifier_scores"] = {"initial": float(scores[0]), "refined": float(scores[1])}
+    info["kept"] = bool(scores[1] >= scores[0])
+    return (T_refined if info["kept"] else T_init.copy()), info
