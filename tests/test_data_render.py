@@ -3,7 +3,6 @@ import numpy as np
 import pytest
 
 import regtool
-
 from regtool._o3d import o3d
 from regtool.data.asset import MeshAsset
 from regtool.data.objects import procedural_object

@@ -5,7 +5,8 @@
                    [--workers N]
 
 Pairs are written by a background thread (PNG encoding overlaps rendering); --workers N renders in
-N forked processes (by default one per usable core, up to 4, once there are enough pairs to share). Pair k is a pure function of (seed, protocol, k), so an interrupted run resumes where it stopped
+N forked processes (by default one per usable core, up to 4, once there are enough pairs to share).
+Pair k is a pure function of (seed, protocol, k), so an interrupted run resumes where it stopped
 (pairs already in DIR/pairs.json are kept) and a second protocol can be appended to the same DIR.
 """
 from __future__ import annotations
