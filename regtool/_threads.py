@@ -50,3 +50,19 @@ def torch_threads(n: int | None):
     finally:
         if before != n:
             torch.set_num_threads(before)
+
+
+@contextmanager
+def open3d_threads(n: int):
+    """Inside the block Open3D's CPU kernels use at most ``n`` threads; the previous limit is
+    restored on exit. The limit is process-wide: Open3D work on other threads meanwhile gets it too."""
+    from regtool._o3d import o3d
+
+    before = o3d.utility.get_max_threads()
+    if before != n:
+        o3d.utility.set_max_threads(int(n))
+    try:
+        yield
+    finally:
+        if before != n:
+            o3d.utility.set_max_threads(before)

@@ -205,11 +205,12 @@ def test_selection_keeps_the_learned_candidate_of_highest_score(coarse_weights, 
     """verify=K scores K distinct learned hypotheses and keeps the best; the total is the
     verifier's score plus SELECT_AGREEMENT_WEIGHT x the agreement, and the confidence is the
     verifier's calibrated probability of the pick; verify=1 returns the model's own best
-    hypothesis (a coarse-only model, as shipped)."""
-    own = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=None, verify=1)
+    hypothesis (a coarse-only model, as shipped). Without candidate refinement (refine_top=0)."""
+    own = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=None, verify=1,
+                           refine_top=0)
     assert np.allclose(own.transformation, own.info["T_coarse"]) and "selected" not in own.info
     verified = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=None,
-                                verify=16)
+                                verify=16, refine_top=0)
     scores = {k: np.array(v) for k, v in verified.info["selection_scores"].items()}
     assert len(scores["total"]) == 16
     assert verified.info["selected"] == f"learned_{int(np.argmax(scores['total']))}"
@@ -253,6 +254,81 @@ def test_selection_scores_rank_the_true_pose_first(tiny_weights, box_pair):
     assert scores["fitness"][2] > 0.9 and scores["coverage"][2] > 0.5 and scores["agreement"][2] == pytest.approx(1.0)
 
 
+def _true_matches(registrar, q, ref_enc, T_true):
+    """The query's coarse points and matches that are right under T_true (0.4 cm)."""
+    from scipy.spatial import cKDTree
+
+    pts_q = registrar._inputs(q, 0)[0]["pts_c"][None]
+    moved = pts_q[0].double().numpy() @ T_true[:3, :3].T + T_true[:3, 3]
+    dist, idx = cKDTree(ref_enc.encoding["pts_c"][0].double().numpy()).query(moved)
+    return pts_q, {"match_idx": torch.as_tensor(idx)[None], "weight": torch.as_tensor(dist < 0.004).float()[None]}
+
+
+def test_refine_candidates_refines_the_best_distinct_candidates_and_keeps_what_the_verifier_prefers(
+        coarse_weights, box_pair):
+    """Candidates: a 6 degree near miss, a pose 2 degrees from it (not distinct: skipped), a wrong
+    pose. With top=2 the near miss and the wrong pose are refined; the near miss's refined pose
+    replaces it (closer to the truth, scored higher), and no refined pose scored lower is kept."""
+    from regtool.geometry.se3 import invert_transform
+    from regtool.preprocess import prepare_pair
+
+    q, r = prepare_pair(box_pair.query, box_pair.ref)
+    T_true = box_pair.T_ref_m2c @ invert_transform(box_pair.T_query_m2c)
+    rng = np.random.default_rng(3)
+    centre = q.points.mean(0)
+
+    def turned(T, degrees, shift=0.0):
+        """T turned by ``degrees`` about the query centroid's image in the reference, then shifted."""
+        R = random_rotation(rng, degrees, degrees) @ T[:3, :3]
+        return make_transform(R, T[:3, :3] @ centre + T[:3, 3] - R @ centre + [shift, 0.0, 0.0])
+
+    near = turned(T_true, 6.0, 0.003)
+    beside = turned(near, 2.0)
+    wrong = turned(T_true, 90.0, 0.02)
+    registrar = CVSIRegistrar(coarse_weights, verify=3)
+    ref_enc = registrar.encode_reference(r)
+    pts_q, matches = _true_matches(registrar, q, ref_enc, T_true)
+    Ts = np.stack([near, beside, wrong])
+    scores = registrar.selection_scores(Ts, q, ref_enc, pts_q, matches)
+    scores["total"] = np.array([1.0, 0.9, 0.5])     # the order the test is about
+    Ts_in, total_in = Ts.copy(), scores["total"].copy()
+    new_Ts, new_scores, info = registrar.refine_candidates(Ts, scores, 2, q, ref_enc, pts_q, matches)
+    np.testing.assert_array_equal(Ts, Ts_in)
+    np.testing.assert_array_equal(scores["total"], total_in)
+    assert info["indices"] == [0, 2]
+    np.testing.assert_array_equal(new_Ts[1], beside)
+    assert info["kept"][0] and new_scores["verifier"][0] >= scores["verifier"][0]
+    rot_before = np.degrees(np.arccos(np.clip((np.trace(near[:3, :3].T @ T_true[:3, :3]) - 1) / 2, -1, 1)))
+    rot_after = np.degrees(np.arccos(np.clip((np.trace(new_Ts[0][:3, :3].T @ T_true[:3, :3]) - 1) / 2, -1, 1)))
+    assert rot_after < 0.5 * rot_before
+    if not info["kept"][1]:
+        np.testing.assert_array_equal(new_Ts[2], wrong)
+        assert new_scores["total"][2] == total_in[2]
+
+
+def test_refine_top_returns_the_refined_selection_pick(coarse_weights, box_pair):
+    """The pick is the best candidate after refine_candidates (its pose is the selection's), and
+    at most refine_top candidates were refined."""
+    res = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=None,
+                           refine_top=2)
+    info = res.info["candidate_refine"]
+    assert len(info["refined"]) <= 2 and len(info["kept"]) == len(info["refined"])
+    pick = res.info["selection_candidates"].index(res.info["selected"])
+    assert res.info["selection_scores"]["total"][pick] == max(res.info["selection_scores"]["total"])
+    np.testing.assert_array_equal(res.transformation, np.asarray(res.info["selection_poses"][pick]))
+    assert "refine_candidates" in res.timings
+    # one candidate (verify=1, no pool): its checked point-to-plane refinement
+    from regtool.preprocess import prepare_pair
+    from regtool.refine import refine_pose
+
+    single = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=None, verify=1)
+    q, r = prepare_pair(box_pair.query, box_pair.ref)
+    np.testing.assert_array_equal(single.transformation, refine_pose(q, r, single.info["T_coarse"], "point_to_plane")[0])
+    assert single.info["candidate_refine"]["refined"] == ["learned_0"]
+    with pytest.raises(regtool.InputError, match="refine_top"):
+        regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, refine_top=-1)
+
+
 def test_training_validation_poses_are_those_of_method_cvsi(coarse_weights, box_pair):
     """A coarse-only model's in-training validation pose is the one cvsi (pool=None) returns."""
     from regtool.models.model import load_checkpoint
@@ -276,7 +352,7 @@ def test_cvsi_and_its_vfm_fpfh_pool_member_run_the_backbone_once_per_view(coarse
     original = FrozenBackbone.stage_maps
     monkeypatch.setattr(FrozenBackbone, "stage_maps", lambda self, images: calls.append(len(images)) or original(self, images))
     res = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool="vfm_fpfh",
-                           stop_above=None)
+                           stop_above=None, refine_top=0)   # vfm_fpfh's pose as it came, unrefined
     assert res.info["pool_run"] and calls == [1, 1]                  # the reference's crop, the query's
     calls.clear()
     alone = regtool.register(box_pair.query, box_pair.ref, method="vfm_fpfh")

@@ -7,7 +7,7 @@ import regtool
 from regtool.errors import InputError
 from regtool.geometry.se3 import make_transform, random_rotation, transform_points
 from regtool.preprocess import prepare_view, view_from_point_cloud
-from regtool.refine import REFINE_METHODS, refine_pose
+from regtool.refine import REFINE_METHODS, refine_pose, refine_poses
 from tests._classical_shapes import asymmetric_mesh, cloud, moved_pair, pose_errors, rotation_about, texture_colors
 
 
@@ -108,6 +108,51 @@ def test_the_verified_refinement_follows_the_real_verifier():
     assert info["kept"] == (scores["refined"] >= scores["initial"])
     np.testing.assert_allclose(T_out, T_free if info["kept"] else T_init)
     assert info["kept"] and pose_errors(T_out, T, qv.points)[0] < 1.0   # from 8 degrees off: ICP wins
+
+
+def test_refine_poses_gives_each_pose_what_refine_pose_gives_it():
+    """Several initial poses of one pair share the level clouds: the results are refine_pose's."""
+    rng = np.random.default_rng(9)
+    qv, rv, T = _pair(rng)
+    T_inits = np.stack([make_transform(random_rotation(rng, a, a), [0.004, -0.003, 0.002]) @ T for a in (3.0, 9.0, 40.0)])
+    Ts, infos = refine_poses(qv, rv, T_inits, method="point_to_plane")
+    assert Ts.shape == (3, 4, 4) and len(infos) == 3
+    for T_init, T_out, info in zip(T_inits, Ts, infos):
+        T_one, info_one = refine_pose(qv, rv, T_init, method="point_to_plane")
+        np.testing.assert_array_equal(T_out, T_one)
+        assert info == info_one
+    assert pose_errors(Ts[0], T, qv.points)[0] < 1.0
+    with pytest.raises(InputError, match="T_inits"):
+        refine_poses(qv, rv, np.eye(4), method="point_to_plane")
+
+
+def test_query_points_out_of_icp_reach_change_nothing_and_refinement_is_reproducible():
+    """Clutter 1 m beside the query (far beyond every level's max distance) gives the pose of the
+    clean query: ICP leaves such points out; and the same call twice gives the same bits."""
+    from regtool._o3d import o3d
+
+    rng = np.random.default_rng(10)
+    mesh = asymmetric_mesh()
+    T = make_transform(random_rotation(rng, 8.0, 8.0), [0.004, 0.003, -0.002])
+    q, r = moved_pair(mesh, T, rng, n=1500)
+    pts = np.asarray(q.points)
+    clutter = pts.max(0) + 1.0 + rng.uniform(0, 0.2, size=(3000, 3))   # beyond the max: the voxel grid is unchanged
+    q_clutter = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.vstack([pts, clutter])))
+    rv = view_from_point_cloud(r, "ref")
+    T_clean, _ = refine_pose(view_from_point_cloud(q, "query"), rv, np.eye(4), method="point_to_plane", verify=False)
+    T_clutter, _ = refine_pose(view_from_point_cloud(q_clutter, "query"), rv, np.eye(4), method="point_to_plane",
+                               verify=False)
+    np.testing.assert_allclose(T_clutter, T_clean, atol=1e-9)
+    again, _ = refine_pose(view_from_point_cloud(q_clutter, "query"), rv, np.eye(4), method="point_to_plane",
+                           verify=False)
+    np.testing.assert_array_equal(again, T_clutter)
+    assert pose_errors(T_clean, T, pts)[0] < 1.0
+    from regtool.refine.icp import _within_reach
+
+    kept = np.asarray(_within_reach(q_clutter, r, np.eye(4), 0.05).points)
+    lo, hi = np.asarray(r.points).min(0) - 0.05, np.asarray(r.points).max(0) + 0.05
+    inside = np.all((np.vstack([pts, clutter]) >= lo) & (np.vstack([pts, clutter]) <= hi), axis=1)
+    assert len(kept) == inside.sum() and np.all((kept >= lo) & (kept <= hi)) and len(kept) <= len(pts)
 
 
 def test_register_refine_option_improves_a_coarse_backend():

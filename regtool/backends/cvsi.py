@@ -7,7 +7,10 @@ from sampled triplets -> fine decoder on denser points after coarse alignment ->
 A coarse-only model (as shipped) instead keeps the best of its ``verify`` best distinct
 hypotheses and the ``pool`` backends' poses by the render-and-compare verifier
 (``regtool.verify``: each view's points seen by the other camera, depth consistency, free-space
-violations, silhouette and colour agreement), which needs no ground truth.
+violations, silhouette and colour agreement), which needs no ground truth. Before that pick, the
+``refine_top`` best distinct candidates get a coarse point-to-plane ICP, each kept where the
+verifier rates it higher (near misses become right poses, and a right pose that ranked second can
+win), and the pick then gets ICP's fine level, checked the same way.
 Inference only: eval mode, ``torch.inference_mode()``, no ground truth anywhere. The model
 (and its weights) load once per (weights, device). For many queries against one reference
 (several instances in an image, a video), encode the reference once:
@@ -32,6 +35,14 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "cvsi_defaul
 POOL_BACKENDS = ("vfm_fpfh", "fpfh_ransac", "fpfh_fgr", "ppf")
 SELECT_MAX_POINTS = 1000   # points of each cloud that score the candidates (regtool.verify)
 SELECT_AGREEMENT_WEIGHT = 0.0   # on the model's agreement, added to the verifier's score
+REFINE_TOP = 5                  # default refine_top (CVSIRegistrar.refine_candidates): on the 120 + 120
+                                # validation pairs of the model card, (AR_MSSD+AR_MSPD)/2 of refine_top
+                                # 0 / 1 / 3 / 5: 71.4 / 72.4 / 77.2 / 77.9 (view pairs), 47.9 / 51.4 /
+                                # 54.7 / 56.3 (challenging)
+REFINE_DISTINCT_DEG = 5.0       # candidates refined by ``refine_top`` differ from each better one by more
+REFINE_DISTINCT_REL = 0.05      # than this rotation, or this translation x the reference extent
+CANDIDATE_REFINE_LEVELS = ((0.04, 0.08), (0.04, 0.04))   # the candidates' ICP: regtool.refine's coarse levels,
+PICK_REFINE_LEVELS = ((0.02, 0.02),)                     # then its fine level on the pick alone
 STOP_ABOVE = 0.6                # default stop_above: on 20 view-pairs + 20 challenging pairs (seed 0,
                                 # examples/stop_above_study.py) the pool was skipped on 7 + 1 of them
                                 # for (AR_MSSD+AR_MSPD)/2 0.772 -> 0.767 and 0.550 -> 0.550
@@ -81,15 +92,20 @@ class CVSIRegistrar:
     distinct coarse hypotheses of the model (best learned inlier scores first) compete in the
     selection (``selection_scores``; 1: the model's own best; models with a fine stage always
     refine the model's own best); score_rel: the verifier's depth tolerance and the inlier distance
-    of fitness and coverage, x the reference extent; verifier: a verifier JSON (None: the shipped one).
+    of fitness and coverage, x the reference extent; verifier: a verifier JSON (None: the shipped one);
+    refine_top: how many of the best distinct candidates get a verifier-checked point-to-plane ICP
+    before the final pick (``refine_candidates``; 0: none; the pick then gets ICP's fine level).
     """
 
     def __init__(self, model=None, device="cpu", verify: int = 32, score_rel: float = 0.03, verifier=None,
-                 score: float | None = None):
+                 score: float | None = None, refine_top: int = REFINE_TOP):
         from regtool.models.model import CVSIRegistrationModel, load_checkpoint
 
         if not isinstance(verify, int) or isinstance(verify, bool) or verify < 1:
             raise InputError(f"verify: expected a positive integer, got {verify!r}")
+        if not isinstance(refine_top, int) or isinstance(refine_top, bool) or refine_top < 0:
+            raise InputError(f"refine_top: expected a non-negative integer, got {refine_top!r}")
+        self.refine_top = refine_top
         if not 0 < score_rel < 1:
             raise InputError(f"score_rel: expected a fraction in (0, 1), got {score_rel}")
         self.verify, self.score_rel, self.verifier_path = verify, score_rel, verifier
@@ -179,23 +195,27 @@ class CVSIRegistrar:
         return {"out": out, "batch": batch, "views": query_views, "inputs": list(q_inputs), "ref_enc": ref_enc,
                 "stage_timings": stage_t, "learned_scores": {}}
 
-    def select(self, state: dict, b: int, pool: dict | None = None) -> BackendOutput:
+    def select(self, state: dict, b: int, pool: dict | None = None, refine: bool = True) -> BackendOutput:
         """Query b of a ``forward_many`` state -> its BackendOutput, selected among its learned
-        candidates and the ``pool`` {name: BackendOutput}; the learned candidates' scores are
-        computed once per state (a second call with a pool scores only the pool's poses)."""
+        candidates and the ``pool`` {name: BackendOutput}, the best ``refine_top`` of them refined
+        first unless ``refine`` is False; the learned candidates' scores are computed once per
+        state (a second call with a pool scores only the pool's poses)."""
         t0 = perf_counter()
         output = self._select(b, state["out"], state["batch"], state["views"][b], state["inputs"][b],
-                              state["ref_enc"], pool or {}, state["learned_scores"])
-        output.timings = {**state["stage_timings"], "select": perf_counter() - t0}
+                              state["ref_enc"], pool or {}, state["learned_scores"],
+                              self.refine_top if refine else 0)
+        output.timings = {**state["stage_timings"], **output.timings, "select": perf_counter() - t0}
         return output
 
-    def _select(self, b, out, batch, view, inp, ref_enc, pool: dict, learned_cache: dict | None = None) -> BackendOutput:
+    def _select(self, b, out, batch, view, inp, ref_enc, pool: dict, learned_cache: dict | None = None,
+                refine_top: int = 0) -> BackendOutput:
         """Query b's output: the best by ``selection_scores`` of its learned candidates and the
         ``pool`` backends' outputs (the first of equal maxima; no scoring for a single candidate).
         Every score is a function of its own pose alone, so the learned and the pool poses are
         scored apart (the learned ones once per query, kept in ``learned_cache[b]``). The
         confidence is the verifier's probability of the pick given its rivals (info["consensus"],
-        ``regtool.verify.consensus``)."""
+        ``regtool.verify.consensus``). With ``refine_top``, ``refine_candidates`` first replaces
+        the best candidates by their refined poses where the verifier rates those higher."""
         from regtool.verify import Verifier
         from regtool.verify.consensus import consensus_terms
 
@@ -203,7 +223,8 @@ class CVSIRegistrar:
         names = [f"learned_{k}" for k in range(len(learned))] + list(pool)
         Ts = np.concatenate([learned, np.stack([o.transformation for o in pool.values()])]) if pool else learned
         if len(Ts) == 1:
-            return self._output(b, out, view, inp, ref_enc, 0)
+            output = self._output(b, out, view, inp, ref_enc, 0)
+            return self._refine_single(output, view, ref_enc) if refine_top else output
         matches = {k: v[b:b + 1] for k, v in out["coarse_match"].items()}
         learned_cache = {} if learned_cache is None else learned_cache
         if b not in learned_cache:
@@ -212,14 +233,75 @@ class CVSIRegistrar:
         if pool:
             pooled = self.selection_scores(Ts[len(learned):], view, ref_enc, batch["pts_c_q"][b:b + 1], matches)
             scores = {k: np.concatenate([scores[k], pooled[k]]) for k in scores}
+        refine_info, t_refine = {}, 0.0
+        if refine_top:
+            t0 = perf_counter()
+            Ts, scores, refine_info = self.refine_candidates(Ts, scores, refine_top, view, ref_enc,
+                                                             batch["pts_c_q"][b:b + 1], matches)
+            t_refine = perf_counter() - t0
         pick = int(np.argmax(scores["total"]))
         output = self._output(b, out, view, inp, ref_enc, int(np.argmax(scores["total"][:len(learned)])))
         if pick >= len(learned):
             output = _pool_output(pool[names[pick]], output)
+        output.transformation = Ts[pick].copy()
         consensus = consensus_terms(Ts, scores["total"], pick, view.points, ref_enc.view.extent, names)
         output.confidence = Verifier.load(self.verifier_path).probability_in_set(scores["confidence_score"][pick], consensus)
         output.info.update(selected=names[pick], selection_candidates=names, selection_poses=Ts.tolist(),
                            selection_scores={k: [float(x) for x in v] for k, v in scores.items()}, consensus=consensus)
+        if refine_top:
+            output.info["candidate_refine"] = {**refine_info, "refined": [names[i] for i in refine_info["indices"]]}
+            output.timings = {"refine_candidates": t_refine}
+        return output
+
+    def refine_candidates(self, Ts: np.ndarray, scores: dict, top: int, view, ref_enc: ReferenceEncoding,
+                          pts_c_q: torch.Tensor, matches: dict) -> tuple[np.ndarray, dict, dict]:
+        """Point-to-plane ICP (``regtool.refine``) of the best candidates, in two steps: the
+        ``top`` best by scores["total"] that differ from every better one by more than
+        REFINE_DISTINCT_DEG or REFINE_DISTINCT_REL x the reference extent, at ICP's coarse levels
+        (CANDIDATE_REFINE_LEVELS); then the best candidate after that at its fine level
+        (PICK_REFINE_LEVELS). A refined pose replaces its candidate (pose and every score) where
+        its selection score is at least the candidate's, as ``RefineOptions.verify`` decides for
+        one pose. Ts (K, 4, 4), scores {name: (K,)} -> (new Ts, new scores: copies, the inputs
+        are left as they were; info {indices, kept: per candidate refined coarsely, fine_kept})."""
+        extent = float(ref_enc.view.extent)
+        chosen = []
+        for i in np.argsort(-scores["total"], kind="stable"):
+            if len(chosen) == top:
+                break
+            if all(_pose_distance_deg(Ts[i], Ts[j]) > REFINE_DISTINCT_DEG
+                   or np.linalg.norm(Ts[i][:3, 3] - Ts[j][:3, 3]) > REFINE_DISTINCT_REL * extent for j in chosen):
+                chosen.append(int(i))
+        Ts, scores = Ts.copy(), {k: np.array(v, copy=True) for k, v in scores.items()}
+        kept = self._replace_if_better(Ts, scores, chosen, CANDIDATE_REFINE_LEVELS, view, ref_enc, pts_c_q, matches)
+        best = int(np.argmax(scores["total"]))
+        fine_kept = self._replace_if_better(Ts, scores, [best], PICK_REFINE_LEVELS, view, ref_enc, pts_c_q, matches)
+        return Ts, scores, {"indices": chosen, "kept": kept, "fine_kept": fine_kept[0]}
+
+    def _replace_if_better(self, Ts, scores, indices, levels, view, ref_enc, pts_c_q, matches) -> list:
+        """In place: each candidate of ``indices`` refined at ``levels`` replaces Ts[i] and its
+        scores where its total is >= the candidate's -> per index, whether it did."""
+        from regtool.refine import refine_poses
+
+        refined, _ = refine_poses(view, ref_enc.view, Ts[indices], "point_to_plane", verify=False, levels=levels)
+        new = self.selection_scores(refined, view, ref_enc, pts_c_q, matches)
+        kept = new["total"] >= scores["total"][indices]
+        for n, i in enumerate(indices):
+            if kept[n]:
+                Ts[i] = refined[n]
+                for k in scores:
+                    scores[k][i] = new[k][n]
+        return [bool(x) for x in kept]
+
+    def _refine_single(self, output: BackendOutput, view, ref_enc: ReferenceEncoding) -> BackendOutput:
+        """The one candidate's verifier-checked point-to-plane refinement (``regtool.refine``)."""
+        from regtool.refine import refine_pose
+
+        t0 = perf_counter()
+        T, info = refine_pose(view, ref_enc.view, output.transformation, "point_to_plane")
+        output.transformation = T
+        output.info["candidate_refine"] = {"indices": [0], "kept": [bool(info.get("kept", False))],
+                                           "refined": ["learned_0"]}
+        output.timings = {"refine_candidates": perf_counter() - t0}
         return output
 
     def _learned_poses(self, b, out) -> np.ndarray:
@@ -311,6 +393,12 @@ class CVSIRegistrar:
         return results
 
 
+def _pose_distance_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    """Angle of the rotation between two (4, 4) poses, degrees."""
+    cos = (np.trace(T_a[:3, :3].T @ T_b[:3, :3]) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
 def _pose(T: torch.Tensor) -> np.ndarray:
     """A (4, 4) torch pose -> float64 numpy with an exact last row."""
     T = T.double().cpu().numpy()
@@ -339,6 +427,8 @@ class CVSIBackend(Backend):
                                        # calibrated probability is below this (None: always)
         workers: int | None = None     # pool members run on this many threads (None: the cores, at most the pool)
         num_threads: int | None = 1    # torch intra-op threads (None: torch's own; regtool._threads)
+        refine_top: int = REFINE_TOP   # best distinct candidates given a verifier-checked point-to-plane
+                                       # ICP before the final pick (0: none; CVSIRegistrar.refine_candidates)
 
         def __post_init__(self):
             from regtool._threads import check_thread_count
@@ -363,7 +453,7 @@ class CVSIBackend(Backend):
 
         super().__init__(options)
         self.registrar = CVSIRegistrar(options.weights, options.device, options.verify, options.score_rel,
-                                       options.verifier, options.score)
+                                       options.verifier, options.score, options.refine_top)
         self.pool_backends = {name: get_backend(name, {}) for name in options.pool}   # loaded now, once
 
     def reference_encoding(self, ref, seed: int) -> tuple[ReferenceEncoding, bool]:
@@ -399,7 +489,7 @@ class CVSIBackend(Backend):
             early = opts.stop_above is not None and self.pool_backends
             futures = {} if early else self._start_pool(executor, query, ref, seed)
             state = self.registrar.forward_many([query], ref_enc, seed)
-            out = self.registrar.select(state, 0) if early else None
+            out = self.registrar.select(state, 0, refine=False) if early else None
             p_learned = _selected_probability(out)
             stopped = early and p_learned is not None and p_learned >= opts.stop_above
             if early and not stopped:
@@ -410,6 +500,8 @@ class CVSIBackend(Backend):
             if not stopped:
                 out = self.registrar.select(state, 0, pool)
                 p_learned = _selected_probability(out, learned_only=True)
+            elif self.registrar.refine_top:
+                out = self.registrar.select(state, 0)
         if self.pool_backends:
             out.timings.update(pool=t_pool, **pool_t)
             out.info.update(pool_run=not stopped, p_learned=p_learned)

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from regtool._threads import open3d_threads
 from regtool.errors import InputError
 from regtool.geometry.normals import downsample_with_normals
 from regtool.scales import check_metric_options
@@ -33,6 +34,15 @@ MIN_REFINE_POINTS = 10
 # against the 5% used elsewhere (issue 16, fpfh_ransac poses, 30 + 30 rendered tuning pairs):
 # (AR_MSSD + AR_MSPD) / 2 0.568 / 0.460 vs 0.513 / 0.415 (view-pairs / challenging).
 REFINE_NORMAL_RADIUS_REL = 0.08
+# ICP pairs a query point only within the level's max distance of the reference; query points
+# farther than that plus this slack (x the reference extent, for the pose's motion during one
+# level) from the reference's bounding box are left out of the level. Loose masks and clutter
+# make the query cloud several times the object: on the challenging pairs this is most of its points.
+REFINE_REACH_SLACK_REL = 0.1
+# Open3D threads of the ICP runs. With more, Open3D's parallel sums add in a varying order and the
+# same call returns poses that differ in the last bits (up to 2e-9 measured), so the same seed
+# would not give the same result; on clouds of refinement's size one thread is as fast.
+ICP_THREADS = 1
 
 
 @dataclass
@@ -136,6 +146,18 @@ def refine_pose(query_view, ref_view, T_init, method: str = "point_to_plane",
     point-to-plane with info["note"] otherwise) or "gicp". options: RefineOptions fields.
     Returns (T (4, 4) float64, info dict with per-level and final fitness / inlier_rmse).
     """
+    T_init = np.asarray(T_init, dtype=np.float64)
+    if T_init.shape != (4, 4) or not np.all(np.isfinite(T_init)):
+        raise InputError(f"T_init: expected a finite (4, 4) transform, got shape {T_init.shape}")
+    Ts, infos = refine_poses(query_view, ref_view, T_init[None], method, **options)
+    return Ts[0], infos[0]
+
+
+def refine_poses(query_view, ref_view, T_inits, method: str = "point_to_plane",
+                 **options) -> tuple[np.ndarray, list]:
+    """``refine_pose`` of each of several initial poses T_inits (K, 4, 4) of one pair; the
+    levels' voxelised clouds and normals are computed once for all of them.
+    Returns ((K, 4, 4) float64, K info dicts)."""
     from regtool._o3d import o3d
 
     if method not in REFINE_METHODS:
@@ -144,47 +166,59 @@ def refine_pose(query_view, ref_view, T_init, method: str = "point_to_plane",
         opts = RefineOptions(**options)
     except TypeError as exc:
         raise InputError(f"refine options: {exc}") from exc
-    T = np.asarray(T_init, dtype=np.float64).copy()
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise InputError(f"T_init: expected a finite (4, 4) transform, got shape {T.shape}")
-    info = {"method": method, "kernel": opts.kernel, "levels": []}
+    T_inits = np.asarray(T_inits, dtype=np.float64)
+    if T_inits.ndim != 3 or T_inits.shape[1:] != (4, 4) or not np.all(np.isfinite(T_inits)):
+        raise InputError(f"T_inits: expected finite (K, 4, 4) transforms, got shape {T_inits.shape}")
+    base = {"method": method, "kernel": opts.kernel}
     if method == "colored_icp" and (query_view.colors is None or ref_view.colors is None):
         method = "point_to_plane"
-        info["note"] = "colored_icp needs colours on both views; used point_to_plane instead"
+        base["note"] = "colored_icp needs colours on both views; used point_to_plane instead"
     extent = float(ref_view.extent)
     radius = opts.normal_radius if opts.normal_radius is not None else opts.normal_radius_rel * extent
     if opts.levels_m is not None:
         levels = opts.levels_m
     else:
         levels = tuple((v * extent, d * extent) for v, d in opts.levels)
-    info["scale"] = {"extent": extent, "source": "metric" if opts.levels_m is not None else "relative",
+    base["scale"] = {"extent": extent, "source": "metric" if opts.levels_m is not None else "relative",
                      "normal_radius": float(radius)}
     query_pcd, ref_pcd = query_view.point_cloud(), ref_view.point_cloud()
     if len(query_pcd.points) < MIN_REFINE_POINTS or len(ref_pcd.points) < MIN_REFINE_POINTS \
             or _is_degenerate(query_pcd) or _is_degenerate(ref_pcd):
-        info["note"] = "clouds too small or degenerate for ICP; pose returned unchanged"
-        info.update(fitness=0.0, inlier_rmse=0.0, skipped=True)
-        return T, info
+        info = {**base, "levels": [], "note": "clouds too small or degenerate for ICP; pose returned unchanged",
+                "fitness": 0.0, "inlier_rmse": 0.0, "skipped": True}
+        return T_inits.copy(), [dict(info) for _ in T_inits]
 
-    result = None
     level_clouds = {}    # levels at one voxel share their clouds
-    for voxel, max_dist in levels:
+    for voxel, _ in levels:
         if voxel not in level_clouds:
             level_clouds[voxel] = _level_clouds(query_pcd, ref_pcd, voxel, radius,
                                                 source_normals=method in ("colored_icp", "gicp"))
-        clouds = level_clouds[voxel]
-        if clouds is None:
+    criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
+        opts.relative_fitness, opts.relative_rmse, int(opts.max_iterations))
+    refined, infos = [], []
+    with open3d_threads(ICP_THREADS):
+        for T_init in T_inits:
+            T, info = _refine_one(method, T_init, level_clouds, levels, opts, base, criteria, extent)
+            if opts.verify and not info.get("skipped"):
+                T, info = _verified(query_view, ref_view, T_init, T, info)
+            refined.append(T)
+            infos.append(info)
+    return np.stack(refined), infos
+
+
+def _refine_one(method: str, T_init: np.ndarray, level_clouds: dict, levels, opts: RefineOptions, base: dict,
+                criteria, extent: float) -> tuple[np.ndarray, dict]:
+    """One initial pose (4, 4) through the ICP levels -> (T, info), not yet checked by the verifier;
+    info["skipped"] when no level had clouds to run on."""
+    T, info = T_init.copy(), {**base, "levels": []}
+    for voxel, max_dist in levels:
+        if level_clouds[voxel] is None:
             continue
-        src, tgt = clouds
-        criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
-            opts.relative_fitness, opts.relative_rmse, int(opts.max_iterations))
-        estimation = _estimation(method, _kernel(opts.kernel, max_dist))
-        if method == "colored_icp":
-            result = o3d.pipelines.registration.registration_colored_icp(src, tgt, max_dist, T, estimation, criteria)
-        elif method == "gicp":
-            result = o3d.pipelines.registration.registration_generalized_icp(src, tgt, max_dist, T, estimation, criteria)
-        else:
-            result = o3d.pipelines.registration.registration_icp(src, tgt, max_dist, T, estimation, criteria)
+        src, tgt = level_clouds[voxel]
+        src = _within_reach(src, tgt, T, max_dist + REFINE_REACH_SLACK_REL * extent)
+        if len(src.points) < MIN_REFINE_POINTS:
+            continue
+        result = _icp(method, src, tgt, max_dist, T, _kernel(opts.kernel, max_dist), criteria)
         T_level = np.asarray(result.transformation, dtype=np.float64)
         # a level that found no correspondences leaves the pose as it was
         if np.all(np.isfinite(T_level)) and len(result.correspondence_set) >= 3:
@@ -192,15 +226,37 @@ def refine_pose(query_view, ref_view, T_init, method: str = "point_to_plane",
         info["levels"].append({"voxel": voxel, "max_distance": max_dist,
                                "fitness": float(result.fitness), "inlier_rmse": float(result.inlier_rmse),
                                "correspondences": int(len(result.correspondence_set))})
-    if result is None:
-        info["note"] = "clouds too small at every level; pose returned unchanged"
-        info.update(fitness=0.0, inlier_rmse=0.0, skipped=True)
-        return T, info
-    info["fitness"] = info["levels"][-1]["fitness"]
-    info["inlier_rmse"] = info["levels"][-1]["inlier_rmse"]
-    if opts.verify:
-        return _verified(query_view, ref_view, np.asarray(T_init, dtype=np.float64), T, info)
+    if not info["levels"]:
+        info.update(note="clouds too small at every level; pose returned unchanged",
+                    fitness=0.0, inlier_rmse=0.0, skipped=True)
+    else:
+        info["fitness"] = info["levels"][-1]["fitness"]
+        info["inlier_rmse"] = info["levels"][-1]["inlier_rmse"]
     return T, info
+
+
+def _within_reach(src, tgt, T: np.ndarray, reach: float):
+    """The points of ``src`` (query frame) that T (4, 4) puts within ``reach`` metres of the
+    axis-aligned bounding box of ``tgt`` (reference frame): every point ICP could pair under T."""
+    pts = np.asarray(src.points)
+    moved = pts @ T[:3, :3].T + T[:3, 3]
+    box = np.asarray(tgt.points)
+    lo, hi = box.min(0) - reach, box.max(0) + reach
+    keep = np.flatnonzero(np.all((moved >= lo) & (moved <= hi), axis=1))
+    return src if len(keep) == len(pts) else src.select_by_index(keep)
+
+
+def _icp(method: str, src, tgt, max_dist: float, T: np.ndarray, kernel, criteria):
+    """One Open3D ICP run of ``method`` from T (src = query, tgt = reference)."""
+    from regtool._o3d import o3d
+
+    reg = o3d.pipelines.registration
+    estimation = _estimation(method, kernel)
+    if method == "colored_icp":
+        return reg.registration_colored_icp(src, tgt, max_dist, T, estimation, criteria)
+    if method == "gicp":
+        return reg.registration_generalized_icp(src, tgt, max_dist, T, estimation, criteria)
+    return reg.registration_icp(src, tgt, max_dist, T, estimation, criteria)
 
 
 def _verified(query_view, ref_view, T_init: np.ndarray, T_refined: np.ndarray, info: dict) -> tuple[np.ndarray, dict]:
