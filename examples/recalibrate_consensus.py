@@ -75,7 +75,8 @@ def main(argv=None) -> int:
     new = fit_isotonic(scores, successes).compact()
     for name, cal in (("before", old), ("after", new)):
         rel = reliability(np.asarray(cal(scores), float), successes)
-        print(f"tuning picks, calibration {name}: ECE {rel['ece']:.3f}" + (" (in-sample: fitted on these picks)" if name == "after" else ""))
+        note = " (in-sample: fitted on these picks)" if name == "after" else ""
+        print(f"tuning picks, calibration {name}: ECE {rel['ece']:.3f}{note}")
     print(f"AUROC of the consensus score on the tuning picks: {auroc(scores, successes):.3f} ({len(scores)} picks)")
     data["consensus"]["calibration"] = new.to_dict()
     data["consensus_calibrated_on"] = [str(f) for f in a.data]

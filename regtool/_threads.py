@@ -1,4 +1,5 @@
-"""Thread budgets: torch's intra-op threads during regtool's inference, and pool workers.
+"""Thread budgets: torch's intra-op threads during regtool's inference, Open3D's during ICP, and
+pool workers.
 
 On a CPU that other processes keep busy, torch's OpenMP threads stall at their barriers: the
 EfficientNet-Lite0 backbone took 4.2 s per batch of two crops with 2 threads and 0.07-0.11 s

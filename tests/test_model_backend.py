@@ -298,9 +298,9 @@ def test_refine_candidates_refines_the_best_distinct_candidates_and_keeps_what_t
     assert info["indices"] == [0, 2]
     np.testing.assert_array_equal(new_Ts[1], beside)
     assert info["kept"][0] and new_scores["verifier"][0] >= scores["verifier"][0]
-    rot_before = np.degrees(np.arccos(np.clip((np.trace(near[:3, :3].T @ T_true[:3, :3]) - 1) / 2, -1, 1)))
-    rot_after = np.degrees(np.arccos(np.clip((np.trace(new_Ts[0][:3, :3].T @ T_true[:3, :3]) - 1) / 2, -1, 1)))
-    assert rot_after < 0.5 * rot_before
+    from regtool.geometry.se3 import rotation_error_deg
+
+    assert rotation_error_deg(new_Ts[0][:3, :3], T_true[:3, :3]) < 0.5 * rotation_error_deg(near[:3, :3], T_true[:3, :3])
     if not info["kept"][1]:
         np.testing.assert_array_equal(new_Ts[2], wrong)
         assert new_scores["total"][2] == total_in[2]

@@ -155,6 +155,16 @@ def test_query_points_out_of_icp_reach_change_nothing_and_refinement_is_reproduc
     assert len(kept) == inside.sum() and np.all((kept >= lo) & (kept <= hi)) and len(kept) <= len(pts)
 
 
+def test_open3d_threads_sets_the_limit_inside_and_restores_it():
+    from regtool._o3d import o3d
+    from regtool._threads import open3d_threads
+
+    before = o3d.utility.get_max_threads()
+    with open3d_threads(1):
+        assert o3d.utility.get_max_threads() == 1
+    assert o3d.utility.get_max_threads() == before
+
+
 def test_register_refine_option_improves_a_coarse_backend():
     rng = np.random.default_rng(5)
     mesh = asymmetric_mesh()

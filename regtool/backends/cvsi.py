@@ -263,12 +263,14 @@ class CVSIRegistrar:
         its selection score is at least the candidate's, as ``RefineOptions.verify`` decides for
         one pose. Ts (K, 4, 4), scores {name: (K,)} -> (new Ts, new scores: copies, the inputs
         are left as they were; info {indices, kept: per candidate refined coarsely, fine_kept})."""
+        from regtool.geometry.se3 import rotation_error_deg
+
         extent = float(ref_enc.view.extent)
         chosen = []
         for i in np.argsort(-scores["total"], kind="stable"):
             if len(chosen) == top:
                 break
-            if all(_pose_distance_deg(Ts[i], Ts[j]) > REFINE_DISTINCT_DEG
+            if all(rotation_error_deg(Ts[i][:3, :3], Ts[j][:3, :3]) > REFINE_DISTINCT_DEG
                    or np.linalg.norm(Ts[i][:3, 3] - Ts[j][:3, 3]) > REFINE_DISTINCT_REL * extent for j in chosen):
                 chosen.append(int(i))
         Ts, scores = Ts.copy(), {k: np.array(v, copy=True) for k, v in scores.items()}
@@ -391,12 +393,6 @@ class CVSIRegistrar:
                     info={**o.info, "verification": terms, "backend_confidence": float(np.clip(o.confidence, 0, 1)),
                           "fitness_threshold": float(thr), "ref_extent": float(ref_enc.view.extent)}))
         return results
-
-
-def _pose_distance_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
-    """Angle of the rotation between two (4, 4) poses, degrees."""
-    cos = (np.trace(T_a[:3, :3].T @ T_b[:3, :3]) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
 def _pose(T: torch.Tensor) -> np.ndarray:

@@ -12,6 +12,9 @@ the extent: the coarse basin of plain Open3D's 1-voxel ICP) and a fine one at 2%
 normals over 8% of the extent (2 coarse voxels). Levels at the same voxel share their clouds.
 By default the refined pose is kept only if the pose verifier scores it at least as high as the
 initial pose (``RefineOptions.verify``).
+Query points beyond a level's reach of the reference's bounding box are left out of that level
+(REFINE_REACH_SLACK_REL), and Open3D's ICP runs on one thread, so the same call gives the same
+bits (ICP_THREADS). ``refine_poses`` refines several initial poses of one pair on shared clouds.
 From the same fpfh_ransac poses this is level with or above plain Open3D point-to-plane ICP
 (1 voxel, 4% of the bounding-box diagonal) and the earlier 2% / 1.5% / 1% levels with 5%
 normals, at about a third of the earlier time.
