@@ -39,8 +39,9 @@ MIN_REFINE_POINTS = 10
 REFINE_NORMAL_RADIUS_REL = 0.08
 # ICP pairs a query point only within the level's max distance of the reference; query points
 # farther than that plus this slack (x the reference extent, for the pose's motion during one
-# level) from the reference's bounding box are left out of the level. Loose masks and clutter
-# make the query cloud several times the object: on the challenging pairs this is most of its points.
+# level) from the reference's bounding box are left out of the level (its fitness is then the
+# fraction of the points within reach). Loose masks and clutter can make the query cloud several
+# times the object (62k query points against 13k reference points on one challenging pair).
 REFINE_REACH_SLACK_REL = 0.1
 # Open3D threads of the ICP runs. With more, Open3D's parallel sums add in a varying order and the
 # same call returns poses that differ in the last bits (up to 2e-9 measured), so the same seed
