@@ -10,10 +10,11 @@ such view its own cache (``regtool.preprocess.view_cache``, the one ``view_cache
 crops, backbone maps and the verifier's images) keyed by (what, the options it depends on) ->
 value: voxelised clouds with normals and FPFH (fpfh_ransac, fpfh_fgr, vfm_fpfh), backbone
 features at the reference's points (vfm_fpfh), the PPF model's hash table (ppf, ppf_icp), the
-CVSI model's reference encoding (cvsi). Each backend asks for its reference-side state with ``reference_cached(ref_view, key,
-build)``: on a view that belongs to a Reference it is built on first use and reused, bit for
-bit; on any other view it is built each call. ``register(query, observation)`` itself wraps the
-observation in a fresh Reference, so both paths run the same code and give the same result.
+CVSI model's reference encoding (cvsi). Each backend asks for its reference-side state with
+``reference_cached(ref_view, key, build)``: on a view that belongs to a Reference it is built on
+first use and reused, bit for bit; on any other view it is built each call. ``register(query,
+observation)`` itself wraps the observation in a fresh Reference, so both paths run the same
+code and give the same result.
 
 Cached values are shared between queries: backends treat them as read-only (``register``
 returns copies of the point arrays). The cache is thread-safe (pool members of ``cvsi`` run
