@@ -1,13 +1,14 @@
-"""How cvsi's early stop (``stop_above``) would change accuracy: one run with the pool always on.
+"""How cvsi's early stop (``stop_above``) would change accuracy: per pair, the learned-only
+selection and the selection with the pool always on.
 
     python examples/stop_above_study.py --protocols view-pairs,challenging --pairs 20 --seed 0
 
-Per pair: the best learned candidate's calibrated probability (``info["p_learned"]``), the
-returned pose's errors and the errors of the best learned candidate alone (``T_learned`` when
-a pool pose won, else the returned pose). With threshold s the pool runs only when
-p_learned < s, so the pose would be the learned one where p_learned >= s: the script prints
-(AR_MSSD + AR_MSPD) / 2 and the pool's share of pairs for several s, from the ground truth
-after register returns.
+With ``stop_above`` s, cvsi first selects among the model's own (refined) candidates and runs
+the pool only when that pick's calibrated probability given its rivals (the learned-only
+``res.info["backend_confidence"]``) is below s; otherwise it returns that pick. So per pair the
+pose under s is the learned-only one where its probability is >= s and the always-pooled one
+elsewhere: the script prints (AR_MSSD + AR_MSPD) / 2 and the pool's share of pairs for several
+s, from the ground truth after register returns.
 """
 from __future__ import annotations
 
@@ -43,18 +44,18 @@ def main(argv=None) -> int:
         pairs = generate_pairs(protocol, args.pairs, seed=args.seed)
         rows = []
         for pair in pairs:
-            res = regtool.register(pair.query, pair.ref, stop_above=None)
-            T_learned = np.asarray(res.info.get("T_learned", res.transformation))
+            pooled = regtool.register(pair.query, pair.ref, stop_above=None)
+            learned = regtool.register(pair.query, pair.ref, pool=None)
             err = lambda T: pose_errors(invert_transform(T) @ pair.T_ref_m2c, pair)   # noqa: E731
-            rows.append({"p_learned": res.info.get("p_learned"), "selected": res.info.get("selected"),
-                         "final": err(res.transformation), "learned": err(T_learned)})
+            rows.append({"p_learned": learned.info["backend_confidence"], "selected": pooled.info.get("selected"),
+                         "final": err(pooled.transformation), "learned": err(learned.transformation)})
             print(protocol, len(rows), rows[-1]["p_learned"], rows[-1]["selected"], file=sys.stderr)
         out[protocol] = rows
         print(f"\n{protocol}, {len(pairs)} pairs (seed {args.seed}): pool always on -> "
               f"{ar([r['final'] for r in rows], pairs):.3f}; learned only -> {ar([r['learned'] for r in rows], pairs):.3f}")
         print("| stop_above | (AR_MSSD+AR_MSPD)/2 | pairs running the pool |\n|---|---|---|")
         for s in map(float, args.thresholds.split(",")):
-            stop = [r["p_learned"] is not None and r["p_learned"] >= s for r in rows]
+            stop = [r["p_learned"] >= s for r in rows]
             errs = [r["learned"] if st else r["final"] for r, st in zip(rows, stop)]
             print(f"| {s:g} | {ar(errs, pairs):.3f} | {len(rows) - sum(stop)}/{len(rows)} |")
     if args.json:

@@ -173,6 +173,23 @@ def test_auto_runs_the_fallback_only_when_the_verified_probability_is_low(coarse
     assert res.info["chosen"] == ("cvsi" if best.startswith("learned_") else best)
 
 
+def test_an_early_stop_that_runs_the_pool_returns_the_always_pooled_selection(coarse_weights, box_pair, tmp_path):
+    """Probability 0.3 for every pose: stop_above 0.5 runs the pool after the learned-only
+    selection, and the result is that of stop_above=None, where the pool always runs."""
+    cal = _write_verifier(tmp_path / "verifier.json", (0.3, 0.3))
+    late = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, verifier=cal,
+                            stop_above=0.5)
+    always = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, verifier=cal,
+                              stop_above=None)
+    assert late.info["pool_run"] and late.info["p_learned"] == pytest.approx(0.3)
+    np.testing.assert_array_equal(late.transformation, always.transformation)
+    assert late.info["selection_candidates"] == always.info["selection_candidates"]
+    assert late.info["selection_scores"] == always.info["selection_scores"]
+    stopped = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, verifier=cal,
+                               stop_above=0.3)
+    assert not stopped.info["pool_run"] and "ppf" not in stopped.info["selection_candidates"]
+
+
 def test_auto_keeps_the_pose_the_verifier_ranks_first(coarse_weights, box_pair, tmp_path):
     from regtool.preprocess import prepare_pair
     from regtool.verify import Verifier, score_poses
@@ -265,7 +282,7 @@ def _true_matches(registrar, q, ref_enc, T_true):
 
 
 def test_refine_candidates_refines_the_best_distinct_candidates_and_keeps_what_the_verifier_prefers(
-        coarse_weights, box_pair):
+        coarse_weights, box_pair, monkeypatch):
     """Candidates: a 6 degree near miss, a pose 2 degrees from it (not distinct: skipped), a wrong
     pose. With top=2 the near miss and the wrong pose are refined; the near miss's refined pose
     replaces it (closer to the truth, scored higher), and no refined pose scored lower is kept."""
@@ -304,6 +321,16 @@ def test_refine_candidates_refines_the_best_distinct_candidates_and_keeps_what_t
     if not info["kept"][1]:
         np.testing.assert_array_equal(new_Ts[2], wrong)
         assert new_scores["total"][2] == total_in[2]
+    # with a cache, a second call refines nothing again and returns the same
+    import regtool.refine
+
+    cache, calls, real = {}, [], regtool.refine.refine_poses
+    registrar.refine_candidates(Ts, scores, 2, q, ref_enc, pts_q, matches, cache)
+    monkeypatch.setattr(regtool.refine, "refine_poses", lambda *a, **k: calls.append(1) or real(*a, **k))
+    again_Ts, again_scores, again = registrar.refine_candidates(Ts, scores, 2, q, ref_enc, pts_q, matches, cache)
+    assert calls == [] and again == info
+    np.testing.assert_array_equal(again_Ts, new_Ts)
+    assert all(np.array_equal(again_scores[k], new_scores[k]) for k in new_scores)
 
 
 def test_refine_top_returns_the_refined_selection_pick(coarse_weights, box_pair):

@@ -79,8 +79,8 @@ def test_register_many_equals_one_register_per_query_in_order(pairs):
 def test_cvsi_reuses_the_reference_encoding_and_reports_no_reference_stages(pairs):
     pair = pairs[1]
     ref = regtool.prepare_reference(pair.ref)
-    first = regtool.register(pair.query, ref)
-    second = regtool.register(pair.query, ref)
+    first = regtool.register(pair.query, ref, stop_above=None)   # the pool always runs
+    second = regtool.register(pair.query, ref, stop_above=None)
     _same_result(first, second)
     keys = [k[1][0] for k in ref.cache_keys()]
     assert keys.count("cvsi_encoding") == 1 and "ppf_model" in keys and "vfm_features" in keys
@@ -89,8 +89,8 @@ def test_cvsi_reuses_the_reference_encoding_and_reports_no_reference_stages(pair
 
 def test_cvsi_pool_threads_and_workers_do_not_change_the_result(pairs):
     pair = pairs[0]
-    one = regtool.register(pair.query, pair.ref, workers=1)
-    two = regtool.register(pair.query, pair.ref, workers=2)
+    one = regtool.register(pair.query, pair.ref, workers=1, stop_above=None)
+    two = regtool.register(pair.query, pair.ref, workers=2, stop_above=None)
     _same_result(one, two)
     assert one.info["pool_run"] and set(one.info["selection_candidates"]) >= {"vfm_fpfh", "ppf"}
 

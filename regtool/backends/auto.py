@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from regtool.backends.cvsi import STOP_ABOVE
 from regtool.backends.registry import Backend, BackendOutput, get_backend, register_backend
 from regtool.errors import InputError
 
@@ -29,7 +30,7 @@ class AutoBackend(Backend):
     class Options:
         weights: str | None = None          # cvsi checkpoint; None: the shipped one
         calibration: str | None = None      # verifier JSON (scorers + calibration); None: the shipped one
-        fallback_below: float = 0.5         # calibrated probability under which the fallback runs too
+        fallback_below: float = STOP_ABOVE  # calibrated probability under which the fallback runs too
         fallback: str | list = ("vfm_fpfh", "ppf")   # training-free backend(s) run below it
         device: str = "cpu"
 

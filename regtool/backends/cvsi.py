@@ -43,9 +43,10 @@ REFINE_DISTINCT_DEG = 5.0       # candidates refined by ``refine_top`` differ fr
 REFINE_DISTINCT_REL = 0.05      # than this rotation, or this translation x the reference extent
 CANDIDATE_REFINE_LEVELS = ((0.04, 0.08), (0.04, 0.04))   # the candidates' ICP: regtool.refine's coarse levels,
 PICK_REFINE_LEVELS = ((0.02, 0.02),)                     # then its fine level on the pick alone
-STOP_ABOVE = 0.6                # default stop_above: on 20 view-pairs + 20 challenging pairs (seed 0,
-                                # examples/stop_above_study.py) the pool was skipped on 7 + 1 of them
-                                # for (AR_MSSD+AR_MSPD)/2 0.772 -> 0.767 and 0.550 -> 0.550
+STOP_ABOVE = 0.75               # default stop_above: the pool is skipped where the learned-only (refined)
+                                # pick's calibrated probability is >= this; over the 430 validation pairs of
+                                # the model card the pool then ran on 67% of them, for (AR_MSSD+AR_MSPD)/2
+                                # 67.0 -> 67.0 (0.7: 66.7; 0.8: 67.0 with the pool on 84%)
 
 
 def resolve_weights(weights) -> Path:
@@ -193,29 +194,30 @@ class CVSIRegistrar:
         stage_t["inputs"] = t_inputs / B + ref_enc.timings.get("inputs_ref", 0.0) / B
         stage_t["encode_ref"] = ref_enc.timings.get("encode_ref", 0.0) / B
         return {"out": out, "batch": batch, "views": query_views, "inputs": list(q_inputs), "ref_enc": ref_enc,
-                "stage_timings": stage_t, "learned_scores": {}}
+                "stage_timings": stage_t, "learned_scores": {}, "refined": {}}
 
     def select(self, state: dict, b: int, pool: dict | None = None, refine: bool = True) -> BackendOutput:
         """Query b of a ``forward_many`` state -> its BackendOutput, selected among its learned
         candidates and the ``pool`` {name: BackendOutput}, the best ``refine_top`` of them refined
-        first unless ``refine`` is False; the learned candidates' scores are computed once per
-        state (a second call with a pool scores only the pool's poses)."""
+        first unless ``refine`` is False; the learned candidates' scores, and each refinement, are
+        computed once per state (a second call with a pool scores and refines only new poses)."""
         t0 = perf_counter()
         output = self._select(b, state["out"], state["batch"], state["views"][b], state["inputs"][b],
                               state["ref_enc"], pool or {}, state["learned_scores"],
-                              self.refine_top if refine else 0)
+                              self.refine_top if refine else 0, state["refined"].setdefault(b, {}))
         output.timings = {**state["stage_timings"], **output.timings, "select": perf_counter() - t0}
         return output
 
     def _select(self, b, out, batch, view, inp, ref_enc, pool: dict, learned_cache: dict | None = None,
-                refine_top: int = 0) -> BackendOutput:
+                refine_top: int = 0, refined_cache: dict | None = None) -> BackendOutput:
         """Query b's output: the best by ``selection_scores`` of its learned candidates and the
         ``pool`` backends' outputs (the first of equal maxima; no scoring for a single candidate).
         Every score is a function of its own pose alone, so the learned and the pool poses are
         scored apart (the learned ones once per query, kept in ``learned_cache[b]``). The
         confidence is the verifier's probability of the pick given its rivals (info["consensus"],
         ``regtool.verify.consensus``). With ``refine_top``, ``refine_candidates`` first replaces
-        the best candidates by their refined poses where the verifier rates those higher."""
+        the best candidates by their refined poses where the verifier rates those higher
+        (``refined_cache``: refinements of earlier calls, see refine_candidates)."""
         from regtool.verify import Verifier
         from regtool.verify.consensus import consensus_terms
 
@@ -237,7 +239,7 @@ class CVSIRegistrar:
         if refine_top:
             t0 = perf_counter()
             Ts, scores, refine_info = self.refine_candidates(Ts, scores, refine_top, view, ref_enc,
-                                                             batch["pts_c_q"][b:b + 1], matches)
+                                                             batch["pts_c_q"][b:b + 1], matches, refined_cache)
             t_refine = perf_counter() - t0
         pick = int(np.argmax(scores["total"]))
         output = self._output(b, out, view, inp, ref_enc, int(np.argmax(scores["total"][:len(learned)])))
@@ -254,7 +256,8 @@ class CVSIRegistrar:
         return output
 
     def refine_candidates(self, Ts: np.ndarray, scores: dict, top: int, view, ref_enc: ReferenceEncoding,
-                          pts_c_q: torch.Tensor, matches: dict) -> tuple[np.ndarray, dict, dict]:
+                          pts_c_q: torch.Tensor, matches: dict, cache: dict | None = None
+                          ) -> tuple[np.ndarray, dict, dict]:
         """Point-to-plane ICP (``regtool.refine``) of the best candidates, in two steps: the
         ``top`` best by scores["total"] that differ from every better one by more than
         REFINE_DISTINCT_DEG or REFINE_DISTINCT_REL x the reference extent, at ICP's coarse levels
@@ -262,7 +265,9 @@ class CVSIRegistrar:
         (PICK_REFINE_LEVELS). A refined pose replaces its candidate (pose and every score) where
         its selection score is at least the candidate's, as ``RefineOptions.verify`` decides for
         one pose. Ts (K, 4, 4), scores {name: (K,)} -> (new Ts, new scores: copies, the inputs
-        are left as they were; info {indices, kept: per candidate refined coarsely, fine_kept})."""
+        are left as they were; info {indices, kept: per candidate refined coarsely, fine_kept}).
+        ``cache``: a dict kept between calls on one query's candidates: a pose refined at the same
+        levels before is not refined again (ICP and the scores are functions of the pose alone)."""
         from regtool.geometry.se3 import rotation_error_deg
 
         extent = float(ref_enc.view.extent)
@@ -274,25 +279,37 @@ class CVSIRegistrar:
                    or np.linalg.norm(Ts[i][:3, 3] - Ts[j][:3, 3]) > REFINE_DISTINCT_REL * extent for j in chosen):
                 chosen.append(int(i))
         Ts, scores = Ts.copy(), {k: np.array(v, copy=True) for k, v in scores.items()}
-        kept = self._replace_if_better(Ts, scores, chosen, CANDIDATE_REFINE_LEVELS, view, ref_enc, pts_c_q, matches)
+        cache = {} if cache is None else cache
+        kept = self._replace_if_better(Ts, scores, chosen, CANDIDATE_REFINE_LEVELS, view, ref_enc, pts_c_q, matches,
+                                       cache)
         best = int(np.argmax(scores["total"]))
-        fine_kept = self._replace_if_better(Ts, scores, [best], PICK_REFINE_LEVELS, view, ref_enc, pts_c_q, matches)
+        fine_kept = self._replace_if_better(Ts, scores, [best], PICK_REFINE_LEVELS, view, ref_enc, pts_c_q, matches,
+                                            cache)
         return Ts, scores, {"indices": chosen, "kept": kept, "fine_kept": fine_kept[0]}
 
-    def _replace_if_better(self, Ts, scores, indices, levels, view, ref_enc, pts_c_q, matches) -> list:
+    def _replace_if_better(self, Ts, scores, indices, levels, view, ref_enc, pts_c_q, matches, cache: dict) -> list:
         """In place: each candidate of ``indices`` refined at ``levels`` replaces Ts[i] and its
-        scores where its total is >= the candidate's -> per index, whether it did."""
+        scores where its total is >= the candidate's -> per index, whether it did. ``cache``
+        {(levels, pose bytes): (refined pose, its scores)} is read and filled."""
         from regtool.refine import refine_poses
 
-        refined, _ = refine_poses(view, ref_enc.view, Ts[indices], "point_to_plane", verify=False, levels=levels)
-        new = self.selection_scores(refined, view, ref_enc, pts_c_q, matches)
-        kept = new["total"] >= scores["total"][indices]
-        for n, i in enumerate(indices):
-            if kept[n]:
-                Ts[i] = refined[n]
+        keys = [(levels, Ts[i].tobytes()) for i in indices]
+        todo = [n for n, key in enumerate(keys) if key not in cache]
+        if todo:
+            poses = Ts[[indices[n] for n in todo]]
+            refined, _ = refine_poses(view, ref_enc.view, poses, "point_to_plane", verify=False, levels=levels)
+            new = self.selection_scores(refined, view, ref_enc, pts_c_q, matches)
+            for m, n in enumerate(todo):
+                cache[keys[n]] = (refined[m], {k: v[m] for k, v in new.items()})
+        kept = []
+        for key, i in zip(keys, indices):
+            pose, new = cache[key]
+            kept.append(bool(new["total"] >= scores["total"][i]))
+            if kept[-1]:
+                Ts[i] = pose
                 for k in scores:
-                    scores[k][i] = new[k][n]
-        return [bool(x) for x in kept]
+                    scores[k][i] = new[k]
+        return kept
 
     def _refine_single(self, output: BackendOutput, view, ref_enc: ReferenceEncoding) -> BackendOutput:
         """The one candidate's verifier-checked point-to-plane refinement (``regtool.refine``)."""
@@ -419,8 +436,8 @@ class CVSIBackend(Backend):
                                        # distance), x the reference extent
         score: float | None = None     # the same in metres (wins over score_rel; regtool.scales)
         verifier: str | None = None    # verifier JSON; None: the shipped regtool/weights/verifier.json
-        stop_above: float | None = STOP_ABOVE   # the pool runs only when the best learned candidate's
-                                       # calibrated probability is below this (None: always)
+        stop_above: float | None = STOP_ABOVE   # the pool runs only when the learned candidates' own
+                                       # (refined) pick's calibrated probability is below this (None: always)
         workers: int | None = None     # pool members run on this many threads (None: the cores, at most the pool)
         num_threads: int | None = 1    # torch intra-op threads (None: torch's own; regtool._threads)
         refine_top: int = REFINE_TOP   # best distinct candidates given a verifier-checked point-to-plane
@@ -468,9 +485,9 @@ class CVSIBackend(Backend):
         return reference_cached(ref, key, build), bool(built)
 
     def estimate(self, query, ref, seed: int) -> BackendOutput:
-        """The model's candidates; when the best one's calibrated probability is below
-        ``stop_above`` (or it is None), the pool members too (concurrently, ``workers``
-        threads); the verifier's selection over all of them."""
+        """The model's candidates; the pool members too (concurrently, ``workers`` threads) when
+        ``stop_above`` is None, or else when the learned candidates' own (refined) pick has a
+        calibrated probability below it; the verifier's selection over all of them."""
         from concurrent.futures import ThreadPoolExecutor
 
         from regtool._threads import available_cores, torch_threads
@@ -485,8 +502,8 @@ class CVSIBackend(Backend):
             early = opts.stop_above is not None and self.pool_backends
             futures = {} if early else self._start_pool(executor, query, ref, seed)
             state = self.registrar.forward_many([query], ref_enc, seed)
-            out = self.registrar.select(state, 0, refine=False) if early else None
-            p_learned = _selected_probability(out)
+            out = self.registrar.select(state, 0) if early else None
+            p_learned = _pick_probability(out)
             stopped = early and p_learned is not None and p_learned >= opts.stop_above
             if early and not stopped:
                 futures = self._start_pool(executor, query, ref, seed)
@@ -494,10 +511,13 @@ class CVSIBackend(Backend):
             pool, pool_t = self._collect_pool(futures)
             t_pool = perf_counter() - t1
             if not stopped:
-                out = self.registrar.select(state, 0, pool)
-                p_learned = _selected_probability(out, learned_only=True)
-            elif self.registrar.refine_top:
-                out = self.registrar.select(state, 0)
+                learned, out = out, self.registrar.select(state, 0, pool)
+                if learned is None:
+                    p_learned = _best_learned_probability(out)
+                else:   # the learned-only selection ran first: its time is this pair's too
+                    for stage in ("select", "refine_candidates"):
+                        if stage in learned.timings:
+                            out.timings[stage] = out.timings.get(stage, 0.0) + learned.timings[stage]
         if self.pool_backends:
             out.timings.update(pool=t_pool, **pool_t)
             out.info.update(pool_run=not stopped, p_learned=p_learned)
@@ -530,14 +550,21 @@ class CVSIBackend(Backend):
         return pool, timings
 
 
-def _selected_probability(output, learned_only: bool = False) -> float | None:
-    """The verifier's calibrated probability of the selected candidate (``learned_only``: of
-    the best learned one), None when there was no selection (a single candidate) or no output."""
-    if output is None or "selection_scores" not in output.info:
+def _pick_probability(output) -> float | None:
+    """The calibrated probability of a selection's pick given its rivals (``output.confidence``
+    of CVSIRegistrar._select), None when there was no selection (a single candidate)."""
+    if output is None or "consensus" not in output.info:
+        return None
+    return float(output.confidence)
+
+
+def _best_learned_probability(output) -> float | None:
+    """The verifier's calibrated probability of the best learned candidate in a selection (no
+    consensus), None when there was no selection (a single candidate)."""
+    if "selection_scores" not in output.info:
         return None
     scores = output.info["selection_scores"]
-    n = sum(name.startswith("learned_") for name in output.info["selection_candidates"]) if learned_only \
-        else len(scores["total"])
+    n = sum(name.startswith("learned_") for name in output.info["selection_candidates"])
     return float(scores["probability"][int(np.argmax(scores["total"][:n]))])
 
 
