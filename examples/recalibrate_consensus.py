@@ -4,15 +4,19 @@
     python examples/recalibrate_consensus.py --data reports/val/data/mild reports/val/data/tune_ch \
         [--verifier regtool/weights/verifier.json] [--out regtool/weights/verifier.json]
 
-For every pair of the TUNING folders (validation objects, never the reported pairs), the default
-``cvsi`` (pool vfm_fpfh + ppf) and the learned-only one (``pool=None``) register the query; each
-returned pose gives one (consensus score, success = MSSD < 0.1 d) example, the score computed as
+For every pair of the TUNING folders (validation objects, never the reported pairs), ``cvsi``
+with its pool always on (``stop_above=None``) and the learned-only one (``pool=None``) register
+the query: the two kinds of pose the default returns (its early stop returns the learned-only
+pick when that pick's calibrated probability is high enough, else the pooled one). Each returned
+pose gives one (consensus score, success = MSSD < 0.1 d) example, the score computed as
 ``res.confidence`` computes it (``Verifier.consensus_score`` of the pick's confidence score and
-consensus terms). The isotonic map of score to success is fitted on those examples and replaces
-the verifier's consensus calibration; the scorers, the selection and the other calibration stay
-as they were (so no pose changes, only ``res.confidence``). Needed whenever what cvsi returns
-changes, as when its candidates began to be refined before the pick (``refine_top``): the map
-fitted on unrefined picks under-stated the refined picks' success.
+consensus terms). The centred isotonic map of score to success (``fit_isotonic(centred=True)``:
+it keeps the order of distinct scores, where the plain map gives a whole block one probability)
+is fitted on those examples and replaces the verifier's consensus calibration; the scorers, the
+selection and the other calibration stay as they were. No candidate's pose changes, but
+``res.confidence`` does, and with it where the default's early stop skips the pool. Needed
+whenever what cvsi returns changes, as when its candidates began to be refined before the pick
+(``refine_top``): the map fitted on unrefined picks under-stated the refined picks' success.
 """
 from __future__ import annotations
 
@@ -65,14 +69,14 @@ def main(argv=None) -> int:
     scores, successes = [], []
     for folder in a.data:
         pairs = load_pairs(folder)
-        for options in ({}, {"pool": None}):
+        for options in ({"stop_above": None}, {"pool": None}):
             s, ok = pick_examples(pairs, options, a.verifier)
             scores += s
             successes += ok
-            print(f"{folder} {options or 'default'}: {len(s)} picks, {int(np.sum(ok))} right")
+            print(f"{folder} {options}: {len(s)} picks, {int(np.sum(ok))} right")
     scores, successes = np.array(scores), np.array(successes, bool)
     old = Verifier.load(a.verifier).consensus_calibration
-    new = fit_isotonic(scores, successes).compact()
+    new = fit_isotonic(scores, successes, centred=True)
     for name, cal in (("before", old), ("after", new)):
         rel = reliability(np.asarray(cal(scores), float), successes)
         note = " (in-sample: fitted on these picks)" if name == "after" else ""
@@ -80,7 +84,7 @@ def main(argv=None) -> int:
     print(f"AUROC of the consensus score on the tuning picks: {auroc(scores, successes):.3f} ({len(scores)} picks)")
     data["consensus"]["calibration"] = new.to_dict()
     data["consensus_calibrated_on"] = [str(f) for f in a.data]
-    data["consensus_calibration_picks"] = "cvsi default and pool=None, refine_top as shipped"
+    data["consensus_calibration_picks"] = "cvsi stop_above=None and pool=None, refine_top as shipped; centred isotonic"
     a.out.write_text(json.dumps(data, indent=1))
     print(f"wrote {a.out}")
     return 0

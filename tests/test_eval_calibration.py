@@ -24,6 +24,25 @@ def test_isotonic_fit_is_monotone_and_matches_empirical_rates():
     assert abs(cal(0.25) - 0.25) < 0.1 and abs(cal(0.75) - 0.75) < 0.1
 
 
+def test_centred_isotonic_passes_through_block_centres_and_keeps_the_ranking():
+    """Scores 0, 1, 2, 3 with successes 0, 1, 0, 1: PAV pools (1, 0) into one block at 0.5, so the
+    plain map gives scores 1 and 2 the same 0.5; the centred map goes through (0, 0), (1.5, 0.5)
+    and (3, 1), hence 1/3 and 2/3 there, and it is constant beyond the outer centres."""
+    plain = fit_isotonic([0, 1, 2, 3], [0, 1, 0, 1])
+    assert plain(1.0) == plain(2.0) == 0.5
+    centred = fit_isotonic([3, 2, 1, 0], [1, 0, 1, 0], centred=True)   # the input order does not matter
+    np.testing.assert_allclose(centred.x, [0, 1.5, 3])
+    np.testing.assert_allclose(centred.y, [0, 0.5, 1])
+    np.testing.assert_allclose([centred(v) for v in (-1.0, 1.0, 2.0, 4.0)], [0, 1 / 3, 2 / 3, 1])
+    rng = np.random.default_rng(1)
+    conf = rng.uniform(size=500)
+    success = rng.uniform(size=500) < conf
+    grid = np.linspace(0.1, 0.9, 200)
+    mapped = fit_isotonic(conf, success, centred=True)(grid)
+    assert np.all(np.diff(mapped) >= -1e-12)
+    assert len(np.unique(mapped)) > len(np.unique(fit_isotonic(conf, success)(grid)))
+
+
 def test_calibration_round_trips_through_json(tmp_path):
     cal = fit_isotonic([0.1, 0.2, 0.9, 0.95], [0, 1, 1, 1])
     path = cal.save(tmp_path / "cal.json")

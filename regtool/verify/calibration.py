@@ -73,8 +73,14 @@ def pool_adjacent_violators(values: np.ndarray, weights: np.ndarray) -> np.ndarr
     return np.concatenate([np.full(c, m) for m, _, c in blocks])
 
 
-def fit_isotonic(confidences, successes) -> IsotonicCalibration:
-    """confidences (N,) raw scores, successes (N,) bool -> IsotonicCalibration (needs N >= 2)."""
+def fit_isotonic(confidences, successes, centred: bool = False) -> IsotonicCalibration:
+    """confidences (N,) raw scores, successes (N,) bool -> IsotonicCalibration (needs N >= 2).
+
+    The plain fit is constant over each block of pooled scores, so every pose in a block gets
+    the same probability and their ranking is lost. ``centred`` (centred isotonic regression)
+    instead puts one point at each block's mean score with the block's success rate: the map is
+    then strictly increasing from the lowest block's centre to the highest's, constant only
+    beyond them."""
     c = np.asarray(confidences, dtype=np.float64).reshape(-1)
     s = np.asarray(successes, dtype=np.float64).reshape(-1)
     if len(c) != len(s) or len(c) < 2:
@@ -87,6 +93,10 @@ def fit_isotonic(confidences, successes) -> IsotonicCalibration:
     xs, inverse, counts = np.unique(c, return_inverse=True, return_counts=True)
     means = np.bincount(inverse, weights=s) / counts
     fitted = pool_adjacent_violators(means, counts.astype(float))
+    if centred:
+        starts = np.r_[0, np.flatnonzero(np.diff(fitted) != 0) + 1]
+        centres = np.add.reduceat(xs * counts, starts) / np.add.reduceat(counts, starts)
+        return IsotonicCalibration(centres, np.clip(fitted[starts], 0.0, 1.0), n_pairs=len(c))
     return IsotonicCalibration(xs, np.clip(fitted, 0.0, 1.0), n_pairs=len(c))
 
 
