@@ -2,12 +2,14 @@
 training-free fallback backends.
 
 Algorithm: ``cvsi`` with its early stop (``stop_above``): the model's candidates are selected by
-the render-and-compare verifier (``regtool.verify``); when the calibrated probability that the
-selected learned pose is right (MSSD < 0.1 x diameter) is below ``fallback_below``, the
-``fallback`` backends (default ``vfm_fpfh`` and ``ppf``, cvsi's pool) run too and the verifier's
-selection score picks among the learned candidates and their poses. It is the default ``cvsi``
-with its own threshold and fallback list, kept as a method name of its own. The verifier and its
-calibration ship as ``regtool/weights/verifier.json`` (examples/calibrate_auto.py).
+the render-and-compare verifier (``regtool.verify``), the best of them refined first; when the
+calibrated probability that the selected learned pose is right (MSSD < 0.1 x diameter, given its
+rivals: its ``res.confidence``) is below ``fallback_below``, the ``fallback`` backends (default
+``vfm_fpfh`` and ``ppf``, cvsi's pool) run too and the verifier's selection score picks among the
+learned candidates and their poses. With its defaults it is the default ``cvsi`` (the same
+threshold, cvsi.STOP_ABOVE, and the same pool), kept as a method name of its own with its own
+option names. The verifier and its calibration ship as ``regtool/weights/verifier.json``
+(examples/calibrate_auto.py, examples/recalibrate_consensus.py).
 """
 from __future__ import annotations
 

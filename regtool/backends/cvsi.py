@@ -44,9 +44,10 @@ REFINE_DISTINCT_REL = 0.05      # than this rotation, or this translation x the 
 CANDIDATE_REFINE_LEVELS = ((0.04, 0.08), (0.04, 0.04))   # the candidates' ICP: regtool.refine's coarse levels,
 PICK_REFINE_LEVELS = ((0.02, 0.02),)                     # then its fine level on the pick alone
 STOP_ABOVE = 0.75               # default stop_above: the pool is skipped where the learned-only (refined)
-                                # pick's calibrated probability is >= this; over the 430 validation pairs of
-                                # the model card the pool then ran on 67% of them, for (AR_MSSD+AR_MSPD)/2
-                                # 67.0 -> 67.0 (0.7: 66.7; 0.8: 67.0 with the pool on 84%)
+                                # pick's calibrated probability is >= this; on the model card's 200 view +
+                                # 200 challenging validation pairs it was skipped on 56% / 5% of them, for
+                                # (AR_MSSD+AR_MSPD)/2 78.8 / 54.8 (pool always on: 77.8 / 54.8; 0.7: 78.3 /
+                                # 54.7; 0.8: 78.9 / 54.8)
 
 
 def resolve_weights(weights) -> Path:
