@@ -24,7 +24,8 @@ cvsi's selection and auto's fallback): writes regtool/weights/verifier.json.
    logistic regression of success on the pick's confidence score, mode mass, margin and source
    agreement, over cvsi's picks (pooled and learned-only) of the training-object pairs; kept when
    its AUROC on the tuning pairs' cvsi picks beats the pick's own confidence score, with its own
-   isotonic calibration on those picks.
+   centred isotonic calibration on those picks (examples/recalibrate_consensus.py refits that one
+   on what cvsi returns now, its candidates refined).
 """
 import argparse
 import json
@@ -204,7 +205,7 @@ def main():
     keep_consensus = summary["consensus"]["auroc_cvsi_picks"] > summary["consensus"]["auroc_cvsi_picks_own_confidence"]
     verifier = Verifier(selection, calibration, confidences[chosen_conf],
                         consensus if keep_consensus else None,
-                        fit_isotonic(consensus_tune, ok_tune).compact() if keep_consensus else None)
+                        fit_isotonic(consensus_tune, ok_tune, centred=True) if keep_consensus else None)
     out = {"success": "MSSD < 0.1 x diameter",
            **verifier.to_dict(),
            "chosen": {"selection": chosen_sel, "confidence": chosen_conf, "consensus": keep_consensus},
