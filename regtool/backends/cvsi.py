@@ -197,15 +197,15 @@ class CVSIRegistrar:
         return {"out": out, "batch": batch, "views": query_views, "inputs": list(q_inputs), "ref_enc": ref_enc,
                 "stage_timings": stage_t, "learned_scores": {}, "refined": {}}
 
-    def select(self, state: dict, b: int, pool: dict | None = None, refine: bool = True) -> BackendOutput:
+    def select(self, state: dict, b: int, pool: dict | None = None) -> BackendOutput:
         """Query b of a ``forward_many`` state -> its BackendOutput, selected among its learned
         candidates and the ``pool`` {name: BackendOutput}, the best ``refine_top`` of them refined
-        first unless ``refine`` is False; the learned candidates' scores, and each refinement, are
-        computed once per state (a second call with a pool scores and refines only new poses)."""
+        first; the learned candidates' scores, and each refinement, are computed once per state
+        (a second call with a pool scores and refines only new poses)."""
         t0 = perf_counter()
         output = self._select(b, state["out"], state["batch"], state["views"][b], state["inputs"][b],
-                              state["ref_enc"], pool or {}, state["learned_scores"],
-                              self.refine_top if refine else 0, state["refined"].setdefault(b, {}))
+                              state["ref_enc"], pool or {}, state["learned_scores"], self.refine_top,
+                              state["refined"].setdefault(b, {}))
         output.timings = {**state["stage_timings"], **output.timings, "select": perf_counter() - t0}
         return output
 
