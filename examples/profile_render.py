@@ -1,7 +1,8 @@
 """Time (and optionally profile) `regtool render`: pairs/s including file writing.
 
     python examples/profile_render.py --pairs 40 --protocol view-pairs [--seed 0] [--out DIR]
-                                      [--workers N] [--profile 30] [--repeat 1]
+                                      [--workers N] [--rgb-format png|jpg]
+                                      [--profile 30] [--repeat 1]
 
 Runs the render command in this process after the imports (reported apart) into a fresh output
 directory per repeat, and prints per repeat: wall seconds of the command, pairs/s, and the CPU
@@ -33,6 +34,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="output directory (default: a temporary one, removed)")
     ap.add_argument("--workers", type=int, default=None, help="passed to `regtool render --workers` when given")
+    ap.add_argument("--rgb-format", default=None, help="passed to `regtool render --rgb-format` when given")
     ap.add_argument("--profile", type=int, default=0, help="print the N top functions by cumulative time")
     ap.add_argument("--repeat", type=int, default=1)
     a = ap.parse_args(argv)
@@ -56,6 +58,8 @@ def main(argv=None) -> int:
         args = ["--out", str(out), "--pairs", str(a.pairs), "--protocol", a.protocol, "--seed", str(a.seed)]
         if a.workers is not None:
             args += ["--workers", str(a.workers)]
+        if a.rgb_format is not None:
+            args += ["--rgb-format", a.rgb_format]
         parser = argparse.ArgumentParser()
         cli.add_arguments(parser)
         ns = parser.parse_args(args)

@@ -205,3 +205,46 @@ def test_project_to_rotation_keeps_rotations_and_translation():
     assert dev < 1e-12
     with pytest.raises(InputError):
         project_to_rotation(np.full((4, 4), np.nan))
+
+
+def test_jpeg_colour_round_trips_closely_and_depth_and_masks_exactly(tmp_path, written):
+    """BopWriter(rgb_format="jpg") writes rgb/*.jpg (BOP's PBR convention), which the reader takes;
+    depth and masks stay lossless PNG. A resumed run in the other format leaves one file per image."""
+    _, pair, asset = written
+    for fmt in ("jpg", "png"):
+        writer = bop.BopWriter(tmp_path, rgb_format=fmt)
+        writer.write_model(1, asset)
+        entry = writer.write_pair(pair, 0, 1)
+        writer.flush()
+        (tmp_path / "pairs.json").write_text(json.dumps({"format": bop.PAIRS_FORMAT, "split": "test", "pairs": [entry]}))
+        (back,) = bop.read_pair_set(tmp_path)
+        assert sorted(p.suffix for p in (tmp_path / "test" / "000001" / "rgb").iterdir()) == ["." + fmt] * 2
+        for a, b in ((pair.query, back.query), (pair.ref, back.ref)):
+            err = np.abs(a.rgb.astype(int) - b.rgb.astype(int))
+            if fmt == "png":
+                assert err.max() == 0
+            else:
+                assert 0 < err.mean() < 3 and a.rgb.shape == b.rgb.shape
+            np.testing.assert_allclose(a.depth_m, b.depth_m, atol=1e-9)
+            np.testing.assert_array_equal(a.mask, b.mask)
+    with pytest.raises(InputError, match="rgb_format"):
+        bop.BopWriter(tmp_path, rgb_format="bmp")
+
+
+def test_encoded_pair_stores_the_same_files_as_writing_the_pair(tmp_path, written):
+    """The render workers encode pairs (encode_pair) and the writer stores the bytes (store_pair):
+    the files and JSON are those of write_pair."""
+    _, pair, asset = written
+
+    def files(root):
+        return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+    entries = []
+    for name, store in (("direct", lambda w: w.write_pair(pair, 0, 1)),
+                        ("encoded", lambda w: w.store_pair(bop.encode_pair(pair), 0, 1))):
+        writer = bop.BopWriter(tmp_path / name)
+        writer.write_model(1, asset)
+        entries.append(store(writer))
+        writer.flush()
+    assert entries[0] == entries[1]
+    assert files(tmp_path / "direct") == files(tmp_path / "encoded")

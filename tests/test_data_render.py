@@ -257,3 +257,85 @@ def test_render_cli_output_does_not_depend_on_the_worker_count(tmp_path):
     assert len([f for f in serial if f.suffix == ".png"]) == 3 * 2 * 5  # rgb, depth, 2 masks, pair mask
     assert files(tmp_path / "parallel") == serial
     assert files(tmp_path / "resumed") == serial
+
+
+def test_silhouette_from_the_hull_vertices_covers_every_hit():
+    """render_scene casts rays only inside the silhouette of the mesh's 3D convex hull vertices
+    (MeshAsset.hull_vertex_ids): the projection's convex hull is the hull of the projected hull
+    vertices, so every pixel whose ray hits the mesh is cast (the depth equals a ray cast of every
+    pixel), and the pixel set differs from the all-vertex one only by rounding at its padded rim."""
+    from regtool.data.render import silhouette_pixels
+
+    rng = np.random.default_rng(3)
+    for seed in (11, 12, 13):
+        asset = procedural_object(seed, detect_symmetry=False)
+        assert 4 <= len(asset.hull_vertex_ids) < len(asset.vertices)
+        for _ in range(3):
+            T = make_transform(random_rotation(rng), [rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 0.5])
+            vc = asset.transformed_vertices(T)
+            full = set(zip(*silhouette_pixels([vc], K, W, H)))
+            hull = set(zip(*silhouette_pixels([vc[asset.hull_vertex_ids]], K, W, H)))
+            depth = render_scene([SceneObject(asset, T)], K, W, H).depth_m
+            assert len(full) > 100 and len(full ^ hull) <= 0.01 * len(full)
+            np.testing.assert_array_equal(depth, render_depth(asset, T, K, W, H))  # every pixel's ray
+            assert set(zip(*np.nonzero(depth))) <= hull
+
+
+def test_nonzero_pixels_matches_numpy_nonzero_order():
+    from regtool.data.render import _nonzero_pixels
+
+    rng = np.random.default_rng(0)
+    for mask in (rng.uniform(size=(40, 50)) > 0.97, np.zeros((40, 50), bool), np.ones((40, 50), bool)):
+        img = mask.astype(np.uint8)
+        v, u = _nonzero_pixels(img)
+        ev, eu = np.nonzero(img)
+        np.testing.assert_array_equal(v, ev)
+        np.testing.assert_array_equal(u, eu)
+        assert v.dtype == np.int64 and u.dtype == np.int64
+
+
+def test_shading_matches_the_lambert_blinn_phong_formula():
+    """_shade against the formula written out per point: ambient + sum_l I_l max(0, -n.d_l) and
+    specular s I_l max(0, n.h / |h|)^shininess with h = -(d_l + view), only where n.d_l < 0."""
+    from regtool.data.render import _shade
+
+    rng = np.random.default_rng(4)
+    n = rng.normal(size=(200, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    view = rng.normal(size=(200, 3)) + [0, 0, 3]
+    view /= np.linalg.norm(view, axis=1, keepdims=True)
+    albedo = rng.uniform(size=(200, 3)).astype(np.float32)
+    light = Lighting(ambient=0.3, directions=np.array([[0.3, 0.5, 1.0], [-1.0, 0.2, 0.5]]),
+                     intensities=np.array([0.6, 0.4]), color=np.array([1.0, 0.9, 0.8]), specular=0.2,
+                     shininess=12.0)
+    out = _shade(albedo, n, view, light)
+    for i in range(0, 200, 17):
+        total, spec = light.ambient, 0.0
+        for d, inten in zip(light.directions, light.intensities):
+            d = d / np.linalg.norm(d)
+            lam = max(0.0, -n[i] @ d)
+            total += inten * lam
+            if lam > 0:
+                h = -(d + view[i])
+                spec += light.specular * inten * max(0.0, n[i] @ h / np.linalg.norm(h)) ** light.shininess
+        np.testing.assert_allclose(out[i], albedo[i] * total * light.color + spec, rtol=1e-5, atol=1e-6)
+
+
+def test_render_cli_jpeg_colour_is_written_by_the_workers_alike(tmp_path):
+    """--rgb-format jpg: colour as rgb/*.jpg, the same bytes from forked workers as in the loop."""
+    import argparse
+
+    from regtool.data import cli
+
+    def render(out, workers):
+        parser = argparse.ArgumentParser()
+        cli.add_arguments(parser)
+        assert cli.run(parser.parse_args(["--out", str(out), "--pairs", "2", "--protocol", "view-pairs",
+                                          "--objects", "2", "--width", "160", "--height", "120",
+                                          "--workers", str(workers), "--rgb-format", "jpg"])) == 0
+        return {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+    serial = render(tmp_path / "serial", 1)
+    assert len([f for f in serial if f.suffix == ".jpg"]) == 2 * 2
+    assert not [f for f in serial if f.suffix == ".png" and f.parts[-2] == "rgb"]
+    assert render(tmp_path / "parallel", 2) == serial

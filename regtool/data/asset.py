@@ -43,6 +43,7 @@ class MeshAsset:
         self.triangles = np.ascontiguousarray(self.triangles, np.int32)
         self._vertex_normals = None
         self._diameter = None
+        self._hull_vertex_ids = None
 
     # ------------------------------------------------------------------ geometry
     @property
@@ -63,17 +64,27 @@ class MeshAsset:
         return self.vertices.max(0) - self.vertices.min(0)
 
     @property
+    def hull_vertex_ids(self) -> np.ndarray:
+        """(H,) int indices of the vertices on the 3D convex hull (every vertex when the mesh is
+        flat or degenerate). A projection's silhouette hull and the farthest vertex pair only need
+        these; they stay valid under rigid motion and uniform scaling."""
+        if self._hull_vertex_ids is None:
+            from scipy.spatial import ConvexHull
+
+            try:
+                ids = ConvexHull(self.vertices).vertices
+            except Exception:  # flat or degenerate meshes
+                ids = np.arange(len(self.vertices))
+            self._hull_vertex_ids = ids
+        return self._hull_vertex_ids
+
+    @property
     def diameter(self) -> float:
         """Metres: the largest distance between two vertices (exact over the convex hull)."""
         if self._diameter is None:
-            from scipy.spatial import ConvexHull
             from scipy.spatial.distance import pdist
 
-            pts = self.vertices
-            try:
-                pts = pts[ConvexHull(pts).vertices]
-            except Exception:  # flat or degenerate meshes
-                pass
+            pts = self.vertices[self.hull_vertex_ids]
             if len(pts) > 3000:
                 pts = pts[np.random.default_rng(0).choice(len(pts), 3000, replace=False)]
             self._diameter = float(pdist(pts).max()) if len(pts) > 1 else 0.0

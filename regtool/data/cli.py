@@ -2,10 +2,13 @@
 
     regtool render --out DIR --pairs N --protocol {view-pairs,challenging,first-frame,mild}
                    --seed S [--meshes DIR] [--split val|train] [--objects K] [--width W --height H]
-                   [--workers N]
+                   [--workers N] [--rgb-format png|jpg]
 
 Pairs are written by a background thread (PNG encoding overlaps rendering); --workers N renders in
-N forked processes (by default one per usable core, up to 4, once there are enough pairs to share).
+N forked processes (by default one per usable core, up to 4, once there are enough pairs to share),
+which also encode their pairs' images, so only the files' bytes reach the writing process. Colour is
+lossless PNG by default; --rgb-format jpg writes JPEG (quality 95, as BOP's PBR images), about a
+fifth faster on 2 cores (depth and masks stay PNG).
 Pair k is a pure function of (seed, protocol, k), so an interrupted run resumes where it stopped
 (pairs already in DIR/pairs.json are kept) and a second protocol can be appended to the same DIR.
 """
@@ -37,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--random-size", action="store_true", help="draw each image size from 320x240 to 800x600")
     parser.add_argument("--fixed-intrinsics", action="store_true", help="no focal / principal point jitter")
     parser.add_argument("--clean", action="store_true", help="no sensor noise (exact depth, float)")
+    parser.add_argument("--rgb-format", default="png", choices=["png", "jpg"],
+                        help="colour images as lossless PNG or as JPEG (quality 95, as BOP's PBR images); depth "
+                             "and masks are always PNG")
     parser.add_argument("--workers", type=int, default=None,
                         help="render processes, forked (1: render in this process; 0: one per usable core, at most "
                              f"4; default: as 0, but at most one per {AUTO_PAIRS_PER_WORKER} pairs to render, so small "
@@ -88,13 +94,16 @@ class _PairSink:
         _write_json(self.pairs_path, self.data)
 
     def _write(self, k: int, asset, pair) -> None:
+        from regtool.data.bop import EncodedPair
+
         names, writer = self.names, self.writer
         if asset.obj_id not in names:
             names[asset.obj_id] = max(names.values(), default=0) + 1
             writer.write_model(names[asset.obj_id], asset)
         obj = names[asset.obj_id]
         im = max((int(i) + 1 for i in writer._scene(obj)["scene_camera"]), default=0)
-        entry = writer.write_pair(pair, k, obj, query_scene_im=(obj, im), ref_scene_im=(obj, im + 1))
+        store = writer.store_pair if isinstance(pair, EncodedPair) else writer.write_pair
+        entry = store(pair, k, obj, query_scene_im=(obj, im), ref_scene_im=(obj, im + 1))
         self.data["pairs"].append(entry)
 
     def _work(self) -> None:
@@ -133,6 +142,7 @@ class _RenderJob:
     seed: int
     scene_cfg: object
     sensor_cfg: object
+    rgb_format: str = "png"
 
 
 def _render_one(job: _RenderJob, k: int):
@@ -143,11 +153,13 @@ def _render_one(job: _RenderJob, k: int):
 
 
 def _worker_main(job: _RenderJob, ks: list[int], results) -> None:
-    """Render process: pairs ``ks`` in order -> results queue of (k, pair, asset or None when this
-    worker sent that asset before) or ("error", text)."""
+    """Render process: pairs ``ks`` in order -> results queue of (k, encoded pair, asset or None
+    when this worker sent that asset before) or ("error", text). The pairs are encoded here
+    (bop.encode_pair), so the files' bytes, not the images, cross to the writing process."""
     import traceback
 
     from regtool.data import render
+    from regtool.data.bop import encode_pair
 
     # one ray-casting thread per worker: the workers already share the cores (each ray is cast
     # alone, so the results do not depend on it). cv2.setNumThreads is not called here: after a
@@ -156,7 +168,7 @@ def _worker_main(job: _RenderJob, ks: list[int], results) -> None:
     sent = set()
     try:
         for k in ks:
-            pair = _render_one(job, k)
+            pair = encode_pair(_render_one(job, k), job.rgb_format)
             asset = job.targets[k % len(job.targets)]
             results.put((k, pair, None if asset.obj_id in sent else asset))
             sent.add(asset.obj_id)
@@ -235,7 +247,7 @@ def _collect(pending, owners, procs, queues, stall_s: float = 900.0):
             k, pair, asset = item
             if asset is not None:
                 assets[asset.obj_id] = asset
-            yield k, pair, assets[pair.obj_id]
+            yield k, pair, assets[pair.obj_name]
     finally:
         for p in procs:
             if p.is_alive():
@@ -271,10 +283,10 @@ def run(args: argparse.Namespace) -> int:
     scene_cfg = SceneConfig(width=args.width, height=args.height, random_image_size=args.random_size,
                             random_intrinsics=not args.fixed_intrinsics)
     sensor_cfg = SensorConfig.clean() if args.clean else SensorConfig()
-    writer = BopWriter(out)
+    writer = BopWriter(out, rgb_format=args.rgb_format)
     names = {v.get("regtool_name"): int(k) for k, v in writer.models_info.items()}
     pending = [k for k in range(args.pairs) if f"{args.protocol}_{args.seed}_{k:06d}" not in done]
-    job = _RenderJob(args.protocol, targets, distractors, args.seed, scene_cfg, sensor_cfg)
+    job = _RenderJob(args.protocol, targets, distractors, args.seed, scene_cfg, sensor_cfg, args.rgb_format)
     n_workers = _worker_count(args.workers, len(pending))
     if args.random_size:
         # The sensor's shared noise bank grows with the largest image a process has seen, so with

@@ -108,6 +108,7 @@ def _normalised(asset: MeshAsset, rng: np.random.Generator) -> MeshAsset:
     factor = size / np.ptp(v, axis=0).max()
     asset.vertices = v * factor
     asset._diameter = None
+    asset._hull_vertex_ids = None
     if asset.mode == "triplanar":
         asset.triplanar_scale = 1.0 / size
     return asset

@@ -66,7 +66,8 @@ def silhouette_pixels(verts_cam: list[np.ndarray], K: np.ndarray, width: int, he
                       pad: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Pixels whose ray may hit one of the meshes -> (v (N,), u (N,)) int64, row-major.
 
-    verts_cam: per mesh (V, 3) camera-frame vertices, metres. A ray through a pixel centre hits a
+    verts_cam: per mesh (V, 3) camera-frame vertices, metres (its convex hull's vertices are
+    enough: MeshAsset.hull_vertex_ids). A ray through a pixel centre hits a
     mesh only inside the projection of one of its triangles, hence inside the convex hull of the
     projected vertices: that hull is rasterised (1/16 px vertex precision) and dilated by ``pad``
     px, which covers the rasteriser's edge rule. A mesh with a vertex at or behind the camera
@@ -93,13 +94,25 @@ def silhouette_pixels(verts_cam: list[np.ndarray], K: np.ndarray, width: int, he
         cv2.fillConvexPoly(inside, hull, 1, lineType=cv2.LINE_8, shift=4)
     if pad > 0:
         inside = cv2.dilate(inside, np.ones((2 * pad + 1, 2 * pad + 1), np.uint8))
-    v, u = np.nonzero(inside)
-    return v.astype(np.int64, copy=False), u.astype(np.int64, copy=False)
+    return _nonzero_pixels(inside)
+
+
+def _nonzero_pixels(inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) uint8 -> (v (N,), u (N,)) int64 of its non-zero pixels, row-major (np.nonzero's
+    order), searched only inside their bounding box."""
+    import cv2
+
+    x0, y0, w, h = cv2.boundingRect(inside)
+    v, u = np.nonzero(inside[y0:y0 + h, x0:x0 + w])
+    return v.astype(np.int64) + y0, u.astype(np.int64) + x0
+
+
+_CORNER_BITS = np.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(8)], bool)
 
 
 def _box_corners(vertices: np.ndarray) -> np.ndarray:
-    lo, hi = vertices.min(0), vertices.max(0)
-    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    """(V, 3) -> (8, 3) corners of their axis-aligned box, x slowest and z fastest."""
+    return np.where(_CORNER_BITS, vertices.max(0), vertices.min(0))
 
 
 def _cast(mesh_vertices: list[np.ndarray], mesh_triangles: list[np.ndarray], directions: np.ndarray) -> dict:
@@ -204,19 +217,36 @@ class RenderedView:
 def _shade(albedo, normals, view_dirs, lighting: Lighting):
     """Lambert + Blinn-Phong. albedo (N, 3), normals (N, 3) unit facing the camera, view_dirs (N, 3)
     unit from the camera to the point -> (N, 3) float32 linear colour."""
-    normals = normals.astype(np.float32)
-    view_dirs = view_dirs.astype(np.float32)
+    nx, ny, nz = np.ascontiguousarray(normals.T, np.float32)   # per coordinate: (N,) rows
+    vx, vy, vz = np.ascontiguousarray(view_dirs.T, np.float32)
     light = np.full(len(albedo), lighting.ambient, np.float32)
     spec = np.zeros(len(albedo), np.float32)
     for d, inten in zip(np.atleast_2d(lighting.directions), np.atleast_1d(lighting.intensities)):
-        d = (np.asarray(d, np.float64) / np.linalg.norm(d)).astype(np.float32)
-        lam = np.clip(-(normals @ d), 0, None)
+        dx, dy, dz = (np.asarray(d, np.float64) / np.linalg.norm(d)).astype(np.float32)
+        lam = nx * -dx
+        lam -= ny * dy
+        lam -= nz * dz
+        np.maximum(lam, 0, out=lam)
         light += np.float32(inten) * lam
         if lighting.specular > 0:
-            half = -(d + view_dirs)
-            hn = (normals * half).sum(1) / np.sqrt((half * half).sum(1) + 1e-12)
-            spec += np.float32(lighting.specular * inten) * np.clip(hn, 0, None) ** np.float32(lighting.shininess) * (lam > 0)
+            hx, hy, hz = -(dx + vx), -(dy + vy), -(dz + vz)   # half vector, unnormalised
+            hn = nx * hx + ny * hy + nz * hz
+            hn /= np.sqrt(hx * hx + hy * hy + hz * hz + np.float32(1e-12))
+            np.maximum(hn, 0, out=hn)
+            hn **= np.float32(lighting.shininess)
+            hn *= np.float32(lighting.specular * inten)
+            hn[lam <= 0] = 0
+            spec += hn
     return albedo * (light[:, None] * np.asarray(lighting.color, np.float32)) + spec[:, None]
+
+
+def _interpolate(values: np.ndarray, faces: np.ndarray, w0, w1, w2) -> np.ndarray:
+    """Per-vertex (V, C) values at hits: w0 values[faces[:, 0]] + w1 ... + w2 ..., faces (N, 3),
+    barycentric weights (N, 1) -> (N, C)."""
+    out = w0 * values[faces[:, 0]]
+    out += w1 * values[faces[:, 1]]
+    out += w2 * values[faces[:, 2]]
+    return out
 
 
 def _plane_basis(n):
@@ -252,7 +282,8 @@ def _render_plane(plane: Plane, K, W, H, lighting: Lighting, depth, rgb_lin, lab
         z = nx * x + ny * y
         z += nz
         np.divide(np.float32(plane.offset), z, out=z)
-    ok = np.isfinite(z) & (z > 0) & (z < plane.max_depth)
+    ok = z > 0   # and finite: NaN and inf fail one of the two comparisons
+    ok &= z < plane.max_depth
     np.copyto(depth, z, where=ok)
     np.copyto(labels, np.int16(LABEL_PLANE), where=ok)
     xs, ys = x[:, ::2], y[::2]
@@ -285,10 +316,25 @@ def _render_plane(plane: Plane, K, W, H, lighting: Lighting, depth, rgb_lin, lab
         lam = max(0.0, -(normal[0] * d[0] + normal[1] * d[1] + normal[2] * d[2]))
         light += float(inten) * lam
         if lighting.specular > 0 and lam > 0:
-            # Blinn-Phong half vector h = -(d + view); n . h / |h| per pixel
-            hx, hy, hz = -(d[0] + xs * inv_len), -(d[1] + ys * inv_len), -(d[2] + inv_len)
-            hn = (normal[0] * hx + normal[1] * hy + normal[2] * hz) / np.sqrt(hx * hx + hy * hy + hz * hz)
-            spec += float(lighting.specular * inten) * np.clip(hn, 0, None) ** float(lighting.shininess)
+            # Blinn-Phong half vector h = -(d + view); n . h / |h| per pixel, in place
+            hx, hy = xs * inv_len, ys * inv_len
+            hx += d[0]
+            hy += d[1]
+            hz = inv_len + d[2]
+            hn = hx * -normal[0]
+            hn -= hy * normal[1]
+            hn -= hz * normal[2]
+            hx *= hx
+            hy *= hy
+            hz *= hz
+            hx += hy
+            hx += hz
+            np.sqrt(hx, out=hx)
+            hn /= hx
+            np.maximum(hn, 0, out=hn)
+            hn **= float(lighting.shininess)
+            hn *= float(lighting.specular * inten)
+            spec += hn
     # alb * (light * colour) + spec, with the colour tiled along rows (the same float32 products,
     # ~3x faster than broadcasting over the length-3 channel axis)
     gain = np.tile(light * np.asarray(lighting.color, np.float32), w2)
@@ -323,7 +369,7 @@ def render_scene(objects: list[SceneObject], K: np.ndarray, width: int, height: 
     amodal = np.zeros((H, W), bool)
     visib = np.zeros((H, W), bool)
     # Rays only inside some object's projected silhouette hull: the other pixels miss every object.
-    v, u = silhouette_pixels(verts_cam, K, W, H)
+    v, u = silhouette_pixels([vc[o.asset.hull_vertex_ids] for vc, o in zip(verts_cam, objects)], K, W, H)
     if len(v):
         dirs = ray_directions(K, u, v)
         hit = _cast(verts_cam, [o.asset.triangles for o in objects], dirs)
@@ -339,23 +385,24 @@ def render_scene(objects: list[SceneObject], K: np.ndarray, width: int, height: 
         pix = flat[idx]
         depth.reshape(-1)[pix] = th
         labels.reshape(-1)[pix] = gid
-        colors = np.zeros((len(idx), 3), np.float32)
+        hit_dirs = dirs[idx]
+        view_all = hit_dirs / np.linalg.norm(hit_dirs, axis=1, keepdims=True)
+        albedo_all = np.empty((len(idx), 3), np.float32)
+        normals_all = np.empty((len(idx), 3), np.float64)
         for g in np.unique(gid):
             sel = np.flatnonzero(gid == g)
-            obj = objects[g]
-            R = obj.T_m2c[:3, :3]
-            f = obj.asset.triangles[pid[sel]]
-            a, b = bary[sel, 0:1], bary[sel, 1:2]
-            w = (1 - a - b, a, b)
-            nm = sum(wk * obj.asset.vertex_normals[f[:, k]] for k, wk in enumerate(w))
-            pm = sum(wk * obj.asset.vertices[f[:, k]] for k, wk in enumerate(w))
-            alb = obj.asset.albedo(pid[sel], bary[sel], pm, nm)
-            nc = nm @ R.T
-            nc /= np.maximum(np.linalg.norm(nc, axis=1, keepdims=True), 1e-12)
-            view = dirs[idx[sel]] / np.linalg.norm(dirs[idx[sel]], axis=1, keepdims=True)
-            flip = (nc * view).sum(1) > 0
-            nc[flip] *= -1
-            colors[sel] = _shade(alb, nc, view, lighting)
+            asset = objects[g].asset
+            f = asset.triangles[pid[sel]]
+            b_sel = bary[sel]
+            a, b = b_sel[:, 0:1], b_sel[:, 1:2]
+            nm = _interpolate(asset.vertex_normals, f, 1 - a - b, a, b)
+            pm = _interpolate(asset.vertices, f, 1 - a - b, a, b) if asset.mode == "triplanar" else None
+            albedo_all[sel] = asset.albedo(pid[sel], b_sel, pm, nm)
+            normals_all[sel] = nm @ objects[g].T_m2c[:3, :3].T
+        normals_all /= np.maximum(np.linalg.norm(normals_all, axis=1, keepdims=True), 1e-12)
+        flip = np.einsum("ij,ij->i", normals_all, view_all) > 0
+        normals_all[flip] *= -1
+        colors = _shade(albedo_all, normals_all, view_all, lighting)
         rgb_lin.reshape(-1, 3)[pix] = colors
         visib.reshape(-1)[pix[gid == target]] = True
         # Amodal mask: target-only rays where another object (or nothing in front) hid it.

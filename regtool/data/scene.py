@@ -98,6 +98,7 @@ def scaled_asset(asset: MeshAsset, factor: float) -> MeshAsset:
     out.vertices = asset.vertices * factor
     out._vertex_normals = asset.vertex_normals
     out._diameter = asset.diameter * factor
+    out._hull_vertex_ids = asset.hull_vertex_ids
     out.symmetries_discrete = [np.block([[s[:3, :3], s[:3, 3:] * factor], [s[3:]]]) for s in asset.symmetries_discrete]
     out.symmetries_continuous = [{"axis": c["axis"], "offset": list(np.asarray(c["offset"]) * factor)}
                                  for c in asset.symmetries_continuous]

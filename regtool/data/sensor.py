@@ -91,11 +91,18 @@ def axial_sigma_m(z: np.ndarray) -> np.ndarray:
 def depth_edges(depth_m: np.ndarray, rel_threshold: float = 0.03, kernel: np.ndarray | None = None) -> np.ndarray:
     """(H, W) bool: pixels whose neighbourhood (``kernel``, default 3x3) spans a depth jump >
     rel_threshold x depth."""
+    return _edges_and_range(depth_m, rel_threshold, kernel)[0]
+
+
+def _edges_and_range(depth_m: np.ndarray, rel_threshold: float = 0.03, kernel: np.ndarray | None = None):
+    """-> (depth_edges (H, W) bool, largest and smallest valid depth in each pixel's neighbourhood
+    (H, W) float32 metres; the smallest is 1e4 where the neighbourhood has no depth)."""
     kernel = np.ones((3, 3), np.uint8) if kernel is None else kernel
-    big = np.where(depth_m > 0, depth_m, 0).astype(np.float32)
-    hi = cv2.dilate(big, kernel)
-    lo = cv2.erode(np.where(depth_m > 0, depth_m, 1e4).astype(np.float32), kernel)
-    return (depth_m > 0) & ((hi - lo) > rel_threshold * np.maximum(depth_m, 1e-3)) & (lo < 1e3)
+    valid = depth_m > 0
+    hi = cv2.dilate(np.where(valid, depth_m, 0).astype(np.float32), kernel)
+    lo = cv2.erode(np.where(valid, depth_m, 1e4).astype(np.float32), kernel)
+    edges = valid & ((hi - lo) > rel_threshold * np.maximum(depth_m, 1e-3)) & (lo < 1e3)
+    return edges, hi, lo
 
 
 def shift_image(img: np.ndarray, du: int, dv: int, fill=0) -> np.ndarray:
@@ -169,12 +176,11 @@ def apply_depth_effects(depth_m: np.ndarray, rng: np.random.Generator, cfg: Sens
     flat = d.reshape(-1)
     if cfg.flying_pixels or cfg.edge_dropout:
         k = np.ones((2 * cfg.edge_band_px + 1,) * 2, np.uint8)
-        edge_idx = np.flatnonzero(depth_edges(d, kernel=k))  # sparse: draw random numbers for these only
+        edges, hi, lo = _edges_and_range(d, kernel=k)
+        edge_idx = np.flatnonzero(edges)  # sparse: draw random numbers for these only
         u = rng.uniform(size=len(edge_idx))
         if cfg.flying_pixels:
-            valid = d > 0
-            hi = cv2.dilate(d, k).reshape(-1)
-            lo = cv2.erode(np.where(valid, d, 1e4).astype(np.float32), k).reshape(-1)
+            hi, lo = hi.reshape(-1), lo.reshape(-1)
             fly = edge_idx[u < cfg.flying_prob]
             alpha = rng.uniform(size=len(fly)).astype(np.float32)
             flat[fly] = lo[fly] + alpha * (hi[fly] - lo[fly])
