@@ -7,8 +7,8 @@
 Pairs are written by a background thread (PNG encoding overlaps rendering); --workers N renders in
 N forked processes (by default one per usable core, up to 4, once there are enough pairs to share),
 which also encode their pairs' images, so only the files' bytes reach the writing process. Colour is
-lossless PNG by default; --rgb-format jpg writes JPEG (quality 95, as BOP's PBR images), about a
-fifth faster on 2 cores (depth and masks stay PNG).
+lossless PNG by default; --rgb-format jpg writes JPEG (quality 95, as BOP's PBR images), about
+15% faster on 2 cores (depth and masks stay PNG).
 Pair k is a pure function of (seed, protocol, k), so an interrupted run resumes where it stopped
 (pairs already in DIR/pairs.json are kept) and a second protocol can be appended to the same DIR.
 """
