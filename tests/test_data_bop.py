@@ -216,7 +216,8 @@ def test_jpeg_colour_round_trips_closely_and_depth_and_masks_exactly(tmp_path, w
         writer.write_model(1, asset)
         entry = writer.write_pair(pair, 0, 1)
         writer.flush()
-        (tmp_path / "pairs.json").write_text(json.dumps({"format": bop.PAIRS_FORMAT, "split": "test", "pairs": [entry]}))
+        pair_list = {"format": bop.PAIRS_FORMAT, "split": "test", "pairs": [entry]}
+        (tmp_path / "pairs.json").write_text(json.dumps(pair_list))
         (back,) = bop.read_pair_set(tmp_path)
         assert sorted(p.suffix for p in (tmp_path / "test" / "000001" / "rgb").iterdir()) == ["." + fmt] * 2
         for a, b in ((pair.query, back.query), (pair.ref, back.ref)):

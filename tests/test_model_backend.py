@@ -331,6 +331,16 @@ def test_refine_candidates_refines_the_best_distinct_candidates_and_keeps_what_t
     assert calls == [] and again == info
     np.testing.assert_array_equal(again_Ts, new_Ts)
     assert all(np.array_equal(again_scores[k], new_scores[k]) for k in new_scores)
+    # the candidates' coarse ICP runs CANDIDATE_REFINE_ITERATIONS per level, the pick's fine level
+    # PICK_REFINE_ITERATIONS
+    from regtool.backends import cvsi
+
+    runs = []
+    monkeypatch.setattr(regtool.refine, "refine_poses", lambda *a, **k: runs.append(k) or real(*a, **k))
+    registrar.refine_candidates(Ts, scores, 2, q, ref_enc, pts_q, matches)
+    assert [(k["levels"], k["max_iterations"]) for k in runs] == [
+        (cvsi.CANDIDATE_REFINE_LEVELS, cvsi.CANDIDATE_REFINE_ITERATIONS),
+        (cvsi.PICK_REFINE_LEVELS, cvsi.PICK_REFINE_ITERATIONS)]
 
 
 def test_refine_top_returns_the_refined_selection_pick(coarse_weights, box_pair):

@@ -43,11 +43,17 @@ REFINE_DISTINCT_DEG = 5.0       # candidates refined by ``refine_top`` differ fr
 REFINE_DISTINCT_REL = 0.05      # than this rotation, or this translation x the reference extent
 CANDIDATE_REFINE_LEVELS = ((0.04, 0.08), (0.04, 0.04))   # the candidates' ICP: regtool.refine's coarse levels,
 PICK_REFINE_LEVELS = ((0.02, 0.02),)                     # then its fine level on the pick alone
+CANDIDATE_REFINE_ITERATIONS = 12  # ICP iterations per coarse level of the candidates (the pick's fine level
+                                  # keeps regtool.refine's 30). Against 30, on the model card's 200 view + 200
+                                  # challenging validation pairs and 30 real-like: the default's
+                                  # (AR_MSSD+AR_MSPD)/2 79.3 / 56.1 / 70.7 vs 78.8 / 54.8 / 69.5, learned-only
+                                  # 74.6 / 52.9 / 70.8 vs 74.7 / 51.2 / 67.5; the refinement stage 15-25% faster
+PICK_REFINE_ITERATIONS = 30
 STOP_ABOVE = 0.75               # default stop_above: the pool is skipped where the learned-only (refined)
                                 # pick's calibrated probability is >= this; on the model card's 200 view +
                                 # 200 challenging validation pairs it was skipped on 56% / 5% of them, for
-                                # (AR_MSSD+AR_MSPD)/2 78.8 / 54.8 (pool always on: 77.8 / 54.8; 0.7: 78.3 /
-                                # 54.7; 0.8: 78.9 / 54.8)
+                                # (AR_MSSD+AR_MSPD)/2 78.8 / 54.8 at 30 candidate ICP iterations (pool always
+                                # on: 77.8 / 54.8; 0.7: 78.3 / 54.7; 0.8: 78.9 / 54.8)
 
 
 def resolve_weights(weights) -> Path:
@@ -262,13 +268,14 @@ class CVSIRegistrar:
         """Point-to-plane ICP (``regtool.refine``) of the best candidates, in two steps: the
         ``top`` best by scores["total"] that differ from every better one by more than
         REFINE_DISTINCT_DEG or REFINE_DISTINCT_REL x the reference extent, at ICP's coarse levels
-        (CANDIDATE_REFINE_LEVELS); then the best candidate after that at its fine level
-        (PICK_REFINE_LEVELS). A refined pose replaces its candidate (pose and every score) where
-        its selection score is at least the candidate's, as ``RefineOptions.verify`` decides for
-        one pose. Ts (K, 4, 4), scores {name: (K,)} -> (new Ts, new scores: copies, the inputs
-        are left as they were; info {indices, kept: per candidate refined coarsely, fine_kept}).
-        ``cache``: a dict kept between calls on one query's candidates: a pose refined at the same
-        levels before is not refined again (ICP and the scores are functions of the pose alone)."""
+        (CANDIDATE_REFINE_LEVELS, CANDIDATE_REFINE_ITERATIONS); then the best candidate after that
+        at its fine level (PICK_REFINE_LEVELS, PICK_REFINE_ITERATIONS). A refined pose replaces its
+        candidate (pose and every score) where its selection score is at least the candidate's, as
+        ``RefineOptions.verify`` decides for one pose. Ts (K, 4, 4), scores {name: (K,)} -> (new
+        Ts, new scores: copies, the inputs are left as they were; info {indices, kept: per
+        candidate refined coarsely, fine_kept}). ``cache``: a dict kept between calls on one
+        query's candidates: a pose refined at the same levels and iterations before is not refined
+        again (ICP and the scores are functions of the pose alone)."""
         from regtool.geometry.se3 import rotation_error_deg
 
         extent = float(ref_enc.view.extent)
@@ -281,24 +288,27 @@ class CVSIRegistrar:
                 chosen.append(int(i))
         Ts, scores = Ts.copy(), {k: np.array(v, copy=True) for k, v in scores.items()}
         cache = {} if cache is None else cache
-        kept = self._replace_if_better(Ts, scores, chosen, CANDIDATE_REFINE_LEVELS, view, ref_enc, pts_c_q, matches,
-                                       cache)
+        kept = self._replace_if_better(Ts, scores, chosen, CANDIDATE_REFINE_LEVELS, CANDIDATE_REFINE_ITERATIONS,
+                                       view, ref_enc, pts_c_q, matches, cache)
         best = int(np.argmax(scores["total"]))
-        fine_kept = self._replace_if_better(Ts, scores, [best], PICK_REFINE_LEVELS, view, ref_enc, pts_c_q, matches,
-                                            cache)
+        fine_kept = self._replace_if_better(Ts, scores, [best], PICK_REFINE_LEVELS, PICK_REFINE_ITERATIONS,
+                                            view, ref_enc, pts_c_q, matches, cache)
         return Ts, scores, {"indices": chosen, "kept": kept, "fine_kept": fine_kept[0]}
 
-    def _replace_if_better(self, Ts, scores, indices, levels, view, ref_enc, pts_c_q, matches, cache: dict) -> list:
-        """In place: each candidate of ``indices`` refined at ``levels`` replaces Ts[i] and its
-        scores where its total is >= the candidate's -> per index, whether it did. ``cache``
-        {(levels, pose bytes): (refined pose, its scores)} is read and filled."""
+    def _replace_if_better(self, Ts, scores, indices, levels, iterations: int, view, ref_enc, pts_c_q, matches,
+                           cache: dict) -> list:
+        """In place: each candidate of ``indices`` refined at ``levels`` (``iterations`` ICP
+        iterations each) replaces Ts[i] and its scores where its total is >= the candidate's -> per
+        index, whether it did. ``cache`` {(levels, iterations, pose bytes): (refined pose, its
+        scores)} is read and filled."""
         from regtool.refine import refine_poses
 
-        keys = [(levels, Ts[i].tobytes()) for i in indices]
+        keys = [(levels, iterations, Ts[i].tobytes()) for i in indices]
         todo = [n for n, key in enumerate(keys) if key not in cache]
         if todo:
             poses = Ts[[indices[n] for n in todo]]
-            refined, _ = refine_poses(view, ref_enc.view, poses, "point_to_plane", verify=False, levels=levels)
+            refined, _ = refine_poses(view, ref_enc.view, poses, "point_to_plane", verify=False, levels=levels,
+                                      max_iterations=iterations)
             new = self.selection_scores(refined, view, ref_enc, pts_c_q, matches)
             for m, n in enumerate(todo):
                 cache[keys[n]] = (refined[m], {k: v[m] for k, v in new.items()})
