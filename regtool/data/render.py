@@ -395,8 +395,9 @@ def render_scene(objects: list[SceneObject], K: np.ndarray, width: int, height: 
             f = asset.triangles[pid[sel]]
             b_sel = bary[sel]
             a, b = b_sel[:, 0:1], b_sel[:, 1:2]
-            nm = _interpolate(asset.vertex_normals, f, 1 - a - b, a, b)
-            pm = _interpolate(asset.vertices, f, 1 - a - b, a, b) if asset.mode == "triplanar" else None
+            w0 = 1 - a - b
+            nm = _interpolate(asset.vertex_normals, f, w0, a, b)
+            pm = _interpolate(asset.vertices, f, w0, a, b) if asset.mode == "triplanar" else None
             albedo_all[sel] = asset.albedo(pid[sel], b_sel, pm, nm)
             normals_all[sel] = nm @ objects[g].T_m2c[:3, :3].T
         normals_all /= np.maximum(np.linalg.norm(normals_all, axis=1, keepdims=True), 1e-12)
