@@ -265,8 +265,7 @@ class BopWriter:
     colour images as "png" (lossless) or "jpg" (encode_view)."""
 
     def __init__(self, root: str | os.PathLike, split: str = "test", rgb_format: str = "png"):
-        if rgb_format not in RGB_FORMATS:
-            raise InputError(f"rgb_format: expected one of {RGB_FORMATS}, got {rgb_format!r}")
+        _check_rgb_format(rgb_format)
         self.root = Path(root)
         self.split = split
         self.rgb_format = rgb_format
@@ -402,15 +401,20 @@ class EncodedPair:
     views: dict
 
 
-def _png(image: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", image)
+def _check_rgb_format(rgb_format: str) -> None:
+    if rgb_format not in RGB_FORMATS:
+        raise InputError(f"rgb_format: expected one of {RGB_FORMATS}, got {rgb_format!r}")
+
+
+def _encode(image: np.ndarray, ext: str = ".png", params: tuple = ()) -> bytes:
+    ok, buf = cv2.imencode(ext, image, list(params))
     if not ok:  # pragma: no cover - OpenCV encodes any uint8 / uint16 array
-        raise RuntimeError(f"PNG encoding failed for an array of shape {image.shape}, {image.dtype}")
+        raise RuntimeError(f"{ext} encoding failed for an array of shape {image.shape}, {image.dtype}")
     return buf.tobytes()
 
 
 def _mask_png(mask: np.ndarray) -> bytes:
-    return _png(mask.astype(np.uint8) * 255)
+    return _encode(mask.astype(np.uint8) * 255)
 
 
 def encode_view(rgb: np.ndarray, depth: np.ndarray, depth_scale_m: float, K: np.ndarray,
@@ -418,17 +422,12 @@ def encode_view(rgb: np.ndarray, depth: np.ndarray, depth_scale_m: float, K: np.
     """The files and JSON entries of one view (arguments as BopWriter.add_image; "obj_id" of the
     annotations is not used). rgb_format "png" (lossless) or "jpg" (quality JPEG_QUALITY, as BOP's
     PBR training images)."""
-    if rgb_format not in RGB_FORMATS:
-        raise InputError(f"rgb_format: expected one of {RGB_FORMATS}, got {rgb_format!r}")
+    _check_rgb_format(rgb_format)
     if np.issubdtype(depth.dtype, np.floating):
         metres = np.where(np.isfinite(depth), depth * depth_scale_m, 0)
         depth, depth_scale_m = np.clip(np.round(metres * 1e4), 0, 65535).astype(np.uint16), 1e-4
-    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-    if rgb_format == "jpg":
-        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-        rgb_bytes = buf.tobytes()
-    else:
-        rgb_bytes = _png(bgr)
+    params = (cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY) if rgb_format == "jpg" else ()
+    rgb_bytes = _encode(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), "." + rgb_format, params)
     valid = depth > 0
     masks, poses, infos = [], [], []
     for ann in annotations:
@@ -440,7 +439,7 @@ def encode_view(rgb: np.ndarray, depth: np.ndarray, depth_scale_m: float, K: np.
                       "px_count_valid": int((m & valid).sum()), "px_count_visib": int(mv.sum()),
                       "visib_fract": float(mv.sum() / n_all) if n_all else 0.0})
     camera = {"cam_K": np.asarray(K, float).reshape(-1).tolist(), "depth_scale": float(depth_scale_m * 1e3)}
-    return EncodedView(rgb_bytes, "." + rgb_format, _png(depth.astype(np.uint16)), masks, camera, poses, infos)
+    return EncodedView(rgb_bytes, "." + rgb_format, _encode(depth.astype(np.uint16)), masks, camera, poses, infos)
 
 
 def encode_pair(pair, rgb_format: str = "png") -> EncodedPair:

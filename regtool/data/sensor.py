@@ -99,8 +99,8 @@ def _edges_and_range(depth_m: np.ndarray, rel_threshold: float = 0.03, kernel: n
     (H, W) float32 metres; the smallest is 1e4 where the neighbourhood has no depth)."""
     kernel = np.ones((3, 3), np.uint8) if kernel is None else kernel
     valid = depth_m > 0
-    hi = cv2.dilate(np.where(valid, depth_m, 0).astype(np.float32), kernel)
-    lo = cv2.erode(np.where(valid, depth_m, 1e4).astype(np.float32), kernel)
+    hi = cv2.dilate(np.where(valid, depth_m, 0).astype(np.float32, copy=False), kernel)
+    lo = cv2.erode(np.where(valid, depth_m, 1e4).astype(np.float32, copy=False), kernel)
     edges = valid & ((hi - lo) > rel_threshold * np.maximum(depth_m, 1e-3)) & (lo < 1e3)
     return edges, hi, lo
 
