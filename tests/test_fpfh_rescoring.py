@@ -5,6 +5,7 @@ import pytest
 
 import regtool
 from regtool.backends import fpfh
+from regtool.backends.fpfh_scoring import GeometricAgreement
 from regtool.geometry.se3 import make_transform, random_rotation
 from tests._classical_shapes import asymmetric_mesh, moved_pair
 
@@ -26,7 +27,7 @@ def test_geometric_agreement_is_one_for_identical_clouds_and_low_for_a_wrong_pos
     rng = np.random.default_rng(1)
     q, _ = moved_pair(asymmetric_mesh(), np.eye(4), rng, n=2000, outlier_frac=0.0)
     down = downsample_with_normals(q, 0.006, 0.012)
-    agree = fpfh.GeometricAgreement(down, down, threshold=0.0015, search_radius=0.006)
+    agree = GeometricAgreement(down, down, threshold=0.0015, search_radius=0.006)
     wrong = make_transform(random_rotation(rng, 60.0, 50.0), [0.0, 0.0, 0.0])
     terms = agree.terms(np.stack([np.eye(4), wrong]))
     # (a few voxel cells where both sides of a thin part average their normals to ~0 do not agree)
@@ -48,7 +49,7 @@ def test_a_registered_pose_scorer_decides_which_candidate_is_returned():
 
     fpfh.register_pose_scorer("test_last", last_candidate)
     try:
-        res = regtool.register(q, r, method="fpfh_ransac", pose_scorer="test_last")
+        res = regtool.register(q, r, method="fpfh_ransac", pose_scorer="test_last", local_refine_top=0)
         cand = res.info["candidates"]
         assert cand["scorer"] == "test_last" and cand["n"] == seen["n"] > 1
         assert cand["chosen"] == seen["n"] - 1

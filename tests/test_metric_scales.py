@@ -125,17 +125,23 @@ def _look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     return T
 
 
-def _room_scene(seed: int = 5):
-    """A 3.2 x 2.8 m room (floor, two walls) with 9 boxes of random sizes: a RaycastingScene."""
+def _room_scene(seed: int = 5, size=(3.2, 2.8), n_boxes: int = 9, corridor: bool = False):
+    """A size[0] x size[1] m room (floor, two walls; a corridor: the floor between two long walls)
+    with ``n_boxes`` boxes of random sizes standing on the floor: a RaycastingScene."""
     rng = np.random.default_rng(seed)
-    parts = [o3d.geometry.TriangleMesh.create_box(3.2, 2.8, 0.02).translate([0, 0, -0.02]),
-             o3d.geometry.TriangleMesh.create_box(3.2, 0.02, 2.2).translate([0, 2.8, 0]),
-             o3d.geometry.TriangleMesh.create_box(0.02, 2.8, 2.2).translate([-0.02, 0, 0])]
-    for _ in range(9):
-        size = rng.uniform([0.15, 0.15, 0.1], [0.7, 0.6, 0.9])
-        box = o3d.geometry.TriangleMesh.create_box(*size)
-        box.rotate(o3d.geometry.get_rotation_matrix_from_xyz([0, 0, rng.uniform(0, np.pi)]), center=size / 2)
-        parts.append(box.translate(np.r_[rng.uniform([0.2, 0.6], [2.6, 2.4]) - size[:2] / 2, 0.0]))
+    sx, sy = size
+    parts = [o3d.geometry.TriangleMesh.create_box(sx, sy, 0.02).translate([0, 0, -0.02]),
+             o3d.geometry.TriangleMesh.create_box(0.02, sy, 2.2).translate([-0.02, 0, 0])]
+    if corridor:
+        parts.append(o3d.geometry.TriangleMesh.create_box(0.02, sy, 2.2).translate([sx, 0, 0]))
+    else:
+        parts.append(o3d.geometry.TriangleMesh.create_box(sx, 0.02, 2.2).translate([0, sy, 0]))
+    for _ in range(n_boxes):
+        box_size = rng.uniform([0.15, 0.15, 0.1], [0.7, 0.6, 0.9])
+        box = o3d.geometry.TriangleMesh.create_box(*box_size)
+        box.rotate(o3d.geometry.get_rotation_matrix_from_xyz([0, 0, rng.uniform(0, np.pi)]), center=box_size / 2)
+        low, high = np.array([0.2, 0.6]) * [sx / 3.2, sy / 2.8], np.array([sx - 0.6, sy - 0.4])
+        parts.append(box.translate(np.r_[rng.uniform(low, high) - box_size[:2] / 2, 0.0]))
     scene = o3d.t.geometry.RaycastingScene()
     for mesh in parts:
         scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
@@ -154,17 +160,31 @@ def _depth_camera_cloud(scene, T_world_cam, rng, width=200, height=150, f=150.0,
     return rays_cam[hit] * z[:, None]
 
 
-@pytest.fixture(scope="module")
-def room_pair():
-    """Two overlapping views of the room (the second camera 0.5 m aside, turned by ~20 deg):
-    (query PointCloud, ref PointCloud, T_ref_from_query (4, 4))."""
-    scene, rng = _room_scene(), np.random.default_rng(0)
-    T_w_ref = _look_at(np.array([3.0, -0.6, 1.6]), [1.4, 1.6, 0.3])
-    T_w_query = _look_at(np.array([2.6, -0.9, 1.4]), [1.8, 1.7, 0.4])
+# (scene kwargs, (ref eye, ref target), (query eye, query target)): two overlapping views each, the
+# query camera 0.4-0.5 m aside of the reference one and turned by about 20 deg
+SCENES = {
+    "room": ({}, ([3.0, -0.6, 1.6], [1.4, 1.6, 0.3]), ([2.6, -0.9, 1.4], [1.8, 1.7, 0.4])),
+    "room_b": ({"seed": 7}, ([3.0, -0.6, 1.6], [1.4, 1.6, 0.3]), ([2.6, -0.9, 1.4], [1.8, 1.7, 0.4])),
+    "corridor": ({"seed": 11, "size": (1.8, 8.0), "n_boxes": 8, "corridor": True},
+                 ([0.9, -0.5, 1.5], [0.9, 4.0, 0.5]), ([1.3, 0.0, 1.4], [0.2, 4.5, 0.6])),
+}
+
+
+def scene_pair(name: str):
+    """Two views of SCENES[name]: (query PointCloud, ref PointCloud, T_ref_from_query (4, 4))."""
+    scene_kwargs, (ref_eye, ref_target), (query_eye, query_target) = SCENES[name]
+    scene, rng = _room_scene(**scene_kwargs), np.random.default_rng(0)
+    T_w_ref = _look_at(np.array(ref_eye, float), ref_target)
+    T_w_query = _look_at(np.array(query_eye, float), query_target)
     as_cloud = lambda p: o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
     query = as_cloud(_depth_camera_cloud(scene, T_w_query, rng))
     ref = as_cloud(_depth_camera_cloud(scene, T_w_ref, rng))
     return query, ref, invert_transform(T_w_ref) @ T_w_query
+
+
+@pytest.fixture(scope="module")
+def room_pair():
+    return scene_pair("room")
 
 
 def _errors(res, T_true):
@@ -177,13 +197,56 @@ def test_the_room_pair_is_scene_sized_and_its_views_differ(room_pair):
     assert rotation_error_deg(T_true, np.eye(4)) > 15.0 and np.linalg.norm(T_true[:3, 3]) > 0.3
 
 
+def _successes(query, ref, T_true, seeds, method="fpfh_ransac", **options) -> list:
+    """The seeds whose pose is within 2 deg and 5 cm of T_true, with a metric 2.5 cm voxel."""
+    good = []
+    for seed in seeds:
+        rot_deg, trans_m = _errors(regtool.register(query, ref, method=method, voxel=0.025, seed=seed, **options),
+                                   T_true)
+        if rot_deg < 2.0 and trans_m < 0.05:
+            good.append(seed)
+    return good
+
+
 def test_fpfh_ransac_registers_a_room_with_a_metric_voxel(room_pair):
     query, ref, T_true = room_pair
+    assert len(_successes(query, ref, T_true, range(4))) == 4
     res = regtool.register(query, ref, method="fpfh_ransac", voxel=0.025)
-    rot_deg, trans_m = _errors(res, T_true)
-    assert rot_deg < 5.0 and trans_m < 0.05, (rot_deg, trans_m)
     assert res.info["scale"] == {"extent": pytest.approx(res.info["ref_extent"]), "source": "metric",
                                  "voxel": 0.025, "sources": {"voxel": "metric"}}
+    assert res.info["mutual_filter"] is True          # "auto": a scene-sized cloud matches mutually
+    assert set(res.info["candidates"]["polished"]) <= set(range(res.info["candidates"]["n"]))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scene", ["room", "room_b"])
+def test_fpfh_ransac_registers_rooms_on_nearly_every_seed(scene):
+    query, ref, T_true = scene_pair(scene)
+    assert len(_successes(query, ref, T_true, range(16))) >= 15
+
+
+@pytest.mark.slow
+def test_fpfh_ransac_finds_a_corridor_on_a_good_share_of_seeds():
+    """A corridor (two long walls, 8 boxes) is self-similar for FPFH: about 1% of the matches are
+    right. fpfh_ransac found it on 9 of 16 seeds, plain Open3D on none."""
+    query, ref, T_true = scene_pair("corridor")
+    assert len(_successes(query, ref, T_true, range(16))) >= 6
+
+
+def test_the_candidate_polish_and_auto_mutual_matching_on_an_object():
+    q, r = _object_pair()
+    res = regtool.register(q, r, method="fpfh_ransac")
+    off = regtool.register(q, r, method="fpfh_ransac", local_refine_top=0)
+    assert res.info["mutual_filter"] is False and off.info["candidates"]["polished"] == []
+    polished = res.info["candidates"]["polished"]
+    assert len(polished) <= 3
+    # a polished candidate replaced its original only where its score rose
+    for i in polished:
+        assert res.info["candidates"]["scores"][i] > off.info["candidates"]["scores"][i]
+    with pytest.raises(InputError, match="mutual_filter"):
+        regtool.register(q, r, method="fpfh_ransac", mutual_filter="sometimes")
+    with pytest.raises(InputError, match="local_refine_top"):
+        regtool.register(q, r, method="fpfh_ransac", local_refine_top=-1)
 
 
 def test_the_relative_default_on_a_room_says_which_scale_it_used(room_pair):

@@ -23,9 +23,12 @@ from time import perf_counter
 import numpy as np
 
 from regtool._o3d import o3d
+from regtool._threads import open3d_threads
+from regtool.backends.fpfh_scoring import POSE_SCORERS, register_pose_scorer  # noqa: F401 (public here too)
 from regtool.backends.registry import Backend, BackendFailure, BackendOutput, register_backend
 from regtool.geometry.normals import downsample_with_normals
 from regtool.geometry.se3 import transform_points
+from regtool.refine.icp import ICP_THREADS
 from regtool.scales import check_metric_options, resolve_lengths
 
 MIN_POINTS = 10            # fewer voxelised points than this: no features worth matching
@@ -33,6 +36,9 @@ MIN_CORRESPONDENCES = 6
 FULL_CONFIDENCE_INLIERS = 30   # inlier correspondences at which the inlier count stops limiting confidence
 RANSAC_CHUNK_ELEMENTS = 2_000_000  # hypotheses x correspondences scored per vectorised step
 CANDIDATE_POOL_FACTOR = 8  # RANSAC keeps this x n_candidates best hypotheses before the distinct cut
+# mutual_filter="auto" matches mutually above this many voxelised query points (a scene, not an
+# object): there one-way matches are right about 1% of the time and RANSAC's draws miss them.
+MUTUAL_AUTO_POINTS = 4000
 
 
 @dataclass
@@ -45,7 +51,7 @@ class FpfhOptions:
     feature_radius_mult: float = 5.0  # FPFH radius = this x voxel
     feature_max_nn: int = 100
     distance_mult: float = 1.5       # inlier distance = this x voxel
-    mutual_filter: bool = True
+    mutual_filter: bool | str = True  # True, False or "auto" (mutual above MUTUAL_AUTO_POINTS query points)
 
     def __post_init__(self):
         for name in ("voxel_rel", "normal_radius_mult", "feature_radius_mult", "distance_mult"):
@@ -53,6 +59,8 @@ class FpfhOptions:
             if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a positive number, got {value!r}")
         check_metric_options(self, ("voxel",))
+        if not (isinstance(self.mutual_filter, bool) or self.mutual_filter == "auto"):
+            raise ValueError(f"mutual_filter: expected True, False or 'auto', got {self.mutual_filter!r}")
         if int(self.feature_max_nn) < 1:
             raise ValueError(f"feature_max_nn: expected a positive integer, got {self.feature_max_nn!r}")
 
@@ -237,101 +245,24 @@ def distinct_poses(Ts: np.ndarray, n: int, min_rotation_deg: float, min_translat
     return np.asarray(kept, dtype=np.int64)
 
 
-class GeometricAgreement:
-    """Dense agreement of candidate poses T_ref_from_query over the whole voxelised clouds.
-
-    query_down, ref_down: Open3D PointClouds (camera frames, metres) with normals facing their
-    cameras (the FPFH front end's clouds). A moved query point AGREES with the reference when
-    its nearest reference point q lies within ``search_radius`` m, its point-to-plane distance
-    |n_q . (p - q)| is below ``threshold`` m and the normals agree (cos >= ``normal_cos``: a
-    surface seen by both cameras has its camera-facing normals agree once moved; the chance
-    coincidences of a wrong pose mostly do not). For poses (K, 4, 4):
-      fitness   (K,) fraction of query points that agree with the reference
-      coverage  (K,) fraction of reference points that agree with the moved query
-    """
-
-    def __init__(self, query_down, ref_down, threshold: float, search_radius: float, normal_cos: float = 0.7):
-        from scipy.spatial import cKDTree
-
-        self.q_pts, self.r_pts = np.asarray(query_down.points), np.asarray(ref_down.points)
-        self.q_nrm, self.r_nrm = np.asarray(query_down.normals), np.asarray(ref_down.normals)
-        if len(self.q_nrm) != len(self.q_pts) or len(self.r_nrm) != len(self.r_pts):
-            raise ValueError("query_down, ref_down: expected clouds with normals")
-        self.q_tree, self.r_tree = cKDTree(self.q_pts), cKDTree(self.r_pts)
-        self.threshold, self.search_radius = float(threshold), float(search_radius)
-        self.normal_cos = float(normal_cos)
-
-    def _agreeing(self, moved, moved_nrm, tgt_pts, tgt_nrm, tree) -> np.ndarray:
-        """moved, moved_nrm (K, N, 3) -> (K,) fraction of agreeing points."""
-        K, N = moved.shape[:2]
-        flat, flat_nrm = moved.reshape(-1, 3), moved_nrm.reshape(-1, 3)
-        dist, idx = tree.query(flat, distance_upper_bound=self.search_radius)
-        hit = np.flatnonzero(dist < self.search_radius)
-        ok = np.zeros(len(flat), dtype=bool)
-        j = idx[hit]
-        plane = np.abs(np.einsum("ij,ij->i", flat[hit] - tgt_pts[j], tgt_nrm[j]))
-        cos = np.einsum("ij,ij->i", flat_nrm[hit], tgt_nrm[j])
-        ok[hit] = (plane < self.threshold) & (cos >= self.normal_cos)
-        return ok.reshape(K, N).mean(axis=1)
-
-    def terms(self, Ts: np.ndarray) -> dict:
-        """Ts (K, 4, 4) -> {"fitness": (K,), "coverage": (K,)}."""
-        Ts = np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4)
-        R, t = Ts[:, :3, :3], Ts[:, :3, 3]
-        if len(self.q_pts) == 0 or len(self.r_pts) == 0:
-            zero = np.zeros(len(Ts))
-            return {"fitness": zero, "coverage": zero}
-        q_moved = np.einsum("kij,nj->kni", R, self.q_pts) + t[:, None]
-        q_nrm = np.einsum("kij,nj->kni", R, self.q_nrm)
-        r_in_q = np.einsum("kni,kij->knj", self.r_pts[None] - t[:, None], R)     # R^T (p - t)
-        r_nrm = np.einsum("ni,kij->knj", self.r_nrm, R)
-        return {"fitness": self._agreeing(q_moved, q_nrm, self.r_pts, self.r_nrm, self.r_tree),
-                "coverage": self._agreeing(r_in_q, r_nrm, self.q_pts, self.q_nrm, self.q_tree)}
-
-
-SCORE_THRESHOLD_REL = 0.01   # point-to-plane agreement distance, x the reference extent
-SCORE_NORMAL_COS = 0.7
-
-
-def geometric_scores(query_view, ref_view, poses: np.ndarray, *, query_down, ref_down, voxel: float,
-                     **_context) -> np.ndarray:
-    """The default pose scorer: poses (K, 4, 4) T_ref_from_query -> (K,) fitness + coverage of
-    ``GeometricAgreement`` on the voxelised clouds (point-to-plane within SCORE_THRESHOLD_REL x
-    the reference extent, nearest point within 1 voxel, normals agreeing). Higher is better."""
-    agreement = GeometricAgreement(query_down, ref_down, SCORE_THRESHOLD_REL * ref_view.extent,
-                                   search_radius=voxel, normal_cos=SCORE_NORMAL_COS)
-    terms = agreement.terms(poses)
-    return terms["fitness"] + terms["coverage"]
-
-
-def verifier_scores(query_view, ref_view, poses: np.ndarray, **_context) -> np.ndarray:
-    """Pose scorer "verify": the render-and-compare verifier's selection scores
-    (``regtool.verify.score_poses``, issue 17) of poses (K, 4, 4) T_ref_from_query."""
-    from regtool.verify import score_poses
-
-    return score_poses(query_view, ref_view, poses)[0]
-
-
-# Pose scorers: name -> scorer(query_view, ref_view, poses (K, 4, 4) T_ref_from_query, **context)
-# -> (K,) scores, higher better, deterministic, no ground truth. context: query_down, ref_down
-# (the voxelised clouds with normals), voxel (m). Others plug in with register_pose_scorer.
-POSE_SCORERS = {"geometric": geometric_scores, "verify": verifier_scores}
-
-
-def register_pose_scorer(name: str, scorer) -> None:
-    """Make ``scorer(query_view, ref_view, poses, **context) -> (K,) scores`` selectable as
-    ``fpfh_ransac``'s ``pose_scorer=name``."""
-    if not callable(scorer):
-        raise TypeError(f"scorer: expected a callable, got {type(scorer).__name__}")
-    POSE_SCORERS[str(name)] = scorer
-
-
 def fit_confidence(query_down, ref_down, T: np.ndarray, threshold: float, n_inliers: int) -> tuple[float, float]:
     """(confidence, fitness): fitness = fraction of voxelised query points within ``threshold`` m
     of the reference under T; confidence = fitness x min(1, n_inliers / FULL_CONFIDENCE_INLIERS)."""
     ev = o3d.pipelines.registration.evaluate_registration(query_down, ref_down, threshold, T)
     fitness = float(ev.fitness)
     return fitness * min(1.0, n_inliers / FULL_CONFIDENCE_INLIERS), fitness
+
+
+def polish_pose(query_down, ref_down, T: np.ndarray, max_distance: float, iterations: int) -> np.ndarray:
+    """Point-to-plane ICP of T (4, 4) T_ref_from_query on the voxelised clouds (normals needed),
+    pairing points within ``max_distance`` m, on one Open3D thread (same call, same bits)."""
+    reg = o3d.pipelines.registration
+    with open3d_threads(ICP_THREADS):
+        result = reg.registration_icp(query_down, ref_down, float(max_distance), np.asarray(T, dtype=np.float64),
+                                      reg.TransformationEstimationPointToPlane(),
+                                      reg.ICPConvergenceCriteria(max_iteration=int(iterations)))
+    T_new = np.asarray(result.transformation, dtype=np.float64)
+    return T_new if np.all(np.isfinite(T_new)) else np.asarray(T, dtype=np.float64)
 
 
 class _FpfhBackend(Backend):
@@ -344,7 +275,10 @@ class _FpfhBackend(Backend):
         query_down, feat_query = fpfh_cloud(query, voxel, opts)
         ref_down, feat_ref = fpfh_cloud(ref, voxel, opts)
         t1 = perf_counter()
-        corr, mutual_used = match_features(feat_query, feat_ref, opts.mutual_filter)
+        mutual = opts.mutual_filter
+        if mutual == "auto":
+            mutual = len(query_down.points) > MUTUAL_AUTO_POINTS
+        corr, mutual_used = match_features(feat_query, feat_ref, mutual)
         if len(corr) < MIN_CORRESPONDENCES:
             raise BackendFailure(f"only {len(corr)} feature correspondences (need {MIN_CORRESPONDENCES})")
         timings = {"features": t1 - t0, "matching": perf_counter() - t1}
@@ -360,16 +294,22 @@ class FpfhRansac(_FpfhBackend):
         max_iterations: int = 100_000
         ransac_confidence: float = 0.999
         edge_similarity: float = 0.9
-        mutual_filter: bool = False     # off: with few true matches (real depth) mutual drops too many
+        mutual_filter: bool | str = "auto"  # objects one-way (mutual drops too many true matches on
+                                            # real depth), scenes mutual
         feature_max_nn: int = 50        # FPFH neighbours (100 elsewhere): sharper on partial views, faster
         n_candidates: int = 16          # distinct RANSAC hypotheses re-scored (1: the max-inlier pose)
         pose_scorer: str = "geometric"  # a POSE_SCORERS name; "inliers": most correspondence inliers
         distinct_rotation_deg: float = 5.0   # hypotheses closer than this AND 1 voxel are one
+        local_refine_top: int = 3       # best-scored candidates polished by ICP before the pick (0: off)
+        local_refine_iterations: int = 15   # point-to-plane iterations of that polish
 
         def __post_init__(self):
             super().__post_init__()
             if int(self.n_candidates) < 1:
                 raise ValueError(f"n_candidates: expected a positive integer, got {self.n_candidates!r}")
+            for name in ("local_refine_top", "local_refine_iterations"):
+                if int(getattr(self, name)) < 0:
+                    raise ValueError(f"{name}: expected an integer >= 0, got {getattr(self, name)!r}")
             if self.pose_scorer != "inliers" and self.pose_scorer not in POSE_SCORERS:
                 raise ValueError(f"pose_scorer: expected 'inliers' or one of {sorted(POSE_SCORERS)}, "
                                  f"got {self.pose_scorer!r}")
@@ -420,12 +360,27 @@ class FpfhRansac(_FpfhBackend):
             fitted.append(T_fit)
             inlier_sets.append(inl)
         fitted = np.stack(fitted)
-        scores = np.asarray(POSE_SCORERS[opts.pose_scorer](query, ref, fitted, query_down=query_down,
-                                                           ref_down=ref_down, voxel=voxel), dtype=np.float64)
+
+        def score(poses):
+            return np.asarray(POSE_SCORERS[opts.pose_scorer](query, ref, poses, query_down=query_down,
+                                                             ref_down=ref_down, voxel=voxel), dtype=np.float64)
+
+        scores = score(fitted)
+        polished = []
+        if int(opts.local_refine_top) > 0 and int(opts.local_refine_iterations) > 0:
+            top = np.argsort(-np.round(scores, 12), kind="stable")[:int(opts.local_refine_top)]
+            refined = np.stack([polish_pose(query_down, ref_down, fitted[i], threshold,
+                                            int(opts.local_refine_iterations)) for i in top])
+            refined_scores = score(refined)
+            for i, T_new, s_new in zip(top, refined, refined_scores):
+                if s_new > scores[i]:
+                    fitted[i], scores[i] = T_new, s_new
+                    inlier_sets[i] = np.sum((transform_points(T_new, src) - tgt) ** 2, axis=1) < thr2
+                    polished.append(int(i))
         counts = np.array([inl.sum() for inl in inlier_sets])
         best = int(np.lexsort((-counts, -np.round(scores, 12)))[0])
         info = {"n": int(len(fitted)), "chosen": best, "scorer": opts.pose_scorer,
-                "scores": scores.tolist(), "inliers": counts.tolist()}
+                "scores": scores.tolist(), "inliers": counts.tolist(), "polished": polished}
         return fitted[best], inlier_sets[best], info
 
 
