@@ -38,19 +38,23 @@ def test_bbox_diagonal_of_a_unit_cube_is_root_three():
     assert bbox_diagonal(cloud(pts)) == pytest.approx(np.sqrt(3.0))
 
 
-# raw RANSAC at a 4% voxel is coarse; its ICP variant must be accurate
+# raw RANSAC at a 4% voxel is coarse; its ICP variant must be accurate. Open3D's RANSAC draws
+# differently per run (threads), so this is a rate: at least 4 of 6 pairs. Measured over 40 runs
+# each (seeds 0-39, 1 and 2 threads), the 6 pairs succeeded at 1.0, 0.95, 0.8, 1.0, 1.0, 0.975
+# (raw) and 1.0, 0.975, 0.925, 1.0, 1.0, 1.0 (ICP): 3 misses in one run come out at about 3e-4,
+# where the earlier "2 of the first 3" failed about 1 run in 100 (raw).
 @pytest.mark.parametrize("method,rot_deg,disp_m", [("open3d_reference", 20.0, 0.015),
                                                    ("open3d_reference_icp", 3.0, 0.003)])
 def test_reference_recovers_moderate_view_changes_of_a_rendered_shape(method, rot_deg, disp_m):
     rng = np.random.default_rng(3)
     ok = 0
-    for _ in range(3):
+    for _ in range(6):
         (q, r), T_gt = _views(rng, 25.0)
         res = regtool.register(q, r, method=method)
         assert res.info["deterministic"] is False and res.info["voxel"] > 0
         rot, disp = pose_errors(res.transformation, T_gt, prepare_view(q).points)
         ok += rot < rot_deg and disp < disp_m
-    assert ok >= 2
+    assert ok >= 4, (method, ok)
 
 
 def test_reference_icp_variant_moves_the_ransac_pose_and_reports_icp_fitness():

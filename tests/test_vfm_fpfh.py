@@ -69,15 +69,23 @@ def relative_pair(mesh, angle_deg, axis, seed=0):
 
 @pytest.mark.parametrize("angle_deg, axis", [(0, (0, 0, 1)), (30, (0, 1, 0)), (45, (1, 1, 0))])
 def test_recovers_known_motions_of_a_textured_object(angle_deg, axis):
+    """A rate over RANSAC seeds, at least 2 of 3: the 4%-voxel RANSAC pose scatters by a few
+    degrees with the draw (measured over 48 seeds at 30 deg: up to 4.7 deg, 4 of 48 above 4 deg),
+    so one seed's pose against 5 deg is a bet on that draw (and on the features' last bits)."""
     query, ref, T_gt = relative_pair(asymmetric_mesh(), angle_deg, axis)
-    res = regtool.register(query, ref, method="vfm_fpfh")
-    assert rotation_error_deg(res.transformation[:3, :3], T_gt[:3, :3]) < 5.0
-    # ADD-like error on the query's object points: below 5% of the ~0.14 m object
-    pts = res.query_points
-    assert np.mean(np.linalg.norm(transform_points(res.transformation, pts) - transform_points(T_gt, pts), axis=1)) < 0.007
-    assert res.confidence > 0.5
-    for stage in ("backbone", "features", "matching", "ransac", "total"):
-        assert stage in res.timings
+    ok, errors = 0, []
+    for seed in (0, 1, 2):
+        res = regtool.register(query, ref, method="vfm_fpfh", seed=seed)
+        rot = rotation_error_deg(res.transformation[:3, :3], T_gt[:3, :3])
+        # ADD-like error on the query's object points: below 5% of the ~0.14 m object
+        pts = res.query_points
+        add = np.mean(np.linalg.norm(transform_points(res.transformation, pts) - transform_points(T_gt, pts), axis=1))
+        ok += rot < 5.0 and add < 0.007
+        errors.append((rot, add))
+        assert res.confidence > 0.5
+        for stage in ("backbone", "features", "matching", "ransac", "total"):
+            assert stage in res.timings
+    assert ok >= 2, errors
 
 
 def test_same_inputs_and_seed_give_the_same_pose_and_other_seeds_also_recover_the_motion():
