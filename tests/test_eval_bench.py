@@ -300,3 +300,38 @@ def _rank_main():
 
 if __name__ == "__main__":
     _rank_main()
+
+
+@register_backend("test_seed_offset")
+class SeedOffsetBackend(CentroidBackend):
+    """test_centroid moved by ``seed`` cm along x: each method seed scores differently."""
+
+    def estimate(self, query, ref, seed):
+        out = super().estimate(query, ref, seed)
+        out.transformation[0, 3] += 0.01 * seed
+        return out
+
+
+def test_method_seeds_repeat_each_method_on_the_same_pairs_and_report_mean_and_spread(pairs, tmp_path, monkeypatch):
+    from regtool.eval.seeds import parse_seeds, run_seeds
+
+    seen = []
+    real_register = regtool.register
+
+    def spy(query, ref, **kwargs):
+        seen.append((id(query), kwargs["seed"]))
+        return real_register(query, ref, **kwargs)
+
+    monkeypatch.setattr(regtool, "register", spy)
+    run_seeds(pairs[:3], BenchSpec(methods=["test_seed_offset"], seed=5), tmp_path, [0, 2], progress=False)
+    per_seed = [json.loads((tmp_path / f"seed_{s}" / "summary.json").read_text())["accuracy"]["test_seed_offset"]
+                ["all"]["AR"] for s in (0, 2)]
+    row = json.loads((tmp_path / "seeds.json").read_text())["methods"]["test_seed_offset"]
+    assert row["AR"] == pytest.approx(per_seed) and per_seed[0] > per_seed[1]   # 2 cm off scores lower
+    assert row["mean"] == pytest.approx(np.mean(per_seed)) and row["spread"] == pytest.approx(per_seed[0] - per_seed[1])
+    assert {s for _, s in seen} == {0, 2}
+    assert {q for q, s in seen if s == 0} == {q for q, s in seen if s == 2}      # the same pairs
+    assert "| test_seed_offset |" in (tmp_path / "seeds.md").read_text()
+    assert parse_seeds("0,1,2") == [0, 1, 2]
+    with pytest.raises(regtool.InputError, match="--seeds"):
+        parse_seeds("0,0")

@@ -215,7 +215,8 @@ def generate_pairs(protocol: str, n_pairs: int, seed: int = 0, split: str = "val
 
 def load_pairs(source: str | os.PathLike, n_pairs: int | None = None, seed: int = 0) -> list[Pair]:
     """Pairs from a directory written by ``regtool render`` (BOP scenes + pairs.json), from a real
-    frame folder with a ``scene.json`` (``regtool.data.real``, default 12 pairs), or rendered on
+    frame folder with a ``scene.json`` (with meshes: ``regtool.data.real_query``, 12 pairs per
+    object; without: ``regtool.data.real``, default 12 pairs), or rendered on
     the fly from the VALIDATION objects for a protocol name (default 20 pairs)."""
     if isinstance(source, str) and source in PROTOCOLS:
         return generate_pairs(source, 20 if n_pairs is None else int(n_pairs), seed=seed)
@@ -224,7 +225,11 @@ def load_pairs(source: str | os.PathLike, n_pairs: int | None = None, seed: int 
         raise InputError(f"source: {source!r} is neither a protocol name ({sorted(PROTOCOLS)}) "
                          "nor an existing directory")
     if (path / "scene.json").exists() and not (path / "pairs.json").exists():
-        from regtool.data.real import real_frame_pairs    # one real frame: real-depth pairs
+        from regtool.data.real_query import has_meshes, real_query_pairs
+
+        if has_meshes(path):     # one real frame with meshes: real queries against rendered references
+            return real_query_pairs(path, n_pairs=n_pairs, seed=seed)
+        from regtool.data.real import real_frame_pairs    # without: the real view against itself
 
         return real_frame_pairs(path, n_pairs=12 if n_pairs is None else int(n_pairs), seed=seed)
     if not (path / "pairs.json").exists():

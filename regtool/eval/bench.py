@@ -45,10 +45,17 @@ class BenchSpec:
     seed: int = 0
     gallery_size: int = 8
     options: dict = field(default_factory=dict)   # method -> backend keyword options
+    method_seed: int | None = None   # the methods' seed; None: ``seed`` (pairs and methods alike)
+
+    @property
+    def register_seed(self) -> int:
+        return self.seed if self.method_seed is None else int(self.method_seed)
 
     def identity(self) -> dict:
         d = asdict(self)
         d.pop("gallery_size")
+        if d["method_seed"] is None:   # reports written before the field existed stay resumable
+            d.pop("method_seed")
         return d
 
 
@@ -230,7 +237,7 @@ def evaluate_pair(pair, index: int, method: str, spec: BenchSpec, meshes: MeshCa
 
     try:   # seconds: timings["total"], the pair's time (loading is timings["load"], apart)
         res, peak = peak_rss_during(lambda: regtool.register(pair.query, pair.ref, method=method, refine=spec.refine,
-                                                             seed=spec.seed, **spec.options.get(method, {})))
+                                                             seed=spec.register_seed, **spec.options.get(method, {})))
         record["peak_rss_mb"] = peak / 2 ** 20
     except Exception as exc:  # a bad pair is a recorded failure, the run goes on
         record.update(status="error", error=f"{type(exc).__name__}: {exc}",
@@ -290,7 +297,7 @@ def _warm_up(pair, method: str, spec: BenchSpec):
     import regtool
 
     try:
-        regtool.register(pair.query, pair.ref, method=method, refine=spec.refine, seed=spec.seed,
+        regtool.register(pair.query, pair.ref, method=method, refine=spec.refine, seed=spec.register_seed,
                          **spec.options.get(method, {}))
     except Exception:
         pass

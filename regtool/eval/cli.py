@@ -3,6 +3,7 @@
     regtool bench --data DIR_or_protocol --methods cvsi,fpfh_ransac,ppf_icp [--refine icp]
                   [--pairs N] [--seed S] [--shard K/N] --out REPORT_DIR
     regtool bench --merge --out REPORT_DIR            # report from the shards in REPORT_DIR
+    regtool bench --data ../shared/real/ycbv_000629 --seeds 0,1,2 --out REPORT_DIR   # real queries, 3 method seeds
     torchrun --nproc_per_node 4 -m regtool bench ...  # each rank one shard, rank 0 merges
 
 A Slurm array runs ``--shard $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT`` per task, then one
@@ -27,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--refine", default=None, help="refinement after every method, e.g. icp")
     parser.add_argument("--pairs", type=int, default=None, help="evaluate the first N pairs only")
     parser.add_argument("--seed", type=int, default=0, help="seed for pair sampling and every method")
+    parser.add_argument("--seeds", default=None,
+                        help="S1,S2,...: repeat every method with these method seeds on the pairs of --seed "
+                             "(reports OUT/seed_S, mean and spread in OUT/seeds.md)")
     parser.add_argument("--shard", default=None, help="K/N: evaluate shard K (0-based) of N and stop")
     parser.add_argument("--merge", action="store_true", help="only build the report from the shards in --out")
     parser.add_argument("--out", required=True, help="report directory")
@@ -74,6 +78,16 @@ def run(args: argparse.Namespace) -> int:
     if not args.data:
         raise InputError("--data: required (a rendered directory or a protocol name) unless --merge")
     spec = _spec_from_args(args)
+    if args.seeds:
+        from regtool.eval.seeds import parse_seeds, run_seeds
+
+        seeds = parse_seeds(args.seeds)
+        if args.shard:
+            raise InputError("--seeds: not with --shard (run one --seed per shard job instead)")
+        out = run_seeds(args.data, spec, args.out, seeds, progress=not args.no_progress, overwrite=args.overwrite)
+        print((out / "seeds.md").read_text())
+        print(f"report: {out / 'seeds.md'}")
+        return 0
     shard = bench.parse_shard(args.shard) if args.shard else None
     out = bench.run_bench(args.data, spec, args.out, shard=shard, progress=not args.no_progress,
                           overwrite=args.overwrite)
