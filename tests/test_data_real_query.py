@@ -72,3 +72,11 @@ def test_load_pairs_builds_real_queries_where_the_frame_has_meshes(frame_dir):
 
     assert load_pairs(str(frame_dir), n_pairs=1)[0].protocol == REAL_QUERY_PROTOCOL
     assert load_pairs(str(REAL_DIR), n_pairs=1)[0].protocol == "real-frame"   # no mesh there
+
+
+def test_bench_data_takes_several_sources_separated_by_commas(frame_dir):
+    from regtool.eval.bench import _load_pairs
+
+    pairs = _load_pairs(f"{frame_dir},{SHARED_REAL / 'ycbv_000001'}", 2, seed=0)
+    assert [p.meta["frame"] for p in pairs] == ["ycbv_000629"] * 2 + ["ycbv_000001"] * 2
+    assert len({p.pair_id for p in pairs}) == 4

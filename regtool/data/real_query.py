@@ -120,7 +120,7 @@ def real_query_pairs(folder, n_pairs: int | None = None, seed: int = 0,
                      rotations_per_object: int = ROTATIONS_PER_OBJECT) -> list:
     """Real-query Pairs of the frame in ``folder``: ``rotations_per_object`` per object with a
     mesh, objects in turn (pair k is object k % n, its (k // n)-th rotation), the first
-    ``n_pairs`` of them (default: all). Pair ids: real-query_SEED_NAME_J. See the module docstring."""
+    ``n_pairs`` of them (default: all). Pair ids: real-query_SEED_FOLDER_NAME_J. See the module docstring."""
     from regtool.data.mesh_sources import load_mesh
     from regtool.data.pair_types import Pair
     from regtool.data.pairs import observe, render_target_view
@@ -148,7 +148,7 @@ def real_query_pairs(folder, n_pairs: int | None = None, seed: int = 0,
         ref = observe(r_view, rng, SensorConfig(), r_view.mask_visib)
         query = Observation(rgb=frame["rgb"], depth=frame["depth"], K=frame["K"], mask=obj.mask,
                             depth_scale=frame["depth_scale"])
-        pairs.append(Pair(pair_id=f"{REAL_QUERY_PROTOCOL}_{seed}_{obj.name}_{j:03d}", query=query, ref=ref,
+        pairs.append(Pair(pair_id=f"{REAL_QUERY_PROTOCOL}_{seed}_{Path(folder).name}_{obj.name}_{j:03d}", query=query, ref=ref,
                           T_query_m2c=obj.T_m2c.copy(), T_ref_m2c=r_view.T_m2c.copy(), obj_id=obj.name,
                           model_points=obj.model_points, diameter=obj.diameter, symmetries=np.eye(4)[None],
                           mesh_path=obj.mesh_path, protocol=REAL_QUERY_PROTOCOL,

@@ -269,9 +269,14 @@ def evaluate_pair(pair, index: int, method: str, spec: BenchSpec, meshes: MeshCa
 
 # ------------------------------------------------------------------------------ running
 def _load_pairs(data, n_pairs: int | None, seed: int) -> list:
+    """Pairs of ``data``: a sequence of Pairs, a source of ``load_pairs``, or several sources
+    separated by commas (their pairs in turn; n_pairs then limits each source)."""
     if not isinstance(data, (str, os.PathLike)):        # already pairs: any indexable sequence
         return data[:n_pairs] if n_pairs else data
     from regtool.data.pairs import load_pairs
+
+    if isinstance(data, str) and "," in data:
+        return [p for source in data.split(",") if source for p in load_pairs(source, n_pairs=n_pairs, seed=seed)]
 
     return load_pairs(data, n_pairs=n_pairs, seed=seed)
 

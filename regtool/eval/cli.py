@@ -22,8 +22,9 @@ DEFAULT_METHODS = "cvsi,fpfh_ransac,fpfh_fgr,ppf,ppf_icp"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = __doc__.replace("``", "")
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.add_argument("--data", help="a directory written by `regtool render` or a protocol name "
-                                       "(view-pairs, challenging, mild, first-frame, real-like)")
+    parser.add_argument("--data", help="a directory written by `regtool render`, a real frame folder "
+                                       "(scene.json), a protocol name (view-pairs, challenging, mild, "
+                                       "first-frame, real-like), or several separated by commas")
     parser.add_argument("--methods", default=DEFAULT_METHODS, help=f"comma-separated (default {DEFAULT_METHODS})")
     parser.add_argument("--refine", default=None, help="refinement after every method, e.g. icp")
     parser.add_argument("--pairs", type=int, default=None, help="evaluate the first N pairs only")
