@@ -396,3 +396,22 @@ def test_cvsi_and_its_vfm_fpfh_pool_member_run_the_backbone_once_per_view(coarse
     assert calls == [1, 1]
     pooled = res.info["selection_poses"][res.info["selection_candidates"].index("vfm_fpfh")]
     np.testing.assert_array_equal(np.asarray(pooled), alone.transformation)
+
+
+def test_weights_by_name_resolve_to_the_shipped_files_and_bring_their_verifier():
+    from regtool.backends.cvsi import DEFAULT_WEIGHTS, NAMED_WEIGHTS, WEIGHTS_DIR, resolve_weights
+
+    assert resolve_weights(None) == DEFAULT_WEIGHTS
+    for name, (checkpoint, verifier) in NAMED_WEIGHTS.items():
+        assert resolve_weights(name) == WEIGHTS_DIR / checkpoint
+        assert (WEIGHTS_DIR / verifier).is_file()
+    with pytest.raises(regtool.InputError, match=r"unknown name 'nope'.*b0"):
+        resolve_weights("nope")
+
+
+def test_a_named_weights_registrar_uses_that_weights_verifier():
+    from regtool.backends.cvsi import NAMED_WEIGHTS, WEIGHTS_DIR, CVSIRegistrar
+
+    reg = CVSIRegistrar("b0")
+    assert reg.verifier_path == str(WEIGHTS_DIR / NAMED_WEIGHTS["b0"][1])
+    assert CVSIRegistrar("b0", verifier="mine.json").verifier_path == "mine.json"

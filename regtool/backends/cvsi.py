@@ -31,7 +31,11 @@ import torch
 from regtool.backends.registry import Backend, BackendOutput, register_backend
 from regtool.errors import InputError
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "cvsi_default.pt"
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+# weights name -> (checkpoint, the verifier fitted on that model's candidates), in WEIGHTS_DIR
+NAMED_WEIGHTS = {"b0": ("cvsi_default.pt", "verifier.json")}
+DEFAULT_WEIGHTS_NAME = "b0"
+DEFAULT_WEIGHTS = WEIGHTS_DIR / NAMED_WEIGHTS[DEFAULT_WEIGHTS_NAME][0]
 POOL_BACKENDS = ("vfm_fpfh", "fpfh_ransac", "fpfh_fgr", "ppf")
 SELECT_MAX_POINTS = 1000   # points of each cloud that score the candidates (regtool.verify)
 SELECT_AGREEMENT_WEIGHT = 0.0   # on the model's agreement, added to the verifier's score
@@ -57,13 +61,22 @@ STOP_ABOVE = 0.75               # default stop_above: the pool is skipped where 
 
 
 def resolve_weights(weights) -> Path:
-    """weights option (None or a path) -> an existing checkpoint path, or a clear InputError."""
+    """weights option (None, a NAMED_WEIGHTS name or a path) -> an existing checkpoint path, or a
+    clear InputError."""
     if weights is None:
         if DEFAULT_WEIGHTS.is_file():
             return DEFAULT_WEIGHTS
         raise InputError("weights: no trained CVSI weights ship with this install yet "
                          f"({DEFAULT_WEIGHTS} is missing); pass weights=PATH to a CVSI checkpoint")
+    if isinstance(weights, str) and weights in NAMED_WEIGHTS:
+        path = WEIGHTS_DIR / NAMED_WEIGHTS[weights][0]
+        if not path.is_file():
+            raise InputError(f"weights: {weights!r} names {path}, which this install lacks")
+        return path
     path = Path(weights).expanduser()
+    if isinstance(weights, str) and not path.suffix and len(path.parts) == 1 and not path.exists():
+        raise InputError(f"weights: unknown name {weights!r}; the shipped weights are {sorted(NAMED_WEIGHTS)} "
+                         "(or pass a checkpoint path)")
     if not path.is_file():
         raise InputError(f"weights: checkpoint file {str(path)!r} does not exist")
     return path
@@ -116,6 +129,8 @@ class CVSIRegistrar:
         self.refine_top = refine_top
         if not 0 < score_rel < 1:
             raise InputError(f"score_rel: expected a fraction in (0, 1), got {score_rel}")
+        if verifier is None and isinstance(model, str) and model in NAMED_WEIGHTS:   # the weights' own verifier
+            verifier = str(WEIGHTS_DIR / NAMED_WEIGHTS[model][1])
         self.verify, self.score_rel, self.verifier_path = verify, score_rel, verifier
         self.score = score            # metres: replaces score_rel x the reference extent (regtool.scales)
         self.device = resolve_device(device)
@@ -438,7 +453,8 @@ class CVSIBackend(Backend):
 
     @dataclass
     class Options:
-        weights: str | None = None     # checkpoint path; None: the shipped cvsi_default.pt
+        weights: str | None = None     # a NAMED_WEIGHTS name ("b0") or a checkpoint path; None: the
+                                       # default (DEFAULT_WEIGHTS_NAME); a name brings its own verifier
         device: str = "cpu"            # "cpu" | "cuda"
         pool: str | list | None = ("vfm_fpfh", "ppf")  # training-free backend(s) whose poses join the
                                                        # selection; None: learned only
