@@ -56,10 +56,14 @@ class SensorConfig:
 
     @classmethod
     def real_like(cls) -> "SensorConfig":
-        """Every effect on, at the strength real Kinect / Xtion / RealSense depth shows."""
-        return cls(noise_scale=(1.0, 2.0), noise_correlation_px=1.5, edge_band_px=2, flying_prob=0.4,
-                   edge_dropout_prob=0.6, shadows=True, texture_holes=True, disparity_quantization=True,
-                   misregistration_px=(1, 2), max_holes=4, dropout_prob=0.005)
+        """Every effect on, at the strengths measured on real YCB-Video (Kinect-style) frames against
+        their ground-truth renders (examples/real_sensor_study.py, docs/real_queries.md): smooth
+        axial noise, a 4 px band of dropouts and flying pixels at depth edges, few texture holes,
+        1-3 px depth-to-colour misregistration."""
+        return cls(noise_scale=(1.0, 2.0), noise_correlation_px=4.0, edge_band_px=4, flying_prob=0.3,
+                   edge_dropout_prob=0.9, shadows=True, texture_holes=True, texture_hole_prob=0.2,
+                   dark_threshold=20.0, disparity_quantization=True, misregistration_px=(1, 3), max_holes=4,
+                   dropout_prob=0.005)
 
     @classmethod
     def clean(cls) -> "SensorConfig":
