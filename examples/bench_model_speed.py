@@ -42,6 +42,7 @@ def main(argv=None) -> int:
 
     import regtool
     from regtool.backends.cvsi import CVSIRegistrar
+    from regtool.pipeline import register_encoded
     from regtool.data.pairs import generate_pairs
     from regtool.models.inputs import collate, pair_inputs, to_device, view_inputs
     from regtool.models.model import build_model, save_checkpoint
@@ -74,7 +75,7 @@ def main(argv=None) -> int:
         reg = CVSIRegistrar(str(path), args.device)
         t0 = time.perf_counter()
         ref_enc = reg.encode_reference(pair.ref)
-        reg.register_many([pair.query] * args.batch, ref_enc, batch_size=args.batch)
+        register_encoded(reg, [pair.query] * args.batch, ref_enc, batch_size=args.batch)
         batched = (time.perf_counter() - t0) / args.batch
         keys = ("preprocess", "inputs", "backbone", "cvsi", "decoder", "hypotheses", "fine")
         row = {"config": name, "params_M": n_params / 1e6, "backbone_params_M": n_backbone / 1e6,

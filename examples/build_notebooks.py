@@ -48,13 +48,13 @@ print("rotation error (deg):", round(rotation_error_deg(T_query_est, pair.T_quer
         md("How `cvsi` chose this pose: its 32 distinct learned hypotheses and the poses of the "
         "`vfm_fpfh` and `ppf` backends compete by the render-and-compare verifier (`regtool.verify`: "
         "each view's points moved into the other camera and compared with what it observed); "
-        "no ground truth. `probability` is the verifier's calibrated P(right pose); fitness, "
-        "coverage and the model's agreement are shown beside it. The six best candidates:"),
+        "no ground truth. `probability` is the verifier's calibrated P(right pose); fitness "
+        "and coverage are shown beside it. The six best candidates:"),
         '''if "selection_scores" in res.info:
     scores, names = res.info["selection_scores"], res.info["selection_candidates"]
     print("selected:", res.info["selected"])
     for k in np.argsort(scores["total"])[::-1][:6]:
-        print(f"{names[k]:12s}", "  ".join(f"{name} {scores[name][k]:.2f}" for name in ("verifier", "probability", "fitness", "coverage", "agreement")))''',
+        print(f"{names[k]:12s}", "  ".join(f"{name} {scores[name][k]:.2f}" for name in ("verifier", "probability", "fitness", "coverage")))''',
         md("Green: the ground-truth outline of the object in the query; magenta: the outline under the estimated pose."),
         '''from regtool.viz.overlay import pose_overlay
 img = pose_overlay(pair.query.rgb, pair.query.K, pair.model_points, T_query_est, pair.T_query_m2c)

@@ -1,12 +1,12 @@
-"""How much the verifier check on refinement (``RefineOptions.verify``) is worth: a bench run's
+"""How much the verifier check on refinement (``regtool.verify.keep_if_better``) is worth: a bench run's
 poses refined by ICP with and without the check, scored against the ground truth.
 
     regtool bench --data DATA --methods cvsi --out REPORT            # the unrefined poses
     python examples/refine_check_study.py --data DATA --report REPORT [--method cvsi]
         [--pairs N --seed S] [--refine icp point_to_plane] [--json OUT.json]
 
-Per pair and refinement: (AR_MSSD+AR_MSPD)/2 of the bench pose, of ``refine_pose(..., verify=False)``
-(ICP unchecked) and of ``refine_pose`` (kept only when the verifier rates it at least as high).
+Per pair and refinement: (AR_MSSD+AR_MSPD)/2 of the bench pose, of ``refine_pose`` (ICP
+unchecked) and of it through ``keep_if_better`` (kept only when the verifier rates it at least as high).
 Prints the means over all pairs with the paired bootstrap of checked - unchecked. ``--data`` is
 what ``regtool bench --data`` took (a render folder, or a protocol name with --pairs / --seed).
 """
@@ -35,6 +35,7 @@ def main(argv=None) -> int:
     from regtool.eval.compare import pair_ar, paired_bootstrap
     from regtool.preprocess import prepare_pair
     from regtool.refine import refine_pose
+    from regtool.verify import keep_if_better
 
     records = {r["pair_id"]: r for r in load_records(a.report)[0] if r["method"] == a.method}
     rows = []
@@ -47,8 +48,9 @@ def main(argv=None) -> int:
         query_view, ref_view = prepare_pair(pair.query, pair.ref)
         row = {"pair_id": pair.pair_id, "none": pair_ar(record)}
         for method in a.refine:
+            T_free, _ = refine_pose(query_view, ref_view, T0, method=method)
             for name, verify in ((method, False), (f"{method}_checked", True)):
-                T, info = refine_pose(query_view, ref_view, T0, method=method, verify=verify)
+                T, info = keep_if_better(query_view, ref_view, T0, T_free) if verify else (T_free, {})
                 errors = pose_errors(np.linalg.inv(T) @ T_ref, pair, None, None)
                 row[name] = pair_ar({"diameter": pair.diameter, "image_width": pair.query.width, "errors": errors})
                 if verify:

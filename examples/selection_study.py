@@ -5,8 +5,8 @@ pose: every candidate of every pair, scored offline against the ground truth.
 
 Step 1 (``collect``, cached in ``--cache``, resumes): per pair, cvsi runs once with all four pool
 backends; its info holds every candidate (the learned hypotheses, then vfm_fpfh, ppf, fpfh_ransac,
-fpfh_fgr; the pool backends' poses are exactly what those methods return alone) with the model's
-agreement and the fitness / coverage at 3%. Each candidate gets its ground-truth per-pair AR
+fpfh_fgr; the pool backends' poses are exactly what those methods return alone) with the
+fitness / coverage at 3%. Each candidate gets its ground-truth per-pair AR
 ((MSSD recall + MSPD recall) / 2) and success (MSSD < 0.1 d). ``--pool-from OTHER_CACHE``: the model
 runs learned-only and the (training-free) pool candidates come from another model's records of
 the same pairs. Step 2: the verifier's terms of every candidate (``regtool.verify.PoseVerifier``,
@@ -38,7 +38,7 @@ def candidates_of(pair, weights, verify: int = 32, pool_record: dict | None = No
     """One pair -> JSON-ready record of its cvsi candidates with ground-truth scores.
     ``pool_record``: this pair's record from another model's cache: the model then runs
     learned-only and the pool candidates (training-free, the same for every model) are taken from
-    that record, with its ground-truth scores (their "agreement" is the other model's)."""
+    that record, with its ground-truth scores."""
     import regtool
     from regtool.eval.bench import group_of
     from regtool.eval.compare import pair_ar
@@ -52,12 +52,12 @@ def candidates_of(pair, weights, verify: int = 32, pool_record: dict | None = No
     ar = [pair_ar({**record, "errors": {"mssd": a, "mspd": b}}) for a, b in zip(mssd, mspd)]
     out = {"pair_id": pair.pair_id, "group": group_of(pair), "obj_id": str(pair.obj_id), **record,
            "names": names, "poses": Ts.tolist(), "ar": ar, "mssd": mssd,
-           "agreement": sel["agreement"], "fitness": sel["fitness"], "coverage": sel["coverage"],
+           "fitness": sel["fitness"], "coverage": sel["coverage"],
            "cvsi_seconds": float(res.timings["total"]),
            "pool_seconds": {k: float(v) for k, v in res.timings.items() if k.startswith("pool")}}
     if pool_record is not None:
         keep = [k for k, n in enumerate(pool_record["names"]) if not n.startswith("learned_")]
-        for key in ("names", "poses", "ar", "mssd", "agreement", "fitness", "coverage"):
+        for key in ("names", "poses", "ar", "mssd", "fitness", "coverage"):
             out[key] = list(out[key]) + [pool_record[key][k] for k in keep]
         out["pool_seconds"] = pool_record["pool_seconds"]
     return out
@@ -179,7 +179,7 @@ def load_cache(path) -> list[dict]:
         if not line.strip():
             continue
         r = json.loads(line)
-        for k in ("ar", "mssd", "agreement", "fitness", "coverage"):
+        for k in ("ar", "mssd", "fitness", "coverage"):
             r[k] = np.asarray(r[k], float)
         r["poses"] = np.asarray(r["poses"], float)
         if "query_points" in r:
@@ -197,8 +197,8 @@ def allowed(rec: dict, pool) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- rules
 def legacy_total(rec):
-    """cvsi's previous selection score: fitness + coverage (3%) + the model's agreement."""
-    return rec["fitness"] + rec["coverage"] + rec["agreement"]
+    """cvsi's first selection score: fitness + coverage (3% of the reference extent)."""
+    return rec["fitness"] + rec["coverage"]
 
 
 def crude_check(rec):
@@ -335,8 +335,7 @@ def main():
     hand = Verifier(HandScorer(), None)
     recs = [r for data in args.data for r in load_cache(Path(args.cache) / f"{Path(data).name}.jsonl")[:args.pairs]]
     rules = {"current (cvsi)": legacy_total, "crude check (issue)": crude_check,
-             "hand verifier": verifier_rule(hand), "verifier": verifier_rule(verifier),
-             "verifier + agreement": lambda r: verifier.scorer(r["terms"]) + r["agreement"]}
+             "hand verifier": verifier_rule(hand), "verifier": verifier_rule(verifier)}
     print(f"verifier: {args.verifier or 'shipped'} ({verifier.scorer.kind}); {len(recs)} pairs\n")
     for pool in ([], DEFAULT_POOL):
         print(selection_table(recs, rules, pool), end="\n\n")

@@ -15,7 +15,7 @@ _PUBLIC = {
     "methods": "regtool.api",
     "prepare_reference": "regtool.reference",
     "register": "regtool.api",
-    "register_many": "regtool.reference",
+    "register_many": "regtool.api",
 }
 
 __all__ = sorted(_PUBLIC)

@@ -6,27 +6,19 @@ from time import perf_counter
 
 import numpy as np
 
-from regtool.backends.registry import (
-    BackendFailure,
-    BackendOutput,
-    available_backends,
-    get_backend,
-    get_backend_class,
-)
+from regtool.backends.named_weights import named_verifier
+from regtool.backends.registry import available_backends, get_backend, get_backend_class
 from regtool.errors import InputError
 from regtool.geometry.se3 import check_transform, invert_transform
 from regtool.observation import Observation
+from regtool.pipeline.run import finish_result, recipe_for, run_list, run_method
+from regtool.pipeline.selection import SelectionStage, Verification
 from regtool.preprocess import PreprocessOptions, prepare_view, view_from_point_cloud
+from regtool.reference import Reference, prepare_reference
+from regtool.refine import REFINE_METHODS, RefineOptions
 from regtool.result import RegistrationResult
 
-from regtool.verify.fit import (  # noqa: F401  (FitScorer, evaluate_fit moved to regtool.verify)
-    FITNESS_THRESHOLD_REL,
-    FITNESS_VOXEL_REL,
-    FitScorer,
-    evaluate_fit,
-)
-
-REFINE_METHODS = ("icp", "point_to_point", "point_to_plane", "colored_icp", "gicp")
+VERIFICATION_OPTIONS = ("verifier", "score_rel", "score")   # register options of every method
 
 
 def methods() -> list[str]:
@@ -43,8 +35,6 @@ def _is_point_cloud(x) -> bool:
 def _prepare(query, ref, needs_image: bool, method: str, preprocess):
     """-> (query PreparedView, reference PreparedView). ``ref`` may be a regtool.Reference; an
     Observation or PointCloud is wrapped in a fresh one, so both run the same code."""
-    from regtool.reference import Reference
-
     reference = ref if isinstance(ref, Reference) else None
     if reference is not None:
         ref = reference.observation
@@ -71,14 +61,6 @@ def _preprocess_defaults(classes) -> dict | None:
     return defaults[0] if all(d == defaults[0] for d in defaults) else None
 
 
-def _failure_output(query_view, ref_view, reason: str) -> BackendOutput:
-    """Best guess when a backend fails: identity rotation, centres aligned; confidence 0."""
-    T = np.eye(4)
-    T[:3, 3] = ref_view.centre - query_view.centre
-    return BackendOutput(T, query_view.points[:0], ref_view.points[:0], np.zeros((0, 2), np.int64),
-                         0.0, info={"failure": reason})
-
-
 def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0,
              threshold: float | None = None, preprocess=None, refine_options: dict | None = None,
              **options) -> RegistrationResult:
@@ -87,20 +69,30 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
 
     query, ref: Observations (or open3d PointClouds for geometry-only methods), each with the
     object's mask; ``ref`` may be a ``regtool.Reference`` (``prepare_reference``: the reference's
-    work is cached for later queries, same result). method: one of ``methods()``, or a list of them: each runs (with ``refine``)
-    and the pose the verifier scores best wins (``res.method`` names it; ``res.info["candidates"]``
-    holds every method's score). refine: None or one of "icp", "point_to_plane", "colored_icp",
-    "gicp" applied after the backend. seed: same inputs and seed give the same result. threshold:
-    inlier distance (m) for fitness/inlier_rmse, default 0.02 x the reference extent. preprocess:
-    dict of PreprocessOptions. refine_options: dict of ``regtool.refine.RefineOptions`` for
-    ``refine`` (e.g. metric ICP levels ``{"levels_m": [(0.05, 0.1), (0.025, 0.025)]}`` for scenes).
-    Other keyword options go to the backend(s) and are validated by
-    them (with a list of methods: ``{method_name: {option: value}}`` per method).
+    work is cached for later queries, same result). method: one of ``methods()``, or a list of
+    them: each proposes its pose, the best 5 distinct are refined and the verifier's best wins
+    (``res.method`` names it; ``res.info["candidates"]`` holds every member's score). refine: None
+    or one of "icp", "point_to_plane", "colored_icp", "gicp" applied to the pick, kept where the
+    verifier scores it at least as high (``refine_options={"verify": False}``: always kept). seed:
+    same inputs and seed give the same result. threshold: inlier distance (m) for
+    fitness/inlier_rmse, default 0.02 x the reference extent. preprocess: dict of
+    PreprocessOptions. refine_options: dict of ``regtool.refine.RefineOptions`` for ``refine``
+    (e.g. metric ICP levels ``{"levels_m": [(0.05, 0.1), (0.025, 0.025)]}`` for scenes).
+    verifier (a verifier JSON; None: the shipped one, or a cvsi weights name's own), score_rel
+    (the verifier's depth tolerance x the reference extent, default 0.03) and score (the same in
+    metres): how every method's candidates, refinement and result are verified. Other keyword
+    options go to the backend(s) and are validated by them (with a list of methods:
+    ``{method_name: {option: value}}`` per method).
 
-    Every result is verified by render-and-compare (``regtool.verify``): ``res.info["verification"]``
-    holds the terms of the returned pose and ``res.confidence`` is the calibrated probability that
-    MSSD < 0.1 x diameter (the backend's own score is kept as ``res.info["backend_confidence"]``).
-    Point-cloud inputs have no images to compare with: their confidence is the backend's own.
+    Every result is verified by render-and-compare (``regtool.verify``): ``res.confidence`` is the
+    calibrated probability that MSSD < 0.1 x diameter, given the pick's rivals where there were
+    any. Point-cloud inputs have no images to compare with: their confidence is the backend's own.
+    ``res.info`` keys, besides the backend's own: verification (the returned pose's terms),
+    backend_confidence, fitness_threshold, ref_extent; refine (with refine=: ICP levels, kept,
+    verifier_scores); after a selection among candidates: selected, selection_candidates,
+    selection_poses, selection_scores, consensus, candidate_refine; cvsi with a pool: pool_run,
+    p_learned (and a pool member's pick: its info prefixed pool_, T_learned); a method list:
+    candidates; a failed backend: failure.
     """
     t_start = perf_counter()
     if not isinstance(seed, numbers.Integral) or isinstance(seed, bool) or seed < 0:
@@ -111,47 +103,69 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
         raise InputError(f"refine_options: expected a dict of RefineOptions fields, got {type(refine_options).__name__}")
     if refine_options and refine is None:
         raise InputError("refine_options: given without refine=; name the refinement too")
+    if refine_options:
+        try:
+            RefineOptions(**{k: v for k, v in refine_options.items() if k != "verify"})
+        except TypeError as exc:
+            raise InputError(f"refine_options: {exc}") from exc
     names = _method_names(method)
+    verification_options = {k: options.pop(k) for k in VERIFICATION_OPTIONS if k in options}
     per_method_options = _split_options(names, options)
     t0 = perf_counter()   # imports, model loading and warm-up (first call only): timings["load"], not "total"
-    backends = [(name, get_backend_class(name), get_backend(name, per_method_options[name])) for name in names]
+    backends = {name: get_backend(name, per_method_options[name]) for name in names}
+    for name in names:
+        for member in recipe_for(backends[name]).pool:     # pool members load once, with their defaults
+            backends.setdefault(member, get_backend(member, {}))
+    verification = _verification(verification_options, [backends[n] for n in names])
     t_load = perf_counter() - t0
     t0 = perf_counter()
+    classes = [get_backend_class(name) for name in names]
     if preprocess is None:
-        preprocess = _preprocess_defaults([cls for _, cls, _ in backends])
-    query_view, ref_view = _prepare(query, ref, any(cls.needs_image for _, cls, _ in backends),
+        preprocess = _preprocess_defaults(classes)
+    query_view, ref_view = _prepare(query, ref, any(cls.needs_image for cls in classes),
                                     names[0] if len(names) == 1 else str(names), preprocess)
     t_pre = perf_counter() - t0
-    if threshold is None:
-        threshold = FITNESS_THRESHOLD_REL * ref_view.extent
-    elif not (isinstance(threshold, numbers.Real) and np.isfinite(threshold) and threshold > 0):
+    if threshold is not None and not (isinstance(threshold, numbers.Real) and np.isfinite(threshold) and threshold > 0):
         raise InputError(f"threshold: expected a positive distance in metres, got {threshold!r}")
 
-    runs = [_run_backend(name, backend, query_view, ref_view, int(seed), refine, refine_options)
-            for name, _, backend in backends]
-    best = max(range(len(runs)), key=lambda i: (runs[i]["ok"], runs[i]["score"], -i))
-    run = runs[best]
-    out, T, info = run["out"], run["T"], run["info"]
-    timings = {"preprocess": t_pre, **run["timings"]}
-    if len(runs) > 1:
-        info["candidates"] = {r["name"]: {"score": r["score"], "confidence": r["confidence"],
-                                          **({"failure": r["info"]["failure"]} if "failure" in r["info"] else {})}
-                              for r in runs}
-        for r in runs:
-            timings[f"{r['name']}_total"] = r["timings"]["total_method"]
-    timings.pop("total_method", None)
+    stage = SelectionStage(query_view, ref_view, verification)
+    runs = [run_method(name, backends[name], backends, stage, query_view, ref_view, int(seed)) for name in names]
+    run = runs[0] if len(runs) == 1 else run_list(names, runs, stage)
+    result = finish_result(run, stage, query_view, ref_view, threshold, refine, refine_options, {"preprocess": t_pre})
+    result.timings["total"] = perf_counter() - t_start - t_load
+    result.timings["load"] = t_load
+    return result
 
-    fitness, rmse = evaluate_fit(query_view, ref_view, T, threshold)
-    info["fitness_threshold"] = float(threshold)
-    info["ref_extent"] = float(ref_view.extent)
-    timings["total"] = perf_counter() - t_start - t_load
-    timings["load"] = t_load
-    return RegistrationResult(
-        transformation=T, method=run["name"], fitness=fitness, inlier_rmse=rmse,
-        correspondences=np.asarray(out.correspondences, dtype=np.int64).reshape(-1, 2),
-        query_points=np.array(out.query_points, dtype=np.float64).reshape(-1, 3),   # copies: a
-        ref_points=np.array(out.ref_points, dtype=np.float64).reshape(-1, 3),       # Reference's cache is shared
-        confidence=run["confidence"], timings=timings, info=info)
+
+def register_many(queries, ref, **kwargs) -> list:
+    """Register each query of ``queries`` (a sequence of Observations, or of open3d PointClouds
+    for geometry-only methods) against ONE reference -> list of RegistrationResult, in order.
+    ``ref``: a Reference or what ``prepare_reference`` accepts (prepared once here). kwargs:
+    as ``register`` (method, refine, seed, threshold, preprocess, backend options).
+    Each result equals ``register(query, ref, **kwargs)``; the reference's work is done once."""
+    if isinstance(queries, (str, bytes)) or not hasattr(queries, "__iter__"):
+        raise InputError(f"queries: expected a list of Observations, got {type(queries).__name__}")
+    reference = prepare_reference(ref)
+    return [register(query, reference, **kwargs) for query in queries]
+
+
+def _verification(options: dict, backends: list) -> Verification:
+    """register's verifier / score_rel / score -> the Verification of every method; without a
+    verifier, a cvsi weights name's own (auto: its calibration), else the shipped one."""
+    options = dict(options)
+    if options.get("verifier") is None:
+        for backend in backends:
+            if backend.name == "auto" and backend.options.calibration is not None:
+                options["verifier"] = backend.options.calibration
+                break
+            weights = getattr(getattr(backend, "options", None), "weights", None)
+            if backend.name in ("cvsi", "auto") and named_verifier(weights) is not None:
+                options["verifier"] = named_verifier(weights)
+                break
+    try:
+        return Verification(**options)
+    except TypeError as exc:
+        raise InputError(f"verification options: {exc}") from exc
 
 
 def _method_names(method) -> list[str]:
@@ -176,47 +190,6 @@ def _split_options(names: list[str], options: dict) -> dict:
         if not isinstance(opts, dict):
             raise InputError(f"options[{name!r}]: expected a dict of backend options, got {type(opts).__name__}")
     return {name: dict(options.get(name, {})) for name in names}
-
-
-def _run_backend(name, backend, query_view, ref_view, seed: int, refine, refine_options=None) -> dict:
-    """One backend's estimate (+ refine), verified: {name, ok, out, T, info, confidence, score, timings}."""
-    from regtool.verify import verify_pose
-
-    t0 = perf_counter()
-    timings = {}
-    try:
-        out = backend.estimate(query_view, ref_view, seed)
-    except BackendFailure as exc:
-        out = _failure_output(query_view, ref_view, str(exc))
-    if not np.all(np.isfinite(out.transformation)):
-        out = _failure_output(query_view, ref_view, "backend returned a non-finite pose")
-    timings.update(out.timings)
-    timings["estimate"] = perf_counter() - t0
-    T = np.asarray(out.transformation, dtype=np.float64)
-    info = dict(out.info)
-    ok = "failure" not in info
-    backend_confidence = float(np.clip(out.confidence, 0.0, 1.0)) if ok else 0.0
-
-    if refine is not None:
-        from regtool.refine import refine_pose
-
-        t1 = perf_counter()
-        T_refined, refine_info = refine_pose(query_view, ref_view, T, method=refine, **(refine_options or {}))
-        if np.all(np.isfinite(T_refined)):
-            T = T_refined
-        info["refine"] = refine_info
-        timings["refine"] = perf_counter() - t1
-
-    t1 = perf_counter()
-    probability, terms = verify_pose(query_view, ref_view, T, consensus=info.get("consensus"))
-    timings["verify"] = perf_counter() - t1
-    geometric_only = "q2r_consistent" not in terms
-    info["verification"] = terms
-    info["backend_confidence"] = backend_confidence
-    confidence = 0.0 if not ok else backend_confidence if geometric_only else float(np.clip(probability, 0.0, 1.0))
-    timings["total_method"] = perf_counter() - t0
-    return {"name": name, "ok": ok, "out": out, "T": T, "info": info, "confidence": confidence,
-            "score": terms["score"], "timings": timings}
 
 
 def absolute_pose(result, ref_pose) -> np.ndarray:

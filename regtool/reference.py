@@ -103,20 +103,6 @@ def prepare_reference(ref) -> Reference:
     return Reference(ref)
 
 
-def register_many(queries, ref, **kwargs) -> list:
-    """Register each query of ``queries`` (a sequence of Observations, or of open3d PointClouds
-    for geometry-only methods) against ONE reference -> list of RegistrationResult, in order.
-    ``ref``: a Reference or what ``prepare_reference`` accepts (prepared once here). kwargs:
-    as ``regtool.register`` (method, refine, seed, threshold, preprocess, backend options).
-    Each result equals ``register(query, ref, **kwargs)``; the reference's work is done once."""
-    from regtool.api import register
-
-    if isinstance(queries, (str, bytes)) or not hasattr(queries, "__iter__"):
-        raise InputError(f"queries: expected a list of Observations, got {type(queries).__name__}")
-    reference = prepare_reference(ref)
-    return [register(query, reference, **kwargs) for query in queries]
-
-
 def _is_point_cloud(x) -> bool:
     from regtool._o3d import o3d
 

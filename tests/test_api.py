@@ -145,7 +145,7 @@ def test_query_gate_drops_far_background_but_keeps_the_object():
 def test_fit_scorer_agrees_with_open3d_evaluate_registration():
     """Fitness and inlier RMSE against Open3D's own evaluation of the same voxelised clouds."""
     from regtool._o3d import o3d
-    from regtool.api import FITNESS_VOXEL_REL, FitScorer
+    from regtool.verify import FITNESS_VOXEL_REL, FitScorer
     from regtool.geometry.se3 import make_transform, random_rotation
     from regtool.preprocess import view_from_point_cloud
 
@@ -173,3 +173,32 @@ def test_fit_scorer_agrees_with_open3d_evaluate_registration():
         r.point_cloud().voxel_down_sample(voxel), q.point_cloud().voxel_down_sample(voxel), thr, np.linalg.inv(T))
     coverage = scorer.coverage_many(np.stack([T, np.eye(4)]))
     assert 0.2 < coverage[0] < 0.8 and coverage[0] == pytest.approx(reverse.fitness, abs=1e-3) and coverage[1] < coverage[0]
+
+
+def _half_verifier(tmp_path):
+    """The shipped verifier JSON with every calibration replaced by the constant 0.5."""
+    import json
+
+    from regtool.verify.scoring import DEFAULT_VERIFIER
+
+    data = json.loads(DEFAULT_VERIFIER.read_text())
+    half = {"x": [-1e9, 1e9], "y": [0.5, 0.5], "n_pairs": 1}
+    data["calibration"] = half
+    if "consensus" in data:
+        data["consensus"]["calibration"] = half
+    path = tmp_path / "half.json"
+    path.write_text(json.dumps(data))
+    return str(path)
+
+
+@pytest.mark.parametrize("method,options", [("fpfh_ransac", {}), ("ppf_icp", {}), (["fpfh_ransac", "ppf"], {}),
+                                            ("cvsi", {"pool": None}), ("cvsi", {"stop_above": None})])
+def test_the_callers_verifier_gives_the_confidence_of_every_method(tmp_path, method, options):
+    from regtool.data.pairs import generate_pairs
+
+    pair = generate_pairs("view-pairs", 1, seed=3)[0]
+    res = regtool.register(pair.query, pair.ref, method=method, verifier=_half_verifier(tmp_path), **options)
+    assert res.confidence == 0.5
+    refined = regtool.register(pair.query, pair.ref, method=method, refine="point_to_plane",
+                               verifier=_half_verifier(tmp_path), **options)
+    assert refined.confidence == 0.5 and "kept" in refined.info["refine"]

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from regtool.data import bop
+from regtool.data import bop, bop_writer
 from regtool.data.pairs import object_pool, render_pair
 from regtool.data.scene import SceneConfig
 from regtool.errors import InputError
@@ -21,7 +21,7 @@ def written(tmp_path_factory):
     targets = object_pool("val", [0])
     pair = render_pair(0, "challenging", targets, object_pool("val", [1], detect_symmetry=False), 0, SMALL,
                        write_meshes=False)
-    writer = bop.BopWriter(root)
+    writer = bop_writer.BopWriter(root)
     writer.write_model(1, targets[0])
     entry = writer.write_pair(pair, 0, 1)
     writer.flush()
@@ -130,7 +130,7 @@ def test_invalid_or_missing_json_error_names_the_file(tmp_path):
 
 def test_protocols_built_from_a_bop_dataset_respect_the_angle_range(tmp_path):
     rng = np.random.default_rng(0)
-    writer = bop.BopWriter(tmp_path)
+    writer = bop_writer.BopWriter(tmp_path)
     targets = object_pool("val", [0])
     writer.write_model(1, targets[0])
     from regtool.data.render import SceneObject, render_scene
@@ -212,7 +212,7 @@ def test_jpeg_colour_round_trips_closely_and_depth_and_masks_exactly(tmp_path, w
     depth and masks stay lossless PNG. A resumed run in the other format leaves one file per image."""
     _, pair, asset = written
     for fmt in ("jpg", "png"):
-        writer = bop.BopWriter(tmp_path, rgb_format=fmt)
+        writer = bop_writer.BopWriter(tmp_path, rgb_format=fmt)
         writer.write_model(1, asset)
         entry = writer.write_pair(pair, 0, 1)
         writer.flush()
@@ -229,7 +229,7 @@ def test_jpeg_colour_round_trips_closely_and_depth_and_masks_exactly(tmp_path, w
             np.testing.assert_allclose(a.depth_m, b.depth_m, atol=1e-9)
             np.testing.assert_array_equal(a.mask, b.mask)
     with pytest.raises(InputError, match="rgb_format"):
-        bop.BopWriter(tmp_path, rgb_format="bmp")
+        bop_writer.BopWriter(tmp_path, rgb_format="bmp")
 
 
 def test_encoded_pair_stores_the_same_files_as_writing_the_pair(tmp_path, written):
@@ -242,8 +242,8 @@ def test_encoded_pair_stores_the_same_files_as_writing_the_pair(tmp_path, writte
 
     entries = []
     for name, store in (("direct", lambda w: w.write_pair(pair, 0, 1)),
-                        ("encoded", lambda w: w.store_pair(bop.encode_pair(pair), 0, 1))):
-        writer = bop.BopWriter(tmp_path / name)
+                        ("encoded", lambda w: w.store_pair(bop_writer.encode_pair(pair), 0, 1))):
+        writer = bop_writer.BopWriter(tmp_path / name)
         writer.write_model(1, asset)
         entries.append(store(writer))
         writer.flush()

@@ -6,7 +6,7 @@ import pytest
 import regtool
 from regtool.backends import fpfh
 from regtool.backends.fpfh_scoring import GeometricAgreement
-from regtool.geometry.se3 import make_transform, random_rotation
+from regtool.geometry.se3 import distinct_poses, make_transform, random_rotation
 from tests._classical_shapes import asymmetric_mesh, moved_pair
 
 
@@ -17,8 +17,8 @@ def test_distinct_poses_drops_near_duplicates_and_keeps_order():
     far_rot = make_transform(random_rotation(rng, 40.0, 30.0) @ base[:3, :3], [0.1, 0, 0])
     far_t = make_transform(base[:3, :3], [0.2, 0, 0])
     Ts = np.stack([base, near, far_rot, far_t])
-    assert fpfh.distinct_poses(Ts, 10, 5.0, 0.01).tolist() == [0, 2, 3]
-    assert fpfh.distinct_poses(Ts, 2, 5.0, 0.01).tolist() == [0, 2]
+    assert distinct_poses(Ts, 10, 5.0, 0.01).tolist() == [0, 2, 3]
+    assert distinct_poses(Ts, 2, 5.0, 0.01).tolist() == [0, 2]
 
 
 def test_geometric_agreement_is_one_for_identical_clouds_and_low_for_a_wrong_pose():

@@ -34,3 +34,63 @@ def test_module_does_not_import_the_module_that_imports_it(module, forbidden):
 def test_moved_names_stay_importable_from_their_old_modules():
     from regtool.data.pairs import PROTOCOLS, Pair, get_protocol, mesh_file  # noqa: F401
     from regtool.eval.bench import CANDIDATE_DIR, gallery_candidates, is_success  # noqa: F401
+
+
+# The layers of DESIGN.md's layout, bottom first: a module imports (at its top or inside a
+# function) only from its own layer or lower ones.
+LAYERS = [
+    ("regtool.errors", "regtool.result", "regtool.geometry", "regtool._version", "regtool._o3d", "regtool._threads",
+     "regtool.scales"),
+    ("regtool.observation", "regtool.preprocess", "regtool.masks", "regtool.reference"),
+    ("regtool.models", "regtool.verify", "regtool.refine", "regtool.losses"),
+    ("regtool.backends",),
+    ("regtool.pipeline",),
+    ("regtool.api",),
+    ("regtool.eval", "regtool.train", "regtool.data", "regtool.viz", "regtool.cli", "regtool.cli_register",
+     "regtool.demo", "regtool.__main__", "regtool"),
+]
+
+
+def _layer(module: str) -> int | None:
+    """The layer of a dotted module name (its longest matching prefix), None if unlisted."""
+    best = None
+    for i, group in enumerate(LAYERS):
+        for prefix in group:
+            if (module == prefix or module.startswith(prefix + ".")) and (best is None or len(prefix) > best[1]):
+                best = (i, len(prefix))
+    return None if best is None else best[0]
+
+
+def _modules():
+    for path in sorted(ROOT.rglob("*.py")):
+        parts = path.relative_to(ROOT.parent).with_suffix("").parts
+        name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        yield name, path
+
+
+def _regtool_imports(path: Path) -> set[str]:
+    return {n for n in _imported_modules(path) if n == "regtool" or n.startswith("regtool.")}
+
+
+def test_every_module_imports_only_its_own_layer_or_lower_ones():
+    upward = []
+    for name, path in _modules():
+        mine = _layer(name)
+        assert mine is not None, f"{name}: not in a layer of LAYERS"
+        for imported in _regtool_imports(path):
+            theirs = _layer(imported)
+            if theirs is not None and theirs > mine:
+                upward.append(f"{name} imports {imported}")
+    assert upward == []
+
+
+def test_no_two_modules_import_each_other():
+    graph = {name: {i for i in _regtool_imports(path)} for name, path in _modules()}
+    circles = sorted({tuple(sorted((a, b))) for a, deps in graph.items() for b in deps
+                      if b in graph and b != a and a in graph[b]})
+    assert circles == []
+
+
+def test_no_module_of_the_package_is_over_450_lines():
+    long = {name: n for name, path in _modules() if (n := len(path.read_text().splitlines())) > 450}
+    assert long == {}

@@ -96,11 +96,13 @@ def test_same_seed_gives_the_same_result(tiny_weights, box_pair):
 
 
 def test_reference_encoding_is_reused_and_batched_queries_match_single_ones(tiny_weights, box_pair):
+    from regtool.pipeline import register_encoded
+
     reg = CVSIRegistrar(tiny_weights)
     ref_enc = reg.encode_reference(box_pair.ref)
     queries = [box_pair.query, box_pair.ref, box_pair.query]
-    batched = reg.register_many(queries, ref_enc, batch_size=3)
-    single = [reg.register_many([q], ref_enc)[0] for q in queries]
+    batched = register_encoded(reg, queries, ref_enc, batch_size=3)
+    single = [register_encoded(reg, [q], ref_enc)[0] for q in queries]
     assert len(batched) == 3
     for a, b in zip(batched, single):
         assert np.allclose(a.transformation, b.transformation, atol=1e-4)
@@ -109,7 +111,9 @@ def test_reference_encoding_is_reused_and_batched_queries_match_single_ones(tiny
 
 
 def test_missing_weights_is_an_input_error_naming_the_option(monkeypatch, box_pair, tmp_path):
-    monkeypatch.setattr(cvsi_backend, "DEFAULT_WEIGHTS", tmp_path / "absent.pt")
+    from regtool.backends import named_weights
+
+    monkeypatch.setattr(named_weights, "DEFAULT_WEIGHTS", tmp_path / "absent.pt")
     # an earlier test may have loaded the shipped weights into the cached default instance
     monkeypatch.setattr(registry, "_INSTANCES", {})
     with pytest.raises(regtool.InputError, match="weights=PATH"):
@@ -220,7 +224,7 @@ def test_auto_without_a_calibration_file_is_an_input_error(coarse_weights, box_p
 
 def test_selection_keeps_the_learned_candidate_of_highest_score(coarse_weights, box_pair):
     """verify=K scores K distinct learned hypotheses and keeps the best; the total is the
-    verifier's score plus SELECT_AGREEMENT_WEIGHT x the agreement, and the confidence is the
+    verifier's selection score, and the confidence is the
     verifier's calibrated probability of the pick; verify=1 returns the model's own best
     hypothesis (a coarse-only model, as shipped). Without candidate refinement (refine_top=0)."""
     own = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=None, verify=1,
@@ -232,10 +236,10 @@ def test_selection_keeps_the_learned_candidate_of_highest_score(coarse_weights, 
     assert len(scores["total"]) == 16
     assert verified.info["selected"] == f"learned_{int(np.argmax(scores['total']))}"
     assert verified.info["learned_candidate"] == int(np.argmax(scores["total"]))
-    assert np.allclose(scores["total"], scores["verifier"] + cvsi_backend.SELECT_AGREEMENT_WEIGHT * scores["agreement"])
+    assert np.array_equal(scores["total"], scores["verifier"])
     poses = np.array(verified.info["selection_poses"])
     assert poses.shape == (16, 4, 4) and np.allclose(poses[verified.info["learned_candidate"]], verified.transformation)
-    assert all(((scores[k] >= 0) & (scores[k] <= 1)).all() for k in ("fitness", "coverage", "agreement", "probability"))
+    assert all(((scores[k] >= 0) & (scores[k] <= 1)).all() for k in ("fitness", "coverage", "probability"))
     pick = int(np.argmax(scores["total"]))
     # the confidence of a pick weighs its rivals (regtool.verify.consensus) when the verifier has a consensus scorer
     from regtool.verify import Verifier
@@ -248,45 +252,28 @@ def test_selection_keeps_the_learned_candidate_of_highest_score(coarse_weights, 
         regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, verify=0)
 
 
-def test_selection_scores_rank_the_true_pose_first(tiny_weights, box_pair):
-    """Candidates: two wrong poses, then the ground-truth one. Fitness and coverage on the clouds,
-    and agreement with correspondences that are right under the true pose, all rank it first."""
-    from scipy.spatial import cKDTree
-
+def test_selection_scores_rank_the_true_pose_first(box_pair):
+    """Candidates: two wrong poses, then the ground-truth one. The selection stage's fitness,
+    coverage, verifier score and total all rank it first."""
     from regtool.geometry.se3 import invert_transform
+    from regtool.pipeline import SelectionStage
     from regtool.preprocess import prepare_pair
 
     q, r = prepare_pair(box_pair.query, box_pair.ref)
     T_true = box_pair.T_ref_m2c @ invert_transform(box_pair.T_query_m2c)
     wrong = [make_transform(random_rotation(np.random.default_rng(k), 60, 50), T_true[:3, 3] + 0.02) for k in (1, 2)]
-    registrar = CVSIRegistrar(tiny_weights, verify=3)
-    ref_enc = registrar.encode_reference(r)
-    pts_q = registrar._inputs(q, 0)[0]["pts_c"][None]
-    moved = pts_q[0].double().numpy() @ T_true[:3, :3].T + T_true[:3, 3]
-    dist, idx = cKDTree(ref_enc.encoding["pts_c"][0].double().numpy()).query(moved)
-    matches = {"match_idx": torch.as_tensor(idx)[None], "weight": torch.as_tensor(dist < 0.004).float()[None]}
-    scores = registrar.selection_scores(np.stack(wrong + [T_true]), q, ref_enc, pts_q, matches)
-    for name in ("fitness", "coverage", "agreement", "verifier", "total"):
+    scores = SelectionStage(q, r).score(np.stack(wrong + [T_true]))
+    for name in ("fitness", "coverage", "verifier", "total"):
         assert int(np.argmax(scores[name])) == 2, name
-    assert scores["fitness"][2] > 0.9 and scores["coverage"][2] > 0.5 and scores["agreement"][2] == pytest.approx(1.0)
+    assert scores["fitness"][2] > 0.9 and scores["coverage"][2] > 0.5
 
 
-def _true_matches(registrar, q, ref_enc, T_true):
-    """The query's coarse points and matches that are right under T_true (0.4 cm)."""
-    from scipy.spatial import cKDTree
-
-    pts_q = registrar._inputs(q, 0)[0]["pts_c"][None]
-    moved = pts_q[0].double().numpy() @ T_true[:3, :3].T + T_true[:3, 3]
-    dist, idx = cKDTree(ref_enc.encoding["pts_c"][0].double().numpy()).query(moved)
-    return pts_q, {"match_idx": torch.as_tensor(idx)[None], "weight": torch.as_tensor(dist < 0.004).float()[None]}
-
-
-def test_refine_candidates_refines_the_best_distinct_candidates_and_keeps_what_the_verifier_prefers(
-        coarse_weights, box_pair, monkeypatch):
+def test_refine_best_refines_the_best_distinct_candidates_and_keeps_what_the_verifier_prefers(box_pair, monkeypatch):
     """Candidates: a 6 degree near miss, a pose 2 degrees from it (not distinct: skipped), a wrong
     pose. With top=2 the near miss and the wrong pose are refined; the near miss's refined pose
     replaces it (closer to the truth, scored higher), and no refined pose scored lower is kept."""
-    from regtool.geometry.se3 import invert_transform
+    from regtool.geometry.se3 import invert_transform, rotation_error_deg
+    from regtool.pipeline import SelectionStage, selection
     from regtool.preprocess import prepare_pair
 
     q, r = prepare_pair(box_pair.query, box_pair.ref)
@@ -302,45 +289,36 @@ def test_refine_candidates_refines_the_best_distinct_candidates_and_keeps_what_t
     near = turned(T_true, 6.0, 0.003)
     beside = turned(near, 2.0)
     wrong = turned(T_true, 90.0, 0.02)
-    registrar = CVSIRegistrar(coarse_weights, verify=3)
-    ref_enc = registrar.encode_reference(r)
-    pts_q, matches = _true_matches(registrar, q, ref_enc, T_true)
+    stage = SelectionStage(q, r)
     Ts = np.stack([near, beside, wrong])
-    scores = registrar.selection_scores(Ts, q, ref_enc, pts_q, matches)
+    scores = stage.score(Ts)
     scores["total"] = np.array([1.0, 0.9, 0.5])     # the order the test is about
     Ts_in, total_in = Ts.copy(), scores["total"].copy()
-    new_Ts, new_scores, info = registrar.refine_candidates(Ts, scores, 2, q, ref_enc, pts_q, matches)
+    new_Ts, new_scores, info = stage.refine_best(Ts, scores, 2)
     np.testing.assert_array_equal(Ts, Ts_in)
     np.testing.assert_array_equal(scores["total"], total_in)
     assert info["indices"] == [0, 2]
     np.testing.assert_array_equal(new_Ts[1], beside)
     assert info["kept"][0] and new_scores["verifier"][0] >= scores["verifier"][0]
-    from regtool.geometry.se3 import rotation_error_deg
-
     assert rotation_error_deg(new_Ts[0][:3, :3], T_true[:3, :3]) < 0.5 * rotation_error_deg(near[:3, :3], T_true[:3, :3])
     if not info["kept"][1]:
         np.testing.assert_array_equal(new_Ts[2], wrong)
         assert new_scores["total"][2] == total_in[2]
-    # with a cache, a second call refines nothing again and returns the same
-    import regtool.refine
-
-    cache, calls, real = {}, [], regtool.refine.refine_poses
-    registrar.refine_candidates(Ts, scores, 2, q, ref_enc, pts_q, matches, cache)
-    monkeypatch.setattr(regtool.refine, "refine_poses", lambda *a, **k: calls.append(1) or real(*a, **k))
-    again_Ts, again_scores, again = registrar.refine_candidates(Ts, scores, 2, q, ref_enc, pts_q, matches, cache)
+    # the stage keeps its refinements: a second call refines nothing again and returns the same
+    calls, real = [], selection.refine_poses
+    monkeypatch.setattr(selection, "refine_poses", lambda *a, **k: calls.append(1) or real(*a, **k))
+    again_Ts, again_scores, again = stage.refine_best(Ts, scores, 2)
     assert calls == [] and again == info
     np.testing.assert_array_equal(again_Ts, new_Ts)
     assert all(np.array_equal(again_scores[k], new_scores[k]) for k in new_scores)
     # the candidates' coarse ICP runs CANDIDATE_REFINE_ITERATIONS per level, the pick's fine level
     # PICK_REFINE_ITERATIONS
-    from regtool.backends import cvsi
-
     runs = []
-    monkeypatch.setattr(regtool.refine, "refine_poses", lambda *a, **k: runs.append(k) or real(*a, **k))
-    registrar.refine_candidates(Ts, scores, 2, q, ref_enc, pts_q, matches)
+    monkeypatch.setattr(selection, "refine_poses", lambda *a, **k: runs.append(k) or real(*a, **k))
+    SelectionStage(q, r).refine_best(Ts, scores, 2)
     assert [(k["levels"], k["max_iterations"]) for k in runs] == [
-        (cvsi.CANDIDATE_REFINE_LEVELS, cvsi.CANDIDATE_REFINE_ITERATIONS),
-        (cvsi.PICK_REFINE_LEVELS, cvsi.PICK_REFINE_ITERATIONS)]
+        (selection.CANDIDATE_REFINE_LEVELS, selection.CANDIDATE_REFINE_ITERATIONS),
+        (selection.PICK_REFINE_LEVELS, selection.PICK_REFINE_ITERATIONS)]
 
 
 def test_refine_top_returns_the_refined_selection_pick(coarse_weights, box_pair):
@@ -399,7 +377,8 @@ def test_cvsi_and_its_vfm_fpfh_pool_member_run_the_backbone_once_per_view(coarse
 
 
 def test_weights_by_name_resolve_to_the_shipped_files_and_bring_their_verifier():
-    from regtool.backends.cvsi import DEFAULT_WEIGHTS, NAMED_WEIGHTS, WEIGHTS_DIR, resolve_weights
+    from regtool.backends.cvsi import resolve_weights
+    from regtool.backends.named_weights import DEFAULT_WEIGHTS, NAMED_WEIGHTS, WEIGHTS_DIR
 
     assert resolve_weights(None) == DEFAULT_WEIGHTS
     for name, (checkpoint, verifier) in NAMED_WEIGHTS.items():
@@ -409,9 +388,12 @@ def test_weights_by_name_resolve_to_the_shipped_files_and_bring_their_verifier()
         resolve_weights("nope")
 
 
-def test_a_named_weights_registrar_uses_that_weights_verifier():
-    from regtool.backends.cvsi import NAMED_WEIGHTS, WEIGHTS_DIR, CVSIRegistrar
+def test_a_weights_name_brings_its_verifier_unless_the_caller_gives_one(box_pair):
+    from regtool.api import _verification
+    from regtool.backends.named_weights import NAMED_WEIGHTS, WEIGHTS_DIR
+    from regtool.backends.registry import get_backend
 
-    reg = CVSIRegistrar("b0")
-    assert reg.verifier_path == str(WEIGHTS_DIR / NAMED_WEIGHTS["b0"][1])
-    assert CVSIRegistrar("b0", verifier="mine.json").verifier_path == "mine.json"
+    cvsi = get_backend("cvsi", {"weights": "b0"})
+    assert _verification({}, [cvsi]).verifier == str(WEIGHTS_DIR / NAMED_WEIGHTS["b0"][1])
+    assert _verification({"verifier": "mine.json"}, [cvsi]).verifier == "mine.json"
+    assert _verification({}, [get_backend("cvsi", {})]).verifier is None       # the shipped one

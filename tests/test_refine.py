@@ -73,37 +73,39 @@ def test_refinement_keeps_an_already_correct_pose():
     assert rot < 0.5 and disp < 0.001
 
 
-def test_a_refined_pose_the_verifier_rates_lower_is_not_kept(monkeypatch):
-    """verify=True (the default) returns the initial pose when the verifier's selection score of
-    the refined one is lower, and the refined one when it is at least as high; verify=False always
-    returns the refined pose."""
-    import regtool.verify
+def test_keep_if_better_keeps_the_refined_pose_only_where_the_verifier_rates_it_at_least_as_high(monkeypatch):
+    """refine_pose is ICP alone; regtool.verify.keep_if_better returns the initial pose when the
+    verifier's selection score of the refined one is lower, and the refined one when it is at
+    least as high."""
+    from regtool.verify import keep_if_better, scoring
 
     rng = np.random.default_rng(7)
     qv, rv, T = _pair(rng)
     T_init = make_transform(random_rotation(rng, 5.0, 5.0), [0.004, 0.0, 0.0]) @ T
-    T_free, info_free = refine_pose(qv, rv, T_init, method="point_to_plane", verify=False)
+    T_free, info_free = refine_pose(qv, rv, T_init, method="point_to_plane")
     assert "kept" not in info_free and not np.allclose(T_free, T_init)
 
     def rigged(initial_score, refined_score):
-        return lambda q, r, poses, verifier=None: (np.array([initial_score, refined_score]), {})
+        return lambda q, r, poses, verifier=None, tau_rel=None: (np.array([initial_score, refined_score]), {})
 
-    monkeypatch.setattr(regtool.verify, "score_poses", rigged(1.0, 0.5))
-    T_kept, info = refine_pose(qv, rv, T_init, method="point_to_plane")
+    monkeypatch.setattr(scoring, "score_poses", rigged(1.0, 0.5))
+    T_kept, info = keep_if_better(qv, rv, T_init, T_free)
     np.testing.assert_array_equal(T_kept, T_init)
-    assert info["kept"] is False and info["verifier_scores"] == {"initial": 1.0, "refined": 0.5}
-    monkeypatch.setattr(regtool.verify, "score_poses", rigged(0.5, 0.5))
-    T_kept, info = refine_pose(qv, rv, T_init, method="point_to_plane")
-    np.testing.assert_allclose(T_kept, T_free)
+    assert info == {"kept": False, "verifier_scores": {"initial": 1.0, "refined": 0.5}}
+    monkeypatch.setattr(scoring, "score_poses", rigged(0.5, 0.5))
+    T_kept, info = keep_if_better(qv, rv, T_init, T_free)
+    np.testing.assert_array_equal(T_kept, T_free)
     assert info["kept"] is True
 
 
-def test_the_verified_refinement_follows_the_real_verifier():
+def test_the_checked_refinement_follows_the_real_verifier():
+    from regtool.pipeline import SelectionStage
+
     rng = np.random.default_rng(8)
     qv, rv, T = _pair(rng)
     T_init = make_transform(random_rotation(rng, 8.0, 8.0), [0.005, 0.002, 0.0]) @ T
-    T_out, info = refine_pose(qv, rv, T_init, method="point_to_plane")
-    T_free, _ = refine_pose(qv, rv, T_init, method="point_to_plane", verify=False)
+    T_out, info = SelectionStage(qv, rv).refine_checked(T_init, "point_to_plane")
+    T_free, _ = refine_pose(qv, rv, T_init, method="point_to_plane")
     scores = info["verifier_scores"]
     assert info["kept"] == (scores["refined"] >= scores["initial"])
     np.testing.assert_allclose(T_out, T_free if info["kept"] else T_init)
@@ -139,12 +141,10 @@ def test_query_points_out_of_icp_reach_change_nothing_and_refinement_is_reproduc
     clutter = pts.max(0) + 1.0 + rng.uniform(0, 0.2, size=(3000, 3))   # beyond the max: the voxel grid is unchanged
     q_clutter = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.vstack([pts, clutter])))
     rv = view_from_point_cloud(r, "ref")
-    T_clean, _ = refine_pose(view_from_point_cloud(q, "query"), rv, np.eye(4), method="point_to_plane", verify=False)
-    T_clutter, _ = refine_pose(view_from_point_cloud(q_clutter, "query"), rv, np.eye(4), method="point_to_plane",
-                               verify=False)
+    T_clean, _ = refine_pose(view_from_point_cloud(q, "query"), rv, np.eye(4), method="point_to_plane")
+    T_clutter, _ = refine_pose(view_from_point_cloud(q_clutter, "query"), rv, np.eye(4), method="point_to_plane")
     np.testing.assert_allclose(T_clutter, T_clean, atol=1e-9)
-    again, _ = refine_pose(view_from_point_cloud(q_clutter, "query"), rv, np.eye(4), method="point_to_plane",
-                           verify=False)
+    again, _ = refine_pose(view_from_point_cloud(q_clutter, "query"), rv, np.eye(4), method="point_to_plane")
     np.testing.assert_array_equal(again, T_clutter)
     assert pose_errors(T_clean, T, pts)[0] < 1.0
     from regtool.refine.icp import _within_reach

@@ -10,7 +10,8 @@ import torch
 
 from regtool.train.checkpoints import BEST_NAME, LAST_NAME, load_checkpoint
 from regtool.train.config import load_config
-from regtool.train.trainer import StreamDataset, StreamSampler, Trainer, lr_factor, sample_seed
+from regtool.train.stream import StreamDataset, StreamSampler, sample_seed
+from regtool.train.trainer import Trainer, lr_factor
 from tests._train_standin import NoisyLinearDataset, StandInTask
 
 

@@ -1,48 +1,49 @@
-"""Backend "auto": the learned pose when the verifier finds it probably right, else also the
-training-free fallback backends.
+"""Backend "auto": a deprecated alias of the default ``cvsi`` under its first option names.
 
-Algorithm: ``cvsi`` with its early stop (``stop_above``): the model's candidates are selected by
-the render-and-compare verifier (``regtool.verify``), the best of them refined first; when the
-calibrated probability that the selected learned pose is right (MSSD < 0.1 x diameter, given its
-rivals: its ``res.confidence``) is below ``fallback_below``, the ``fallback`` backends (default
-``vfm_fpfh`` and ``ppf``, cvsi's pool) run too and the verifier's selection score picks among the
-learned candidates and their poses. With its defaults it is the default ``cvsi`` (the same
-threshold, cvsi.STOP_ABOVE, and the same pool), kept as a method name of its own with its own
-option names. The verifier and its calibration ship as ``regtool/weights/verifier.json``
-(examples/calibrate_auto.py, examples/recalibrate_consensus.py).
+``auto`` became the default ``cvsi`` (the same early stop and pool); its options map to cvsi's
+and ``register``'s: ``fallback_below`` -> ``stop_above``, ``fallback`` -> ``pool``,
+``calibration`` -> ``register(..., verifier=...)``. Using it warns (DeprecationWarning); the
+result carries the old info keys p_cvsi, fallback_run and chosen.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
-from regtool.backends.cvsi import STOP_ABOVE
-from regtool.backends.registry import Backend, BackendOutput, get_backend, register_backend
+from regtool.backends.cvsi import DEFAULT_POOL, POOL_BACKENDS, STOP_ABOVE
+from regtool.backends.registry import Backend, get_backend, register_backend
 from regtool.errors import InputError
-
-FALLBACK_BACKENDS = ("vfm_fpfh", "fpfh_ransac", "fpfh_fgr", "ppf")
 
 
 @register_backend("auto")
 class AutoBackend(Backend):
-    """cvsi whose pool runs only below a verified probability (see the module docstring)."""
+    """Deprecated: ``cvsi`` with ``stop_above=fallback_below``, ``pool=fallback``."""
 
     needs_image = True
 
     @dataclass
     class Options:
-        weights: str | None = None          # cvsi checkpoint; None: the shipped one
-        calibration: str | None = None      # verifier JSON (scorers + calibration); None: the shipped one
-        fallback_below: float = STOP_ABOVE  # calibrated probability under which the fallback runs too
-        fallback: str | list = ("vfm_fpfh", "ppf")   # training-free backend(s) run below it
+        """Attributes:
+            weights: cvsi checkpoint (name or path); None: the default.
+            calibration: verifier JSON (scorers and calibration); None: the weights' own.
+            fallback_below: cvsi's stop_above.
+            fallback: cvsi's pool (at least one member).
+            device: "cpu" or "cuda".
+        """
+
+        weights: str | None = None
+        calibration: str | None = None
+        fallback_below: float = STOP_ABOVE
+        fallback: str | list = DEFAULT_POOL
         device: str = "cpu"
 
         def __post_init__(self):
             if not 0 <= self.fallback_below <= 1:
                 raise InputError(f"fallback_below: expected a probability in [0, 1], got {self.fallback_below}")
             names = [self.fallback] if isinstance(self.fallback, str) else self.fallback
-            if not isinstance(names, (list, tuple)) or not names or any(n not in FALLBACK_BACKENDS for n in names) \
+            if not isinstance(names, (list, tuple)) or not names or any(n not in POOL_BACKENDS for n in names) \
                     or len(set(names)) != len(names):
-                raise InputError(f"fallback: expected one of {FALLBACK_BACKENDS} or a list of distinct ones, "
+                raise InputError(f"fallback: expected one of {POOL_BACKENDS} or a list of distinct ones, "
                                  f"got {self.fallback!r}")
             self.fallback = tuple(names)
 
@@ -50,16 +51,17 @@ class AutoBackend(Backend):
         from regtool.verify import Verifier
 
         super().__init__(options)
+        warnings.warn("method 'auto' is the default 'cvsi' under older option names and will be removed: use "
+                      "method='cvsi' (fallback_below -> stop_above, fallback -> pool, calibration -> verifier=)",
+                      DeprecationWarning, stacklevel=2)
         if Verifier.load(options.calibration).calibration is None:
             raise InputError(f"calibration: {options.calibration or 'the shipped verifier'} has no calibration "
                              "(fit one with examples/calibrate_auto.py)")
         self.cvsi = get_backend("cvsi", {"weights": options.weights, "device": options.device,
-                                         "pool": list(options.fallback), "stop_above": options.fallback_below,
-                                         "verifier": options.calibration})
+                                         "pool": list(options.fallback), "stop_above": options.fallback_below})
 
-    def estimate(self, query, ref, seed: int) -> BackendOutput:
-        out = self.cvsi.estimate(query, ref, seed)
-        selected = out.info.get("selected", "learned_0")
-        out.info.update(p_cvsi=out.info.get("p_learned"), fallback_run=bool(out.info.get("pool_run", False)),
-                        chosen="cvsi" if selected.startswith("learned_") else selected)
-        return out
+    def propose(self, query, ref, seed: int):
+        return self.cvsi.propose(query, ref, seed)
+
+    def estimate(self, query, ref, seed: int):
+        return self.cvsi.estimate(query, ref, seed)

@@ -27,7 +27,7 @@ from regtool._threads import open3d_threads
 from regtool.backends.fpfh_scoring import POSE_SCORERS, register_pose_scorer  # noqa: F401 (public here too)
 from regtool.backends.registry import Backend, BackendFailure, BackendOutput, register_backend
 from regtool.geometry.normals import downsample_with_normals
-from regtool.geometry.se3 import transform_points
+from regtool.geometry.se3 import distinct_poses, transform_points
 from regtool.refine.icp import ICP_THREADS
 from regtool.scales import check_metric_options, resolve_lengths
 
@@ -224,25 +224,6 @@ def ransac_correspondences(src: np.ndarray, tgt: np.ndarray, threshold: float, r
     T, inliers, drawn, _, _ = ransac_hypotheses(src, tgt, threshold, rng, max_iterations, confidence,
                                                 edge_similarity)
     return T, inliers, drawn
-
-
-def distinct_poses(Ts: np.ndarray, n: int, min_rotation_deg: float, min_translation_m: float) -> np.ndarray:
-    """Indices of up to ``n`` poses of Ts (M, 4, 4), taken in order (best first), each differing
-    from every pose kept before it by more than ``min_rotation_deg`` OR ``min_translation_m``."""
-    kept: list[int] = []
-    cos_min = np.cos(np.radians(min_rotation_deg))
-    for i in range(len(Ts)):
-        if len(kept) >= n:
-            break
-        R, t = Ts[i, :3, :3], Ts[i, :3, 3]
-        K = Ts[kept]
-        if kept:
-            cos = (np.einsum("ij,kij->k", R, K[:, :3, :3]) - 1.0) / 2.0    # trace(R K^T)
-            near = (cos > cos_min) & (np.linalg.norm(K[:, :3, 3] - t, axis=1) < min_translation_m)
-            if near.any():
-                continue
-        kept.append(i)
-    return np.asarray(kept, dtype=np.int64)
 
 
 def fit_confidence(query_down, ref_down, T: np.ndarray, threshold: float, n_inliers: int) -> tuple[float, float]:

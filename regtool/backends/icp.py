@@ -3,7 +3,8 @@
 1. start from the identity rotation with the query's robust centre moved onto the reference's;
 2. refine with regtool.refine (point-to-plane by default, Tukey kernel), its first level
    searching correspondences within ``initial_distance_rel`` x the REFERENCE extent (or
-   ``initial_distance`` metres; every ``*_rel`` length has such a metric twin that wins when given);
+   ``initial_distance`` metres; every ``*_rel`` length has such a metric twin that wins when given),
+   kept where the verifier scores it at least as high as the start (``regtool.verify.refine_checked``);
 3. confidence = the fraction of voxelised query points within ``fitness_distance_rel`` x extent
    of the reference under the final pose (ICP always converges somewhere: this says how well).
 """
@@ -18,7 +19,9 @@ from scipy.spatial import cKDTree
 from regtool.backends.registry import Backend, BackendFailure, BackendOutput, register_backend
 from regtool.geometry.sampling import voxel_downsample
 from regtool.geometry.se3 import make_transform, transform_points
+from regtool.refine import REFINE_METHODS
 from regtool.scales import check_metric_options, resolve_lengths
+from regtool.verify import refine_checked
 
 MIN_POINTS = 10
 METRIC_LENGTHS = ("voxel", "initial_distance", "fitness_distance")   # each also as <name>_rel
@@ -41,8 +44,6 @@ class Icp(Backend):
         voxel: float | None = None
 
         def __post_init__(self):
-            from regtool.refine import REFINE_METHODS
-
             if self.refine_method not in REFINE_METHODS:
                 raise ValueError(f"refine_method: expected one of {list(REFINE_METHODS)}, got {self.refine_method!r}")
             for name in ("initial_distance_rel", "fitness_distance_rel", "voxel_rel"):
@@ -52,8 +53,6 @@ class Icp(Backend):
             check_metric_options(self, METRIC_LENGTHS)
 
     def estimate(self, query, ref, seed: int) -> BackendOutput:
-        from regtool.refine import refine_pose
-
         opts = self.options
         lengths, scale_info = resolve_lengths(opts, ref.extent, METRIC_LENGTHS)
         T_init = make_transform(np.eye(3), ref.centre - query.centre)
@@ -61,8 +60,8 @@ class Icp(Backend):
         t0 = perf_counter()
         d0 = lengths["initial_distance"] / float(ref.extent)   # refine_pose's levels are x extent
         levels = ((0.03, d0), (0.02, d0 / 2), (0.015, d0 / 4), (0.01, 0.02))
-        T, refine_info = refine_pose(query, ref, T_init, method=opts.refine_method, levels=levels,
-                                     kernel=opts.kernel, max_iterations=int(opts.max_iterations))
+        T, refine_info = refine_checked(query, ref, T_init, opts.refine_method, levels=levels,
+                                        kernel=opts.kernel, max_iterations=int(opts.max_iterations))
         timings = {"icp": perf_counter() - t0}
         if refine_info.get("skipped"):
             raise BackendFailure(f"ICP could not run: {refine_info.get('note')}")

@@ -25,7 +25,9 @@ from scipy.spatial import cKDTree
 from regtool.backends.registry import Backend, BackendFailure, BackendOutput, register_backend
 from regtool.geometry.normals import downsample_with_normals, estimate_normals_towards_camera
 from regtool.geometry.se3 import transform_points
+from regtool.refine import REFINE_METHODS
 from regtool.scales import check_metric_options, resolve_lengths
+from regtool.verify import refine_checked
 
 MIN_POINTS = 10
 METRIC_LENGTHS = ("voxel", "normal_radius", "cluster_translation")   # each also as <name>_rel
@@ -337,26 +339,22 @@ class PpfIcp(Ppf):
 
         def __post_init__(self):
             super().__post_init__()
-            from regtool.refine import REFINE_METHODS
-
             if self.refine_method not in REFINE_METHODS:
                 raise ValueError(f"refine_method: expected one of {list(REFINE_METHODS)}, got {self.refine_method!r}")
             if int(self.refine_candidates) < 1:
                 raise ValueError(f"refine_candidates: expected a positive integer, got {self.refine_candidates!r}")
 
     def _choose(self, clusters, query, ref, query_pts, ref_tree, threshold, timings):
-        from regtool.refine import refine_pose
-
         t0 = perf_counter()
         method = self.options.refine_method
         candidates = []
         for cluster in clusters[: int(self.options.refine_candidates)]:
-            T, _ = refine_pose(query, ref, cluster["pose"], method=method, levels=COARSE_ICP_LEVELS)
+            T, _ = refine_checked(query, ref, cluster["pose"], method, levels=COARSE_ICP_LEVELS)
             fitness, _ = _fitness(T, query_pts, ref_tree, threshold)
             candidates.append(dict(cluster, pose=T, fitness=fitness))
         # the best coarse fit (earlier, more voted clusters win ties) gets the full refinement
         best = max(candidates, key=lambda c: c["fitness"])
-        best["pose"], best["refine"] = refine_pose(query, ref, best["pose"], method=method)
+        best["pose"], best["refine"] = refine_checked(query, ref, best["pose"], method)
         best["fitness"], best["corr"] = _fitness(best["pose"], query_pts, ref_tree, threshold)
         timings["refine"] = perf_counter() - t0
         return best

@@ -6,6 +6,9 @@
         class Options:
             voxel_rel: float = 0.04
         def estimate(self, query, ref, seed): ...   # -> BackendOutput
+
+A backend proposes candidate poses (``propose`` -> list of Candidate; by default its one
+``estimate``); the selection stage (``regtool.pipeline``) verifies, refines and picks among them.
 """
 from __future__ import annotations
 
@@ -38,8 +41,20 @@ class BackendOutput:
     info: dict = field(default_factory=dict)
 
 
+@dataclass
+class Candidate:
+    """One candidate pose of a backend: pose (4, 4) T_ref_from_query; source: its name in the
+    selection ("fpfh_ransac", "learned_3", ...); output: the BackendOutput it comes from (its
+    points, correspondences, info and the backend's own confidence)."""
+
+    pose: np.ndarray
+    source: str
+    output: BackendOutput
+
+
 class Backend:
-    """Base class. Subclasses define ``Options`` (a dataclass) and ``estimate``."""
+    """Base class. Subclasses define ``Options`` (a dataclass) and ``estimate`` (one pose) or
+    ``propose`` (several candidates)."""
 
     name: str = ""
     needs_image: bool = False   # needs rgb + pixels (image-backbone methods)
@@ -53,6 +68,12 @@ class Backend:
 
     def estimate(self, query, ref, seed: int) -> BackendOutput:  # pragma: no cover - interface
         raise NotImplementedError
+
+    def propose(self, query, ref, seed: int) -> list[Candidate]:
+        """Candidate poses of PreparedViews query, ref: by default the one ``estimate`` returns
+        (a BackendFailure propagates)."""
+        out = self.estimate(query, ref, seed)
+        return [Candidate(np.asarray(out.transformation, dtype=np.float64), self.name, out)]
 
 
 def register_backend(name: str):

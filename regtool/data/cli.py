@@ -94,7 +94,7 @@ class _PairSink:
         _write_json(self.pairs_path, self.data)
 
     def _write(self, k: int, asset, pair) -> None:
-        from regtool.data.bop import EncodedPair
+        from regtool.data.bop_writer import EncodedPair
 
         names, writer = self.names, self.writer
         if asset.obj_id not in names:
@@ -159,7 +159,7 @@ def _worker_main(job: _RenderJob, ks: list[int], results) -> None:
     import traceback
 
     from regtool.data import render
-    from regtool.data.bop import encode_pair
+    from regtool.data.bop_writer import encode_pair
 
     # one ray-casting thread per worker: the workers already share the cores (each ray is cast
     # alone, so the results do not depend on it). cv2.setNumThreads is not called here: after a
@@ -259,7 +259,8 @@ def _collect(pending, owners, procs, queues, stall_s: float = 900.0):
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from regtool.data.bop import BopWriter, PAIRS_FORMAT
+    from regtool.data.bop import PAIRS_FORMAT
+    from regtool.data.bop_writer import BopWriter
     from regtool.data.pairs import object_pool
     from regtool.data.scene import SceneConfig
     from regtool.data.sensor import SensorConfig

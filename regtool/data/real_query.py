@@ -123,7 +123,7 @@ def real_query_pairs(folder, n_pairs: int | None = None, seed: int = 0,
     ``n_pairs`` of them (default: all). Pair ids: real-query_SEED_FOLDER_NAME_J. See the module docstring."""
     from regtool.data.mesh_sources import load_mesh
     from regtool.data.pair_types import Pair
-    from regtool.data.pairs import observe, render_target_view
+    from regtool.data.views import observe, render_target_view
     from regtool.data.scene import SceneConfig
     from regtool.data.sensor import SensorConfig
     from regtool.geometry.se3 import random_rotation, rotation_angle_deg

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from regtool.data.asset import MeshAsset
-from regtool.data.pairs import asset_symmetries, render_target_view
+from regtool.data.pairs import asset_symmetries
+from regtool.data.views import render_target_view
 from regtool.data.render import RenderedView
 from regtool.data.scene import SceneConfig
 from regtool.data.symmetry import symmetry_reduced_angle_deg

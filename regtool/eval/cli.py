@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _spec_from_args(args):
     import regtool
-    from regtool.api import REFINE_METHODS
+    from regtool.refine import REFINE_METHODS
     from regtool.eval.bench import BenchSpec
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]

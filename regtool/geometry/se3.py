@@ -104,3 +104,25 @@ def check_transform(T, name: str = "transformation") -> np.ndarray:
     if np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9:
         raise InputError(f"{name}: the last row must be [0, 0, 0, 1]")
     return T
+
+
+def distinct_poses(Ts: np.ndarray, n: int, min_rotation_deg: float, min_translation_m: float) -> np.ndarray:
+    """Indices of up to ``n`` poses of Ts (M, 4, 4), taken in order (best first), each differing
+    from every pose kept before it by more than ``min_rotation_deg`` (geodesic angle) OR by at
+    least ``min_translation_m`` metres (translation distance). The one rule every selection of
+    distinct candidates uses; callers choose the thresholds."""
+    Ts = np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4)
+    cos_min = np.cos(np.radians(float(min_rotation_deg)))
+    kept: list[int] = []
+    for i in range(len(Ts)):
+        if len(kept) >= n:
+            break
+        if kept:
+            K = Ts[kept]
+            cos = (np.einsum("ij,kij->k", Ts[i, :3, :3], K[:, :3, :3]) - 1.0) / 2.0    # (trace(R K^T) - 1) / 2
+            near = (cos > cos_min) & (np.linalg.norm(K[:, :3, 3] - Ts[i, :3, 3], axis=1) < min_translation_m)
+            if near.any():
+                continue
+        kept.append(i)
+    return np.asarray(kept, dtype=np.int64)
+

@@ -10,8 +10,8 @@ never handed an empty or degenerate cloud.
 Default levels (issue 16): two point-to-plane passes on 4%-voxel clouds (within 8%, then 4% of
 the extent: the coarse basin of plain Open3D's 1-voxel ICP) and a fine one at 2% within 2%, with
 normals over 8% of the extent (2 coarse voxels). Levels at the same voxel share their clouds.
-By default the refined pose is kept only if the pose verifier scores it at least as high as the
-initial pose (``RefineOptions.verify``).
+This is ICP alone: whether a refined pose replaces its initial one is the caller's rule
+(``regtool.verify.keep_if_better``, which ``register(refine=...)`` applies).
 Query points beyond a level's reach of the reference's bounding box are left out of that level
 (REFINE_REACH_SLACK_REL), and Open3D's ICP runs on one thread, so the same call gives the same
 bits (ICP_THREADS). ``refine_poses`` refines several initial poses of one pair on shared clouds.
@@ -55,11 +55,7 @@ class RefineOptions:
     fine; kernel: "tukey" | "huber" | "none"; max_iterations per level; normal_radius_rel: normal
     radius as a fraction of the reference extent (estimated only where the cloud has none).
     Metric twins (metres, ``regtool.scales``): ``levels_m`` (voxel, max_distance) pairs replace
-    ``levels`` and ``normal_radius`` replaces ``normal_radius_rel`` when given (scenes).
-    verify: keep the refined pose only when the pose verifier (``regtool.verify.score_poses``,
-    its selection score) rates it at least as high as the initial one; else return the initial
-    pose (info["kept"] False). ICP slides partial views along each other; the verifier sees
-    what both cameras observed and catches it."""
+    ``levels`` and ``normal_radius`` replaces ``normal_radius_rel`` when given (scenes)."""
 
     levels: tuple = ((0.04, 0.08), (0.04, 0.04), (0.02, 0.02))
     kernel: str = "tukey"
@@ -69,7 +65,6 @@ class RefineOptions:
     relative_rmse: float = 1e-6
     levels_m: tuple | None = None
     normal_radius: float | None = None
-    verify: bool = True
 
     def __post_init__(self):
         if self.kernel not in KERNELS:
@@ -203,8 +198,6 @@ def refine_poses(query_view, ref_view, T_inits, method: str = "point_to_plane",
     with open3d_threads(ICP_THREADS):
         for T_init in T_inits:
             T, info = _refine_one(method, T_init, level_clouds, levels, opts, base, criteria, extent)
-            if opts.verify and not info.get("skipped"):
-                T, info = _verified(query_view, ref_view, T_init, T, info)
             refined.append(T)
             infos.append(info)
     return np.stack(refined), infos
@@ -261,14 +254,3 @@ def _icp(method: str, src, tgt, max_dist: float, T: np.ndarray, kernel, criteria
     if method == "gicp":
         return reg.registration_generalized_icp(src, tgt, max_dist, T, estimation, criteria)
     return reg.registration_icp(src, tgt, max_dist, T, estimation, criteria)
-
-
-def _verified(query_view, ref_view, T_init: np.ndarray, T_refined: np.ndarray, info: dict) -> tuple[np.ndarray, dict]:
-    """The refined pose when the verifier's selection score of it is >= the initial pose's, else
-    the initial pose; info gains "kept" and "verifier_scores" {"initial", "refined"}."""
-    from regtool.verify import score_poses
-
-    scores, _ = score_poses(query_view, ref_view, np.stack([T_init, T_refined]))
-    info["verifier_scores"] = {"initial": float(scores[0]), "refined": float(scores[1])}
-    info["kept"] = bool(scores[1] >= scores[0])
-    return (T_refined if info["kept"] else T_init.copy()), info

@@ -3,7 +3,7 @@
 torchrun sets ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER_ADDR`` and ``MASTER_PORT``; a
 plain ``python -m regtool train`` has none of them and runs as a single process (world size 1,
 no process group). Backend: nccl on CUDA devices, gloo on the CPU. Only rank 0 logs and writes
-checkpoints; every rank draws its own shard of the training stream (see ``trainer.StreamSampler``).
+checkpoints; every rank draws its own shard of the training stream (see ``stream.StreamSampler``).
 """
 from __future__ import annotations
 

@@ -150,7 +150,8 @@ class CvsiTask:
         if model.fine is not None:
             poses = iter(outputs["T"].detach().double().cpu().numpy())
             return [next(poses) if ok else None for ok in batch["_valid"]]
-        from regtool.backends.cvsi import CVSIRegistrar
+        from regtool.backends.cvsi import REFINE_TOP, CVSIRegistrar
+        from regtool.pipeline.run import select_learned
         from regtool.preprocess import prepare_pair
 
         registrar = CVSIRegistrar(model, device=str(next(model.parameters()).device))
@@ -160,7 +161,8 @@ class CvsiTask:
             if ok:
                 try:
                     query, ref = prepare_pair(pair.query, pair.ref)
-                    T = registrar.estimate_many([query], registrar.encode_reference(ref))[0].transformation
+                    candidates = registrar.forward_many([query], registrar.encode_reference(ref))[0]
+                    T = select_learned(candidates, query, ref, refine_top=REFINE_TOP).transformation
                 except InputError:
                     pass
             poses.append(T)

@@ -6,7 +6,8 @@
 - ``render_compare``: the render-and-compare terms (depth consistency both ways, free-space
   violations, silhouette, colour) of many poses at once (``PoseVerifier``);
 - ``scoring``: the hand-set and the learned combination, the calibrated confidence
-  (``Verifier``, ``score_poses``, ``verify_pose``);
+  (``Verifier``, ``score_poses``, ``verify_pose``) and the keep-if-better rule of refinements
+  (``keep_if_better``, ``refine_checked``);
 - ``fit``: fitness / coverage / inlier RMSE by 3-D nearest neighbours (``FitScorer``, ``evaluate_fit``);
 - ``calibration``: the isotonic map of a score to P(MSSD < 0.1 d) (``IsotonicCalibration``).
 
@@ -16,8 +17,9 @@ Backends and the public API import from here; nothing here imports ``regtool.api
 from regtool.verify.calibration import CALIBRATION_FEATURES, IsotonicCalibration, fit_isotonic
 from regtool.verify.fit import FITNESS_THRESHOLD_REL, FITNESS_VOXEL_REL, FitScorer, evaluate_fit
 from regtool.verify.render_compare import TERM_NAMES, PoseVerifier
-from regtool.verify.scoring import HandScorer, LinearScorer, Verifier, score_poses, verify_pose
+from regtool.verify.scoring import (HandScorer, LinearScorer, Verifier, keep_if_better, refine_checked, score_poses,
+                                   verify_pose)
 
 __all__ = ["CALIBRATION_FEATURES", "FITNESS_THRESHOLD_REL", "FITNESS_VOXEL_REL", "FitScorer", "HandScorer",
            "IsotonicCalibration", "LinearScorer", "PoseVerifier", "TERM_NAMES", "Verifier", "evaluate_fit",
-           "fit_isotonic", "score_poses", "verify_pose"]
+           "fit_isotonic", "keep_if_better", "refine_checked", "score_poses", "verify_pose"]

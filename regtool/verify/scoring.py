@@ -37,7 +37,7 @@ import numpy as np
 from regtool.errors import InputError
 from regtool.verify.calibration import IsotonicCalibration
 from regtool.verify.consensus import CONSENSUS_TERMS
-from regtool.verify.render_compare import DIRECTIONS, TERM_NAMES, PoseVerifier
+from regtool.verify.render_compare import DIRECTIONS, TAU_REL, TERM_NAMES, PoseVerifier
 
 DEFAULT_VERIFIER = Path(__file__).resolve().parents[1] / "weights" / "verifier.json"
 HAND_DIRECTION_WEIGHTS = {"consistent": 1.0, "tight": 0.5, "violation": -2.0, "outside_mask": -0.5,
@@ -205,7 +205,8 @@ def _default_verifier() -> Verifier:
     return _load(str(DEFAULT_VERIFIER)) if DEFAULT_VERIFIER.is_file() else Verifier()
 
 
-def score_poses(query_view, ref_view, poses, verifier: Verifier | None = None) -> tuple[np.ndarray, dict]:
+def score_poses(query_view, ref_view, poses, verifier: Verifier | None = None,
+                tau_rel: float = TAU_REL) -> tuple[np.ndarray, dict]:
     """Render-and-compare scores of candidate poses of one pair.
 
     query_view, ref_view: PreparedViews (``regtool.preprocess.prepare_pair``); poses (K, 4, 4)
@@ -213,21 +214,48 @@ def score_poses(query_view, ref_view, poses, verifier: Verifier | None = None) -
     (scores (K,) float64, the verifier's SELECTION scores: higher = better among these poses;
     terms {name: (K,)}, see ``regtool.verify.render_compare``). ``verifier``: None for the
     shipped one; ``verifier.probability_of(terms)`` gives each pose's calibrated P(MSSD < 0.1 d).
+    tau_rel: the depth tolerance (and fitness / coverage distance), x the reference extent.
     """
     verifier = verifier or Verifier.load()
-    terms = PoseVerifier.of_pair(query_view, ref_view).terms(np.asarray(poses, float).reshape(-1, 4, 4))
+    terms = PoseVerifier.of_pair(query_view, ref_view, tau_rel=tau_rel).terms(np.asarray(poses, float).reshape(-1, 4, 4))
     return verifier.scorer(terms), terms
 
 
+def keep_if_better(query_view, ref_view, T_init: np.ndarray, T_refined: np.ndarray,
+                   verifier: Verifier | None = None, tau_rel: float = TAU_REL) -> tuple[np.ndarray, dict]:
+    """The refined pose (4, 4) when the verifier's selection score of it is at least the initial
+    pose's, else the initial one (a copy) -> (pose, {"kept": bool, "verifier_scores": {"initial",
+    "refined"}}). ICP slides partial views along each other; the verifier sees what both cameras
+    observed and catches it. The one keep-if-better rule of every refinement."""
+    scores, _ = score_poses(query_view, ref_view, np.stack([T_init, T_refined]), verifier, tau_rel)
+    kept = bool(scores[1] >= scores[0])
+    info = {"kept": kept, "verifier_scores": {"initial": float(scores[0]), "refined": float(scores[1])}}
+    return (np.array(T_refined, dtype=np.float64) if kept else np.array(T_init, dtype=np.float64)), info
+
+
+def refine_checked(query_view, ref_view, T_init: np.ndarray, method: str = "point_to_plane",
+                   verifier: Verifier | None = None, tau_rel: float = TAU_REL, **refine_options) -> tuple[np.ndarray, dict]:
+    """ICP of T_init (4, 4) (``regtool.refine.refine_pose`` with ``refine_options``), kept only
+    where the verifier scores it at least as high (``keep_if_better``) -> (pose, refine info with
+    "kept" and "verifier_scores"; a refinement that could not run returns T_init unchanged)."""
+    from regtool.refine import refine_pose
+
+    T_refined, info = refine_pose(query_view, ref_view, T_init, method=method, **refine_options)
+    if info.get("skipped") or not np.all(np.isfinite(T_refined)):
+        return np.array(T_init, dtype=np.float64), info
+    T, check = keep_if_better(query_view, ref_view, T_init, T_refined, verifier, tau_rel)
+    return T, {**info, **check}
+
+
 def verify_pose(query_view, ref_view, T: np.ndarray, verifier: Verifier | None = None,
-                consensus: dict | None = None) -> tuple[float, dict]:
+                consensus: dict | None = None, tau_rel: float = TAU_REL) -> tuple[float, dict]:
     """One pose (4, 4) T_ref_from_query -> (calibrated P(MSSD < 0.1 d), {term: float} with
     "score" (selection) and "confidence_score" (what the calibration maps)); ``verifier``: None
     for the shipped one. ``consensus``: the pose's consensus terms when it was picked among
     candidates (``regtool.verify.consensus``): with a verifier that has a consensus scorer, the
     probability is that scorer's (the terms and "consensus_score" join the dict)."""
     verifier = verifier or Verifier.load()
-    scores, terms = score_poses(query_view, ref_view, np.asarray(T, float)[None], verifier)
+    scores, terms = score_poses(query_view, ref_view, np.asarray(T, float)[None], verifier, tau_rel)
     out = {k: float(v[0]) for k, v in terms.items()}
     confidence_score = float(verifier.confidence_scorer(terms)[0])
     out["score"], out["confidence_score"] = float(scores[0]), confidence_score

@@ -1,0 +1,176 @@
+"""The one selection stage: score candidate poses with one verifier, refine the best distinct
+ones (keeping a refinement only where the score rises), pick, and say how sure the pick is.
+
+Every method's candidates go through here (the learned ones, the pool members', a method
+list's): ``SelectionStage(query_view, ref_view, verification)``. Scores are functions of a pose
+alone, so candidates can be scored in groups (``score``) and the groups concatenated.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from time import perf_counter
+
+import numpy as np
+
+from regtool.errors import InputError
+from regtool.geometry.se3 import distinct_poses
+from regtool.refine import refine_poses
+from regtool.verify import PoseVerifier, Verifier, refine_checked, verify_pose
+from regtool.verify.consensus import consensus_terms
+from regtool.verify.render_compare import TAU_REL
+
+# Candidates refined before the pick differ from every better one by more than this rotation (deg)
+# or this translation (x the reference extent).
+REFINE_DISTINCT_DEG = 5.0
+REFINE_DISTINCT_REL = 0.05
+# The candidates' ICP: the coarse levels of regtool.refine (voxel, max distance, x the reference
+# extent) with fewer iterations; then the fine level on the pick alone.
+CANDIDATE_REFINE_LEVELS = ((0.04, 0.08), (0.04, 0.04))
+CANDIDATE_REFINE_ITERATIONS = 12
+PICK_REFINE_LEVELS = ((0.02, 0.02),)
+PICK_REFINE_ITERATIONS = 30
+
+
+@dataclass
+class Verification:
+    """How poses are verified: ``verifier`` a verifier JSON path (None: the shipped one);
+    ``score_rel`` the depth tolerance (and fitness / coverage distance) x the reference extent, or
+    ``score`` the same in metres (wins when given)."""
+
+    verifier: str | None = None
+    score_rel: float = TAU_REL
+    score: float | None = None
+
+    def __post_init__(self):
+        from regtool.scales import check_metric_options
+
+        if not (isinstance(self.score_rel, (int, float)) and 0 < self.score_rel < 1):
+            raise InputError(f"score_rel: expected a fraction in (0, 1), got {self.score_rel!r}")
+        try:
+            check_metric_options(self, ("score",))
+        except ValueError as exc:
+            raise InputError(str(exc)) from exc
+
+    def tau_rel(self, extent: float) -> float:
+        return self.score_rel if self.score is None else float(self.score) / float(extent)
+
+    def load(self) -> Verifier:
+        return Verifier.load(self.verifier)
+
+
+@dataclass
+class Selection:
+    """A pick among candidates: index into the candidates, the (possibly refined) poses (K, 4, 4),
+    their scores {name: (K,)}, consensus terms and the in-set probability of the pick (None for a
+    single candidate), what the refinement did."""
+
+    index: int
+    poses: np.ndarray
+    scores: dict | None
+    consensus: dict | None = None
+    probability: float | None = None
+    refine: dict = field(default_factory=dict)
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.poses[self.index]
+
+
+class SelectionStage:
+    """Verification, refinement and the pick for one pair of PreparedViews (query_view, ref_view)."""
+
+    def __init__(self, query_view, ref_view, verification: Verification | None = None):
+        self.query_view, self.ref_view = query_view, ref_view
+        self.verification = verification or Verification()
+        self.verifier = self.verification.load()
+        self.tau_rel = self.verification.tau_rel(ref_view.extent)
+        self._refined: dict = {}    # (levels, iterations, pose bytes) -> (refined pose, its scores)
+
+    # ----------------------------------------------------------------- scores
+    def score(self, Ts: np.ndarray) -> dict:
+        """Ts (K, 4, 4) T_ref_from_query -> {name: (K,)}: verifier (the selection score),
+        confidence_score, probability (each pose's calibrated P(MSSD < 0.1 d) on its own),
+        fitness, coverage, total (what the pick maximises: the selection score)."""
+        terms = PoseVerifier.of_pair(self.query_view, self.ref_view, tau_rel=self.tau_rel).terms(
+            np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4))
+        confidence_score = self.verifier.confidence_scorer(terms)
+        scores = {"verifier": self.verifier.scorer(terms), "confidence_score": confidence_score,
+                  "probability": self.verifier.probability(confidence_score),
+                  "fitness": terms["fitness"], "coverage": terms["coverage"]}
+        scores["total"] = np.array(scores["verifier"], dtype=np.float64, copy=True)
+        return scores
+
+    # ------------------------------------------------------------- refinement
+    def refine_best(self, Ts: np.ndarray, scores: dict, top: int) -> tuple[np.ndarray, dict, dict]:
+        """Point-to-plane ICP of the best candidates, in two steps: the ``top`` best by total that
+        differ from every better one by more than REFINE_DISTINCT_DEG or REFINE_DISTINCT_REL x the
+        reference extent, at CANDIDATE_REFINE_LEVELS; then the best after that at
+        PICK_REFINE_LEVELS. A refined pose replaces its candidate (pose and scores) where its total
+        is at least the candidate's. -> (new Ts, new scores: copies; info {indices, kept, fine_kept}).
+        A pose refined at the same levels before, in this stage, is not refined again."""
+        order = np.argsort(-scores["total"], kind="stable")
+        chosen = [int(order[i]) for i in distinct_poses(Ts[order], int(top), REFINE_DISTINCT_DEG,
+                                                        REFINE_DISTINCT_REL * float(self.ref_view.extent))]
+        Ts, scores = Ts.copy(), {k: np.array(v, copy=True) for k, v in scores.items()}
+        kept = self._replace_if_better(Ts, scores, chosen, CANDIDATE_REFINE_LEVELS, CANDIDATE_REFINE_ITERATIONS)
+        best = int(np.argmax(scores["total"]))
+        fine_kept = self._replace_if_better(Ts, scores, [best], PICK_REFINE_LEVELS, PICK_REFINE_ITERATIONS)
+        return Ts, scores, {"indices": chosen, "kept": kept, "fine_kept": fine_kept[0]}
+
+    def _replace_if_better(self, Ts, scores, indices, levels, iterations: int) -> list:
+        """In place: each candidate of ``indices`` refined at ``levels`` replaces Ts[i] and its
+        scores where its total is >= the candidate's -> per index, whether it did."""
+        keys = [(levels, iterations, Ts[i].tobytes()) for i in indices]
+        todo = [n for n, key in enumerate(keys) if key not in self._refined]
+        if todo:
+            refined, _ = refine_poses(self.query_view, self.ref_view, Ts[[indices[n] for n in todo]],
+                                      "point_to_plane", levels=levels, max_iterations=iterations)
+            new = self.score(refined)
+            for m, n in enumerate(todo):
+                self._refined[keys[n]] = (refined[m], {k: v[m] for k, v in new.items()})
+        kept = []
+        for key, i in zip(keys, indices):
+            pose, new = self._refined[key]
+            kept.append(bool(new["total"] >= scores["total"][i]))
+            if kept[-1]:
+                Ts[i] = pose
+                for k in scores:
+                    scores[k][i] = new[k]
+        return kept
+
+    def refine_checked(self, T: np.ndarray, method: str = "point_to_plane", **refine_options) -> tuple[np.ndarray, dict]:
+        """``regtool.refine`` of one pose, kept only where this stage's verifier scores it at
+        least as high (``regtool.verify.refine_checked``) -> (pose, refine info with "kept")."""
+        return refine_checked(self.query_view, self.ref_view, T, method, self.verifier, self.tau_rel, **refine_options)
+
+    # ------------------------------------------------------------------ pick
+    def select(self, Ts: np.ndarray, names: list[str], refine_top: int, scores: dict | None = None) -> Selection:
+        """The pick among candidates Ts (K, 4, 4) named ``names``: the best ``refine_top`` refined
+        first (``refine_best``), then the highest total (the first of equal maxima), its consensus
+        terms and in-set probability. One candidate: no scores; with refine_top it gets
+        ``refine_checked`` at regtool.refine's default levels."""
+        Ts = np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4)
+        if len(Ts) == 1:
+            if not refine_top:
+                return Selection(0, Ts.copy(), None)
+            t0 = perf_counter()
+            T, info = self.refine_checked(Ts[0])
+            return Selection(0, T[None], None, refine={"indices": [0], "kept": [bool(info.get("kept", False))],
+                                                       "refined": [names[0]], "seconds": perf_counter() - t0})
+        scores = self.score(Ts) if scores is None else scores
+        refine = {}
+        if refine_top:
+            t0 = perf_counter()
+            Ts, scores, refine = self.refine_best(Ts, scores, refine_top)
+            refine["refined"] = [names[i] for i in refine["indices"]]
+            refine["seconds"] = perf_counter() - t0
+        pick = int(np.argmax(scores["total"]))
+        consensus = consensus_terms(Ts, scores["total"], pick, self.query_view.points, self.ref_view.extent, names)
+        probability = self.verifier.probability_in_set(scores["confidence_score"][pick], consensus)
+        return Selection(pick, Ts, scores, consensus, float(probability), refine)
+
+    # ------------------------------------------------------------ confidence
+    def verify(self, T: np.ndarray, consensus: dict | None = None) -> tuple[float, dict]:
+        """The returned pose's calibrated P(MSSD < 0.1 d) (given its rivals when ``consensus``)
+        and its verification terms (``regtool.verify.verify_pose``)."""
+        return verify_pose(self.query_view, self.ref_view, T, self.verifier, consensus, self.tau_rel)
