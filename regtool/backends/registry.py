@@ -82,7 +82,8 @@ def register_backend(name: str):
     def wrap(cls):
         cls.name = name
         _REGISTRY[name] = cls
-        _INSTANCES.clear()
+        for key in [k for k in _INSTANCES if k[0] == name]:   # instances of a replaced class
+            del _INSTANCES[key]
         return cls
 
     return wrap
