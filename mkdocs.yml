@@ -1,0 +1,23 @@
+site_name: regtool
+site_description: RGB-D registration for single-reference unseen-object 6D pose estimation, on Open3D
+docs_dir: docs
+site_dir: site
+theme:
+  name: mkdocs
+nav:
+  - Getting started: index.md
+  - Real queries: real_queries.md
+  - The registration pipeline: pipeline.md
+  - API reference: reference.md
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            heading_level: 3
+            members_order: source
