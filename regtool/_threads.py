@@ -3,7 +3,7 @@ pool workers.
 
 On a CPU that other processes keep busy, torch's OpenMP threads stall at their barriers: the
 EfficientNet-Lite0 backbone took 4.2 s per batch of two crops with 2 threads and 0.07-0.11 s
-with 1 thread on the loaded 2-core machine of issue 13 (/tmp/i13/thr.py). regtool's learned
+with 1 thread on a loaded 2-core machine. regtool's learned
 backends therefore run torch with ``num_threads`` threads (default 1, as many pool members run
 concurrently on their own threads) and restore the caller's setting afterwards.
 """

@@ -20,15 +20,24 @@ MIN_POINTS = 30
 class PreprocessOptions:
     """Point preprocessing options (pixels, metres, fractions). The two gates' lengths are
     fractions of the reference extent (``*_rel``) unless given in metres (``median_gate``,
-    ``gate_radius``), which win (regtool.scales)."""
+    ``gate_radius``), which win (regtool.scales).
 
-    erosion_px: int = 1                 # erode the mask by this many pixels (0: off)
-    edge_threshold_rel: float = 0.03    # reject pixels whose depth jumps by > this x depth to a neighbour
-    median_gate_rel: float = 1.5        # keep |z - median z| < this x reference extent
-    median_gate: float | None = None    # the same in metres
-    gate_query_to_ref: bool = True      # keep query points within gate_radius_rel x ref extent of its centre
+    Attributes:
+        erosion_px: erode the mask by this many pixels (0: off)
+        edge_threshold_rel: reject pixels whose depth jumps by > this x depth to a neighbour
+        median_gate_rel: keep |z - median z| < this x reference extent
+        median_gate: the same in metres
+        gate_query_to_ref: keep query points within gate_radius_rel x ref extent of its centre
+        gate_radius: the same in metres
+    """
+
+    erosion_px: int = 1
+    edge_threshold_rel: float = 0.03
+    median_gate_rel: float = 1.5
+    median_gate: float | None = None
+    gate_query_to_ref: bool = True
     gate_radius_rel: float = 1.0
-    gate_radius: float | None = None    # the same in metres
+    gate_radius: float | None = None
 
     def __post_init__(self):
         from regtool.scales import check_metric_options

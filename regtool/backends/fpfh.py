@@ -7,12 +7,14 @@ with the same minimal sample, edge-length and distance checks and stopping rule 
 ``registration_ransac_based_on_feature_matching``, but vectorised in numpy from a seeded
 generator, so the same inputs and seed give the same pose (Open3D's own loop is multi-threaded
 and not reproducible). Its objective is NOT the correspondence inlier count alone: on real
-depth only a few percent of FPFH matches are right and the max-inlier pose is often wrong
-(issue 16), so the ``n_candidates`` best distinct hypotheses (the max-inlier pose first) are each
+depth only a few percent of FPFH matches are right and the max-inlier pose is often wrong,
+so the ``n_candidates`` best distinct hypotheses (the max-inlier pose first) are each
 re-fitted to their inliers and re-scored by a pose scorer (``POSE_SCORERS``; default
 "geometric": point-to-plane fitness + coverage of the whole voxelised clouds at 1% of the
 reference extent, normals agreeing), the best score winning; ``pose_scorer="inliers"`` keeps
-the max-inlier pose. A verifier plugs in through ``register_pose_scorer``. ``fpfh_fgr`` hands the correspondences to Open3D's Fast Global
+the max-inlier pose. The best ``local_refine_top`` of them are then polished by point-to-plane
+ICP on the voxelised clouds, each kept where its score rises (RANSAC's hypotheses are coarse when
+few matches are right). A verifier plugs in through ``register_pose_scorer``. ``fpfh_fgr`` hands the correspondences to Open3D's Fast Global
 Registration with its random generator seeded (FGR's sampling is sequential, hence reproducible).
 """
 from __future__ import annotations
@@ -43,15 +45,24 @@ MUTUAL_AUTO_POINTS = 4000
 
 @dataclass
 class FpfhOptions:
-    """Scales are fractions of the REFERENCE extent (voxel) or multiples of the voxel."""
+    """Scales are fractions of the REFERENCE extent (voxel) or multiples of the voxel.
 
-    voxel_rel: float = 0.04          # voxel = voxel_rel x reference extent (m)
-    voxel: float | None = None       # metric voxel (m); wins over voxel_rel when given (scenes)
-    normal_radius_mult: float = 2.0  # normal radius = this x voxel
-    feature_radius_mult: float = 5.0  # FPFH radius = this x voxel
+    Attributes:
+        voxel_rel: voxel = voxel_rel x reference extent (m)
+        voxel: metric voxel (m); wins over voxel_rel when given (scenes)
+        normal_radius_mult: normal radius = this x voxel
+        feature_radius_mult: FPFH radius = this x voxel
+        distance_mult: inlier distance = this x voxel
+        mutual_filter: True, False or "auto" (mutual above MUTUAL_AUTO_POINTS query points)
+    """
+
+    voxel_rel: float = 0.04
+    voxel: float | None = None
+    normal_radius_mult: float = 2.0
+    feature_radius_mult: float = 5.0
     feature_max_nn: int = 100
-    distance_mult: float = 1.5       # inlier distance = this x voxel
-    mutual_filter: bool | str = True  # True, False or "auto" (mutual above MUTUAL_AUTO_POINTS query points)
+    distance_mult: float = 1.5
+    mutual_filter: bool | str = True
 
     def __post_init__(self):
         for name in ("voxel_rel", "normal_radius_mult", "feature_radius_mult", "distance_mult"):
@@ -272,17 +283,26 @@ class FpfhRansac(_FpfhBackend):
 
     @dataclass
     class Options(FpfhOptions):
+        """Attributes:
+            mutual_filter: objects one-way (mutual drops too many true matches on real depth), scenes mutual
+            feature_max_nn: FPFH neighbours (100 elsewhere): sharper on partial views, faster
+            n_candidates: distinct RANSAC hypotheses re-scored (1: the max-inlier pose)
+            pose_scorer: a POSE_SCORERS name; "inliers": most correspondence inliers
+            distinct_rotation_deg: hypotheses closer than this AND 1 voxel are one
+            local_refine_top: best-scored candidates polished by ICP before the pick (0: off)
+            local_refine_iterations: point-to-plane iterations of that polish
+        """
+
         max_iterations: int = 100_000
         ransac_confidence: float = 0.999
         edge_similarity: float = 0.9
-        mutual_filter: bool | str = "auto"  # objects one-way (mutual drops too many true matches on
-                                            # real depth), scenes mutual
-        feature_max_nn: int = 50        # FPFH neighbours (100 elsewhere): sharper on partial views, faster
-        n_candidates: int = 16          # distinct RANSAC hypotheses re-scored (1: the max-inlier pose)
-        pose_scorer: str = "geometric"  # a POSE_SCORERS name; "inliers": most correspondence inliers
-        distinct_rotation_deg: float = 5.0   # hypotheses closer than this AND 1 voxel are one
-        local_refine_top: int = 3       # best-scored candidates polished by ICP before the pick (0: off)
-        local_refine_iterations: int = 15   # point-to-plane iterations of that polish
+        mutual_filter: bool | str = "auto"
+        feature_max_nn: int = 50
+        n_candidates: int = 16
+        pose_scorer: str = "geometric"
+        distinct_rotation_deg: float = 5.0
+        local_refine_top: int = 3
+        local_refine_iterations: int = 15
 
         def __post_init__(self):
             super().__post_init__()

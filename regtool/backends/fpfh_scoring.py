@@ -79,7 +79,7 @@ def geometric_scores(query_view, ref_view, poses: np.ndarray, *, query_down, ref
 
 def verifier_scores(query_view, ref_view, poses: np.ndarray, **_context) -> np.ndarray:
     """Pose scorer "verify": the render-and-compare verifier's selection scores
-    (``regtool.verify.score_poses``, issue 17) of poses (K, 4, 4) T_ref_from_query."""
+    (``regtool.verify.score_poses``) of poses (K, 4, 4) T_ref_from_query."""
     from regtool.verify import score_poses
 
     return score_poses(query_view, ref_view, poses)[0]

@@ -33,14 +33,21 @@ class Icp(Backend):
 
     @dataclass
     class Options:
-        refine_method: str = "point_to_plane"   # any regtool.refine method
+        """Attributes:
+            refine_method: any regtool.refine method
+            initial_distance_rel: first level's correspondence distance (x extent)
+            initial_distance: the same in metres (wins when given)
+            voxel_rel: points reported and scored
+        """
+
+        refine_method: str = "point_to_plane"
         kernel: str = "tukey"
-        initial_distance_rel: float = 0.2  # first level's correspondence distance (x extent)
-        initial_distance: float | None = None   # the same in metres (wins when given)
+        initial_distance_rel: float = 0.2
+        initial_distance: float | None = None
         max_iterations: int = 50
         fitness_distance_rel: float = 0.02
         fitness_distance: float | None = None
-        voxel_rel: float = 0.01            # points reported and scored
+        voxel_rel: float = 0.01
         voxel: float | None = None
 
         def __post_init__(self):

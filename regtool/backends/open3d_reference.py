@@ -91,8 +91,13 @@ class Open3dReference(Backend):
 
     @dataclass
     class Options:
-        voxel_rel: float = 0.04          # of the reference cloud's bounding-box diagonal
-        voxel: float | None = None       # metres (wins over voxel_rel; regtool.scales)
+        """Attributes:
+            voxel_rel: of the reference cloud's bounding-box diagonal
+            voxel: metres (wins over voxel_rel; regtool.scales)
+        """
+
+        voxel_rel: float = 0.04
+        voxel: float | None = None
         max_iterations: int = 100_000
         confidence: float = 0.999
 

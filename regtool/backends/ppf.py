@@ -38,22 +38,35 @@ FULL_CONFIDENCE_CLUSTER = 3   # winning cluster size (poses) at which size stops
 @dataclass
 class PpfOptions:
     """Scales are fractions of the REFERENCE extent (``*_rel``) unless given in metres (``voxel``,
-    ``normal_radius``, ``cluster_translation``: a metric value wins); angles in bins or degrees."""
+    ``normal_radius``, ``cluster_translation``: a metric value wins); angles in bins or degrees.
 
-    voxel_rel: float = 0.05          # sampling and distance step (Drost: 0.05 x diameter)
-    voxel: float | None = None       # the same in metres
-    normal_radius_rel: float = 0.04  # normals on the full cloud, radius = this x extent
+    Attributes:
+        voxel_rel: sampling and distance step (Drost: 0.05 x diameter)
+        voxel: the same in metres
+        normal_radius_rel: normals on the full cloud, radius = this x extent
+        angle_bins: feature angle step pi / 30 = 6 deg
+        alpha_bins: rotation angle step 2 pi / 30 = 12 deg
+        scene_ref_step: every 5th scene point is a reference point
+        peaks_per_ref: accumulator peaks kept per scene reference point
+        fitness_distance_mult: confidence's inlier distance = this x voxel
+        max_model_points: model points kept (farthest-point) if voxelising leaves more
+        max_pairs_per_key: model pairs kept per feature key (frequent keys thinned)
+    """
+
+    voxel_rel: float = 0.05
+    voxel: float | None = None
+    normal_radius_rel: float = 0.04
     normal_radius: float | None = None
-    angle_bins: int = 30             # feature angle step pi / 30 = 6 deg
-    alpha_bins: int = 30             # rotation angle step 2 pi / 30 = 12 deg
-    scene_ref_step: int = 5          # every 5th scene point is a reference point
-    peaks_per_ref: int = 3           # accumulator peaks kept per scene reference point
+    angle_bins: int = 30
+    alpha_bins: int = 30
+    scene_ref_step: int = 5
+    peaks_per_ref: int = 3
     cluster_rotation_deg: float = 20.0
     cluster_translation_rel: float = 0.1
     cluster_translation: float | None = None
-    fitness_distance_mult: float = 1.5   # confidence's inlier distance = this x voxel
-    max_model_points: int = 600      # model points kept (farthest-point) if voxelising leaves more
-    max_pairs_per_key: int = 40      # model pairs kept per feature key (frequent keys thinned)
+    fitness_distance_mult: float = 1.5
+    max_model_points: int = 600
+    max_pairs_per_key: int = 40
 
     def __post_init__(self):
         for name in ("voxel_rel", "normal_radius_rel", "cluster_rotation_deg", "cluster_translation_rel",

@@ -47,31 +47,48 @@ MIN_CORRESPONDENCES = 3
 class VfmFpfhOptions:
     """Options of vfm_fpfh. voxel = ``voxel`` (m) when given, else ``voxel_rel`` x the reference
     extent; radii and the RANSAC inlier distance are multiples of the voxel (the same defaults as
-    fpfh_ransac)."""
+    fpfh_ransac).
+
+    Attributes:
+        stages: EfficientNet-Lite0 token maps sampled (comma-separated)
+        crop_background: "zero" | "keep"
+        crop_pad_rel: crop square = mask box x (1 + pad)
+        voxel: metric voxel (m); wins over voxel_rel when given (scenes)
+        fusion_weight: weight of the image-feature similarity (0..1), tuned on training objects
+        centre_fpfh: centre FPFH on the joint mean before normalising
+        matching: "nn" (tuned on training objects) | "mutual" | "ratio"
+        ratio: Lowe ratio for matching="ratio"
+        min_mutual: fewer mutual matches: fall back to one-way matches
+        ransac_confidence: adaptive stop (Open3D's rule)
+        distance_mult: RANSAC inlier distance = this x voxel
+        edge_length_ratio: triplet edges must agree to this ratio
+        icp: None or a regtool.refine method, e.g. "point_to_plane"
+        num_threads: torch intra-op threads for the backbone (None: torch's own; regtool._threads)
+    """
 
     backbone: str = "efficientnet_lite0"
     backbone_weights: str | None = None
     device: str = "cpu"
-    stages: str = "s8,s16,s32"           # EfficientNet-Lite0 token maps sampled (comma-separated)
-    crop_background: str = "zero"        # "zero" | "keep"
-    crop_pad_rel: float = 0.1            # crop square = mask box x (1 + pad)
+    stages: str = "s8,s16,s32"
+    crop_background: str = "zero"
+    crop_pad_rel: float = 0.1
     voxel_rel: float = 0.04
-    voxel: float | None = None           # metric voxel (m); wins over voxel_rel when given (scenes)
+    voxel: float | None = None
     normal_radius_mult: float = 2.0
     feature_radius_mult: float = 5.0
     feature_max_nn: int = 100
-    fusion_weight: float = 0.65          # weight of the image-feature similarity (0..1), tuned on training objects
-    centre_fpfh: bool = True             # centre FPFH on the joint mean before normalising
+    fusion_weight: float = 0.65
+    centre_fpfh: bool = True
     centre_vfm: bool = True
-    matching: str = "nn"                 # "nn" (tuned on training objects) | "mutual" | "ratio"
-    ratio: float = 0.9                   # Lowe ratio for matching="ratio"
-    min_mutual: int = 12                 # fewer mutual matches: fall back to one-way matches
+    matching: str = "nn"
+    ratio: float = 0.9
+    min_mutual: int = 12
     ransac_max_iterations: int = 100_000
-    ransac_confidence: float = 0.999     # adaptive stop (Open3D's rule)
-    distance_mult: float = 1.5           # RANSAC inlier distance = this x voxel
-    edge_length_ratio: float = 0.9       # triplet edges must agree to this ratio
-    icp: str | None = None               # None or a regtool.refine method, e.g. "point_to_plane"
-    num_threads: int | None = 1          # torch intra-op threads for the backbone (None: torch's own; regtool._threads)
+    ransac_confidence: float = 0.999
+    distance_mult: float = 1.5
+    edge_length_ratio: float = 0.9
+    icp: str | None = None
+    num_threads: int | None = 1
 
     def __post_init__(self):
         if self.matching not in MATCHING:

@@ -5,7 +5,7 @@ Depth (metres, 0 = missing): Kinect-like axial noise sigma(z) = a + b (z - 0.4)^
 dropout, uint16 millimetre quantisation. RGB (uint8): Gaussian noise, blur, exposure, colour jitter.
 
 ``SensorConfig.real_like()`` adds what real structured-light / ToF depth shows and clean renders
-hide (issue 16), each switchable and off by default: spatially correlated axial noise, a band of
+hide, each switchable and off by default: spatially correlated axial noise, a band of
 flying pixels and dropouts 2 px wide at discontinuities, projector shadows (missing depth on the
 background side of an occluding edge, along the baseline), holes on dark or specular (saturated)
 texture, disparity quantisation (depth steps growing with z^2) and a 1-2 px misregistration of

@@ -7,7 +7,7 @@ correspondence distance as their scale. Clouds too small for a level fall back t
 resolution, and a pair that is still too small is returned unchanged with a note: Open3D is
 never handed an empty or degenerate cloud.
 
-Default levels (issue 16): two point-to-plane passes on 4%-voxel clouds (within 8%, then 4% of
+Default levels: two point-to-plane passes on 4%-voxel clouds (within 8%, then 4% of
 the extent: the coarse basin of plain Open3D's 1-voxel ICP) and a fine one at 2% within 2%, with
 normals over 8% of the extent (2 coarse voxels). Levels at the same voxel share their clouds.
 This is ICP alone: whether a refined pose replaces its initial one is the caller's rule
@@ -33,9 +33,8 @@ from regtool.scales import check_metric_options
 REFINE_METHODS = ("icp", "point_to_point", "point_to_plane", "colored_icp", "gicp")
 KERNELS = ("tukey", "huber", "none")
 MIN_REFINE_POINTS = 10
-# 8% of the reference extent: 2 voxels of the coarse levels, as plain Open3D's tutorial. Measured
-# against the 5% used elsewhere (issue 16, fpfh_ransac poses, 30 + 30 rendered tuning pairs):
-# (AR_MSSD + AR_MSPD) / 2 0.568 / 0.460 vs 0.513 / 0.415 (view-pairs / challenging).
+# Normal radius: 8% of the reference extent, 2 voxels of the coarse levels (as plain Open3D's
+# tutorial); better than 5% on fpfh_ransac poses of rendered tuning pairs.
 REFINE_NORMAL_RADIUS_REL = 0.08
 # ICP pairs a query point only within the level's max distance of the reference; query points
 # farther than that plus this slack (x the reference extent, for the pose's motion during one
@@ -56,7 +55,6 @@ class RefineOptions:
     radius as a fraction of the reference extent (estimated only where the cloud has none).
     Metric twins (metres, ``regtool.scales``): ``levels_m`` (voxel, max_distance) pairs replace
     ``levels`` and ``normal_radius`` replaces ``normal_radius_rel`` when given (scenes)."""
-
     levels: tuple = ((0.04, 0.08), (0.04, 0.04), (0.02, 0.02))
     kernel: str = "tukey"
     max_iterations: int = 30
