@@ -239,7 +239,7 @@ def test_the_candidate_polish_and_auto_mutual_matching_on_an_object():
     off = regtool.register(q, r, method="fpfh_ransac", local_refine_top=0)
     assert res.info["mutual_filter"] is False and off.info["candidates"]["polished"] == []
     polished = res.info["candidates"]["polished"]
-    assert len(polished) <= 3
+    assert len(polished) <= res.info["candidates"]["n"]
     # a polished candidate replaced its original only where its score rose
     for i in polished:
         assert res.info["candidates"]["scores"][i] > off.info["candidates"]["scores"][i]

@@ -38,9 +38,12 @@ MIN_CORRESPONDENCES = 6
 FULL_CONFIDENCE_INLIERS = 30   # inlier correspondences at which the inlier count stops limiting confidence
 RANSAC_CHUNK_ELEMENTS = 2_000_000  # hypotheses x correspondences scored per vectorised step
 CANDIDATE_POOL_FACTOR = 8  # RANSAC keeps this x n_candidates best hypotheses before the distinct cut
-# mutual_filter="auto" matches mutually above this many voxelised query points (a scene, not an
-# object): there one-way matches are right about 1% of the time and RANSAC's draws miss them.
-MUTUAL_AUTO_POINTS = 4000
+# Above this many voxelised query points a cloud is a scene, not an object: mutual_filter="auto"
+# matches mutually there (one-way matches are right about 1% of the time and RANSAC's draws miss
+# them), and local_refine_top="auto" polishes SCENE_POLISH_TOP candidates instead of all of them
+# (each ICP runs over tens of thousands of points).
+SCENE_POINTS = 4000
+SCENE_POLISH_TOP = 3
 
 
 @dataclass
@@ -53,7 +56,7 @@ class FpfhOptions:
         normal_radius_mult: normal radius = this x voxel
         feature_radius_mult: FPFH radius = this x voxel
         distance_mult: inlier distance = this x voxel
-        mutual_filter: True, False or "auto" (mutual above MUTUAL_AUTO_POINTS query points)
+        mutual_filter: True, False or "auto" (mutual above SCENE_POINTS query points)
     """
 
     voxel_rel: float = 0.04
@@ -269,7 +272,7 @@ class _FpfhBackend(Backend):
         t1 = perf_counter()
         mutual = opts.mutual_filter
         if mutual == "auto":
-            mutual = len(query_down.points) > MUTUAL_AUTO_POINTS
+            mutual = len(query_down.points) > SCENE_POINTS
         corr, mutual_used = match_features(feat_query, feat_ref, mutual)
         if len(corr) < MIN_CORRESPONDENCES:
             raise BackendFailure(f"only {len(corr)} feature correspondences (need {MIN_CORRESPONDENCES})")
@@ -289,7 +292,8 @@ class FpfhRansac(_FpfhBackend):
             n_candidates: distinct RANSAC hypotheses re-scored (1: the max-inlier pose)
             pose_scorer: a POSE_SCORERS name; "inliers": most correspondence inliers
             distinct_rotation_deg: hypotheses closer than this AND 1 voxel are one
-            local_refine_top: best-scored candidates polished by ICP before the pick (0: off)
+            local_refine_top: best-scored candidates polished by ICP before the pick ("auto": every
+                re-scored candidate on objects, SCENE_POLISH_TOP on scenes; 0: off)
             local_refine_iterations: point-to-plane iterations of that polish
         """
 
@@ -301,16 +305,18 @@ class FpfhRansac(_FpfhBackend):
         n_candidates: int = 16
         pose_scorer: str = "geometric"
         distinct_rotation_deg: float = 5.0
-        local_refine_top: int = 3
+        local_refine_top: int | str = "auto"
         local_refine_iterations: int = 15
 
         def __post_init__(self):
             super().__post_init__()
             if int(self.n_candidates) < 1:
                 raise ValueError(f"n_candidates: expected a positive integer, got {self.n_candidates!r}")
-            for name in ("local_refine_top", "local_refine_iterations"):
-                if int(getattr(self, name)) < 0:
-                    raise ValueError(f"{name}: expected an integer >= 0, got {getattr(self, name)!r}")
+            if self.local_refine_top != "auto" and not (isinstance(self.local_refine_top, int)
+                                                        and self.local_refine_top >= 0):
+                raise ValueError(f"local_refine_top: expected 'auto' or an integer >= 0, got {self.local_refine_top!r}")
+            if int(self.local_refine_iterations) < 0:
+                raise ValueError(f"local_refine_iterations: expected an integer >= 0, got {self.local_refine_iterations!r}")
             if self.pose_scorer != "inliers" and self.pose_scorer not in POSE_SCORERS:
                 raise ValueError(f"pose_scorer: expected 'inliers' or one of {sorted(POSE_SCORERS)}, "
                                  f"got {self.pose_scorer!r}")
@@ -368,8 +374,11 @@ class FpfhRansac(_FpfhBackend):
 
         scores = score(fitted)
         polished = []
-        if int(opts.local_refine_top) > 0 and int(opts.local_refine_iterations) > 0:
-            top = np.argsort(-np.round(scores, 12), kind="stable")[:int(opts.local_refine_top)]
+        n_polish = opts.local_refine_top
+        if n_polish == "auto":
+            n_polish = SCENE_POLISH_TOP if len(query_down.points) > SCENE_POINTS else len(fitted)
+        if int(n_polish) > 0 and int(opts.local_refine_iterations) > 0:
+            top = np.argsort(-np.round(scores, 12), kind="stable")[:int(n_polish)]
             refined = np.stack([polish_pose(query_down, ref_down, fitted[i], threshold,
                                             int(opts.local_refine_iterations)) for i in top])
             refined_scores = score(refined)
