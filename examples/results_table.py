@@ -2,6 +2,7 @@
 
     python examples/results_table.py --out reports/results_table \
         [--view DIR_OR_PROTOCOL] [--challenging DIR_OR_PROTOCOL] [--real FOLDER,FOLDER] [--seeds 0,1,2]
+        [--pairs N]
 
 Rows: plain Open3D (``open3d_reference`` and its ICP), each classical method raw and with
 ``refine="point_to_plane"``, ``vfm_fpfh``, ``cvsi`` learned-only (``pool=None``) and the default
@@ -36,12 +37,13 @@ def _slug(name: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in name).strip("_")
 
 
-def _rendered_cell(out: Path, data: str, row) -> tuple[float, float]:
+def _rendered_cell(out: Path, data: str, row, n_pairs: int | None) -> tuple[float, float]:
     """((AR_MSSD+AR_MSPD)/2 %, median s/pair) of one row on one rendered set."""
     from regtool.eval.bench import BenchSpec, run_bench
 
     name, method, refine, options = row
-    spec = BenchSpec(methods=[method], data=data, refine=refine, options={method: options} if options else {})
+    spec = BenchSpec(methods=[method], data=data, n_pairs=n_pairs, refine=refine,
+                     options={method: options} if options else {})
     report = run_bench(data, spec, out / _slug(name), progress=False)
     summary = json.loads((report / "summary.json").read_text())
     acc = summary["accuracy"][method]["all"]
@@ -55,13 +57,14 @@ def _records(report: Path) -> list[dict]:
     return load_records(report)[0]
 
 
-def _real_cell(out: Path, data: str, seeds: list[int], row) -> tuple[float, float]:
+def _real_cell(out: Path, data: str, seeds: list[int], row, n_pairs: int | None) -> tuple[float, float]:
     """(AR %, spread %) of one row on the real queries over the method seeds."""
     from regtool.eval.bench import BenchSpec
     from regtool.eval.seeds import run_seeds, seed_summary
 
     name, method, refine, options = row
-    spec = BenchSpec(methods=[method], data=data, refine=refine, options={method: options} if options else {})
+    spec = BenchSpec(methods=[method], data=data, n_pairs=n_pairs, refine=refine,
+                     options={method: options} if options else {})
     folder = out / _slug(name)
     run_seeds(data, spec, folder, seeds, progress=False)
     summary = seed_summary(folder, seeds)[method]
@@ -80,13 +83,14 @@ def main(argv=None) -> int:
     parser.add_argument("--challenging", default="reports/readme_pairs/ch", help="rendered challenging pairs (seed 200)")
     parser.add_argument("--real", default="../shared/real/ycbv_000629,../shared/real/ycbv_000001")
     parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--pairs", type=int, default=None, help="the first N pairs of each set (default: all)")
     args = parser.parse_args(argv)
     out, seeds = Path(args.out), [int(s) for s in args.seeds.split(",")]
     lines = []
     for row in ROWS:
-        view_ar, view_s = _rendered_cell(out / "view", args.view, row)
-        ch_ar, ch_s = _rendered_cell(out / "challenging", args.challenging, row)
-        real_ar, real_spread = _real_cell(out / "real", args.real, seeds, row)
+        view_ar, view_s = _rendered_cell(out / "view", args.view, row, args.pairs)
+        ch_ar, ch_s = _rendered_cell(out / "challenging", args.challenging, row, args.pairs)
+        real_ar, real_spread = _real_cell(out / "real", args.real, seeds, row, args.pairs)
         lines.append(f"| {row[0]} | {view_ar:.1f} | {view_s:.2f} | {ch_ar:.1f} | {ch_s:.2f} | "
                      f"{real_ar:.1f} ({real_spread:.1f}) |")
         print(lines[-1], flush=True)
