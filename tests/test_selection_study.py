@@ -75,3 +75,27 @@ def test_candidate_errors_agree_with_the_metrics_module():
         T_est = invert_transform(T) @ Pair.T_ref_m2c
         assert np.isclose(a, metrics.mssd(T_est, Pair.T_query_m2c, Pair.model_points, Pair.symmetries))
         assert np.isclose(b, metrics.mspd(T_est, Pair.T_query_m2c, Pair.model_points, Pair.query.K, Pair.symmetries))
+
+
+def test_selection_misses_classifies_a_wrong_pick_beside_a_right_candidate():
+    from types import SimpleNamespace
+
+    from regtool.geometry.se3 import make_transform, random_rotation
+
+    spec = importlib.util.spec_from_file_location("selection_misses", SCRIPT.parent / "selection_misses.py")
+    misses_mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(misses_mod)
+    T_q = make_transform(np.eye(3), [0.0, 0.0, 0.8])
+    T_r = make_transform(random_rotation(np.random.default_rng(0), 40.0, 40.0), [0.1, 0.0, 0.9])
+    pair = SimpleNamespace(T_query_m2c=T_q, T_ref_m2c=T_r, symmetries=np.eye(4)[None])
+    T_true = T_r @ np.linalg.inv(T_q)
+    turn = make_transform(random_rotation(np.random.default_rng(1), 20.0, 20.0), [0.0, 0.0, 0.0])
+    record = {"pair_id": "p", "names": ["learned_0", "ppf"], "poses": [T_true, T_true @ turn],
+              "success": [True, False], "terms": {"a": np.array([0.2, 0.9]), "b": np.array([0.5, 0.1])}}
+    verifier = SimpleNamespace(scorer=lambda terms: terms["a"])      # prefers the wrong candidate
+    misses, with_right = misses_mod.classify_misses([record], {"p": pair}, verifier)
+    assert with_right == 1 and len(misses) == 1
+    miss = misses[0]
+    assert miss["kind"] == "near miss" and miss["source"] == "ppf" and miss["favouring"] == ["a"]
+    assert abs(miss["rotation_deg"] - 20.0) < 1e-6 and abs(miss["margin"] - 0.7) < 1e-9
+    assert [misses_mod.miss_kind(d) for d in (5, 15, 90, 170)] == ["slid", "near miss", "wrong pose", "flip"]
