@@ -6,6 +6,7 @@ theme:
   name: mkdocs
 nav:
   - Getting started: index.md
+  - Your own camera data: camera_data.md
   - Methods and their options: methods.md
   - Real queries: real_queries.md
   - The registration pipeline: pipeline.md
