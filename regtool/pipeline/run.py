@@ -18,8 +18,10 @@ from time import perf_counter
 import numpy as np
 
 from regtool._threads import available_cores, torch_threads
+from regtool.backends.named_weights import named_verifier
 from regtool.backends.registry import BackendFailure, BackendOutput, Candidate
 from regtool.pipeline.selection import Selection, SelectionStage, Verification
+from regtool.refine import refine_pose
 from regtool.result import RegistrationResult
 from regtool.verify import FITNESS_THRESHOLD_REL, evaluate_fit
 
@@ -275,8 +277,6 @@ def finish_result(run: MethodRun, stage: SelectionStage, query_view, ref_view, t
         if options.pop("verify", True):
             T, info["refine"] = stage.refine_checked(T, refine, **options)
         else:
-            from regtool.refine import refine_pose
-
             T_refined, info["refine"] = refine_pose(query_view, ref_view, T, method=refine, **options)
             T = T_refined if np.all(np.isfinite(T_refined)) else T
         timings["refine"] = perf_counter() - t0
@@ -304,8 +304,7 @@ def register_encoded(registrar, queries: list, ref_enc, seed: int = 0, batch_siz
     """Several queries (Observations or PreparedViews) against one ``CVSIRegistrar`` reference
     encoding -> list of RegistrationResult, the model run in batches of ``batch_size``; each
     learned-only, selected and verified as ``register(..., method="cvsi", pool=None)`` does."""
-    from regtool.backends.cvsi import REFINE_TOP
-    from regtool.backends.named_weights import named_verifier
+    from regtool.backends.cvsi import REFINE_TOP     # torch: loaded with the model only
 
     verification = verification or Verification(verifier=named_verifier(registrar.weights_name))
     refine_top = REFINE_TOP if refine_top is None else int(refine_top)

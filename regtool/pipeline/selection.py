@@ -15,6 +15,7 @@ import numpy as np
 from regtool.errors import InputError
 from regtool.geometry.se3 import distinct_poses
 from regtool.refine import refine_poses
+from regtool.scales import check_metric_options
 from regtool.verify import PoseVerifier, Verifier, refine_checked, verify_pose
 from regtool.verify.consensus import consensus_terms
 from regtool.verify.render_compare import TAU_REL
@@ -42,8 +43,6 @@ class Verification:
     score: float | None = None
 
     def __post_init__(self):
-        from regtool.scales import check_metric_options
-
         if not (isinstance(self.score_rel, (int, float)) and 0 < self.score_rel < 1):
             raise InputError(f"score_rel: expected a fraction in (0, 1), got {self.score_rel!r}")
         try:
