@@ -10,6 +10,8 @@ nav:
   - Methods and their options: methods.md
   - Real queries: real_queries.md
   - The registration pipeline: pipeline.md
+  - The verifier and res.confidence: verifier.md
+  - Adding a backend: adding_a_backend.md
   - API reference: reference.md
 plugins:
   - search

@@ -3,10 +3,11 @@ from regtool.backends.registry import (
     Backend,
     BackendFailure,
     BackendOutput,
+    Candidate,
     available_backends,
     get_backend,
     register_backend,
 )
 
-__all__ = ["Backend", "BackendFailure", "BackendOutput", "available_backends", "get_backend",
+__all__ = ["Backend", "BackendFailure", "BackendOutput", "Candidate", "available_backends", "get_backend",
            "register_backend"]
