@@ -10,6 +10,7 @@ HISTORY = re.compile(r"\bsession[ -]?\d+|\bissue[ -]?#?\d+|\b(?:commit|checkout)
 
 
 def _texts():
+    yield ROOT / "README.md"
     yield from sorted((ROOT / "regtool").rglob("*.py"))
     yield from sorted((ROOT / "docs").rglob("*.md"))
 
