@@ -76,14 +76,19 @@ def failure_output(query_view, ref_view, reason: str) -> BackendOutput:
                          0.0, info={"failure": reason})
 
 
-def _proposals(backend, query_view, ref_view, seed: int) -> tuple[list[Candidate] | None, str | None]:
-    """(the backend's finite candidates, None) or (None, why there are none)."""
+def _first_output(backend, query_view, ref_view, seed: int) -> tuple[BackendOutput | None, str | None]:
+    """(the BackendOutput of the backend's first finite candidate, its pose in transformation,
+    None) or (None, why there is none)."""
     try:
         candidates = backend.propose(query_view, ref_view, seed)
     except BackendFailure as exc:
         return None, str(exc)
     candidates = [c for c in candidates if np.all(np.isfinite(c.pose))]
-    return (candidates, None) if candidates else (None, "backend returned a non-finite pose")
+    if not candidates:
+        return None, "backend returned a non-finite pose"
+    out = candidates[0].output
+    out.transformation = candidates[0].pose
+    return out, None
 
 
 def run_method(name: str, backend, backends: dict, stage: SelectionStage, query_view, ref_view,
@@ -98,12 +103,10 @@ def run_method(name: str, backend, backends: dict, stage: SelectionStage, query_
             info.update(p_cvsi=info.get("p_learned"), fallback_run=bool(info.get("pool_run", False)),
                         chosen="cvsi" if selected.startswith("learned_") else selected)
         return run
-    candidates, failure = _proposals(backend, query_view, ref_view, seed)
-    if candidates is None:
+    out, failure = _first_output(backend, query_view, ref_view, seed)
+    if out is None:
         out = failure_output(query_view, ref_view, failure)
         return MethodRun(name, out, False, None, {"estimate": perf_counter() - t0})
-    out = candidates[0].output
-    out.transformation = candidates[0].pose
     return MethodRun(name, out, "failure" not in out.info, out.info.get("consensus"),
                      {**out.timings, "estimate": perf_counter() - t0})
 
@@ -161,11 +164,7 @@ def _start_pool(executor, pool_backends: dict, query_view, ref_view, seed: int) 
     """name -> Future of (its first candidate's BackendOutput or None when it failed, seconds)."""
     def run(backend):
         t0 = perf_counter()
-        candidates, _ = _proposals(backend, query_view, ref_view, seed)
-        if candidates is None:
-            return None, perf_counter() - t0
-        out = candidates[0].output
-        out.transformation = candidates[0].pose
+        out, _ = _first_output(backend, query_view, ref_view, seed)
         return out, perf_counter() - t0
 
     return {name: executor.submit(run, backend) for name, backend in pool_backends.items()}
@@ -224,10 +223,11 @@ def learned_output(learned: list[Candidate], pool: dict, names: list[str], selec
 
 
 def select_learned(candidates: list[Candidate], query_view, ref_view, verification: Verification | None = None,
-                   refine_top: int = 0) -> BackendOutput:
-    """Learned candidates alone through the selection stage -> the pick as a BackendOutput (as
-    ``register(..., method="cvsi", pool=None)`` returns it before its verification)."""
-    stage = SelectionStage(query_view, ref_view, verification)
+                   refine_top: int = 0, stage: SelectionStage | None = None) -> BackendOutput:
+    """Learned candidates alone through the selection stage (``stage``, or a new one of the two
+    views and ``verification``) -> the pick as a BackendOutput (as ``register(..., method="cvsi",
+    pool=None)`` returns it before its verification)."""
+    stage = stage or SelectionStage(query_view, ref_view, verification)
     Ts = np.stack([c.pose for c in candidates])
     selection = stage.select(Ts, [c.source for c in candidates], refine_top)
     out = learned_output(candidates, {}, [c.source for c in candidates], selection, refine_top)
@@ -316,7 +316,7 @@ def register_encoded(registrar, queries: list, ref_enc, seed: int = 0, batch_siz
         for view, candidates in zip(views, registrar.forward_many(views, ref_enc, seed)):
             t1 = perf_counter()
             stage = SelectionStage(view, ref_enc.view, verification)
-            out = select_learned(candidates, view, ref_enc.view, verification, refine_top)
+            out = select_learned(candidates, view, ref_enc.view, refine_top=refine_top, stage=stage)
             run = MethodRun("cvsi", out, True, out.info.get("consensus"),
                             {**out.timings, "select": perf_counter() - t1})
             result = finish_result(run, stage, view, ref_enc.view, threshold, timings={"preprocess": t_pre})
