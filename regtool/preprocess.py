@@ -28,6 +28,7 @@ class PreprocessOptions:
         median_gate_rel: keep |z - median z| < this x reference extent
         median_gate: the same in metres
         gate_query_to_ref: keep query points within gate_radius_rel x ref extent of its centre
+        gate_radius_rel: that gate's radius, x reference extent
         gate_radius: the same in metres
     """
 

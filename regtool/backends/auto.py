@@ -23,7 +23,9 @@ class AutoBackend(Backend):
 
     @dataclass
     class Options:
-        """Attributes:
+        """Options of the deprecated ``auto``: the default ``cvsi``'s options under older names.
+
+        Attributes:
             weights: cvsi checkpoint (name or path); None: the default.
             calibration: verifier JSON (scorers and calibration); None: the weights' own.
             fallback_below: cvsi's stop_above.

@@ -224,7 +224,9 @@ class CVSIBackend(Backend):
 
     @dataclass
     class Options:
-        """Attributes:
+        """Options of ``cvsi`` (``regtool.register(q, r, method="cvsi", **options)``).
+
+        Attributes:
             weights: a NAMED_WEIGHTS name ("b0") or a checkpoint path; None: the default
                 (DEFAULT_WEIGHTS_NAME). A name brings its own verifier.
             device: "cpu" or "cuda".
@@ -233,7 +235,8 @@ class CVSIBackend(Backend):
             stop_above: the pool runs only where the learned pick's calibrated probability
                 (given its rivals) is below this; None: always.
             workers: threads for the pool members (None: the cores, at most the pool's size).
-            num_threads: torch intra-op threads (None: torch's own).
+            num_threads: torch intra-op threads while the model runs (default 1; None: torch's
+                own setting).
             refine_top: best distinct candidates given a verifier-checked point-to-plane ICP
                 before the pick (0: none).
         """

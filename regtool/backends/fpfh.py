@@ -55,6 +55,7 @@ class FpfhOptions:
         voxel: metric voxel (m); wins over voxel_rel when given (scenes)
         normal_radius_mult: normal radius = this x voxel
         feature_radius_mult: FPFH radius = this x voxel
+        feature_max_nn: neighbours at most within the FPFH radius
         distance_mult: inlier distance = this x voxel
         mutual_filter: True, False or "auto" (mutual above SCENE_POINTS query points)
     """
@@ -286,9 +287,19 @@ class FpfhRansac(_FpfhBackend):
 
     @dataclass
     class Options(FpfhOptions):
-        """Attributes:
-            mutual_filter: objects one-way (mutual drops too many true matches on real depth), scenes mutual
-            feature_max_nn: FPFH neighbours (100 elsewhere): sharper on partial views, faster
+        """Options of ``fpfh_ransac``: FpfhOptions' fields, two of them with other defaults, and
+        the RANSAC, re-scoring and polish options.
+
+        Attributes:
+            mutual_filter: default "auto": objects one-way (mutual drops too many true matches on
+                real depth), scenes mutual
+            feature_max_nn: FPFH neighbours, default 50 (100 in FpfhOptions): sharper on partial
+                views, faster
+            max_iterations: RANSAC hypotheses drawn at most
+            ransac_confidence: RANSAC stops once this confidence of having drawn an all-inlier
+                triplet is reached (Open3D's rule)
+            edge_similarity: a sampled triplet's edge lengths must agree to this ratio between
+                the two clouds (Open3D's CorrespondenceCheckerBasedOnEdgeLength)
             n_candidates: distinct RANSAC hypotheses re-scored (1: the max-inlier pose)
             pose_scorer: a POSE_SCORERS name; "inliers": most correspondence inliers
             distinct_rotation_deg: hypotheses closer than this AND 1 voxel are one
@@ -400,6 +411,16 @@ class FpfhFgr(_FpfhBackend):
 
     @dataclass
     class Options(FpfhOptions):
+        """Options of ``fpfh_fgr``: FpfhOptions' fields and Open3D's FastGlobalRegistrationOption,
+        with the correspondence distance ``distance_mult`` x voxel.
+
+        Attributes:
+            iterations: FGR iterations (iteration_number)
+            tuple_scale: similarity a tuple's edge lengths must reach between the two clouds in
+                the tuple test (tuple_scale)
+            max_tuples: tuples kept at most (maximum_tuple_count)
+        """
+
         iterations: int = 64
         tuple_scale: float = 0.95
         max_tuples: int = 1000

@@ -33,11 +33,21 @@ class Icp(Backend):
 
     @dataclass
     class Options:
-        """Attributes:
-            refine_method: any regtool.refine method
-            initial_distance_rel: first level's correspondence distance (x extent)
+        """Options of ``icp``: the query's centre moved onto the reference's, then three ICP
+        levels whose correspondence distance starts at ``initial_distance_rel`` and halves twice,
+        and a fourth within 0.02 x the reference extent.
+
+        Attributes:
+            refine_method: any regtool.refine method (REFINE_METHODS)
+            kernel: robust kernel of the ICP levels, "tukey" | "huber" | "none"
+            initial_distance_rel: first level's correspondence distance (x reference extent)
             initial_distance: the same in metres (wins when given)
-            voxel_rel: points reported and scored
+            max_iterations: ICP iterations per level
+            fitness_distance_rel: distance (x reference extent) within which a query point counts
+                as matched for the returned fitness, confidence and correspondences
+            fitness_distance: the same in metres (wins when given)
+            voxel_rel: voxel (x reference extent) of the points reported and scored
+            voxel: the same in metres (wins when given)
         """
 
         refine_method: str = "point_to_plane"

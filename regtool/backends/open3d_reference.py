@@ -91,9 +91,13 @@ class Open3dReference(Backend):
 
     @dataclass
     class Options:
-        """Attributes:
-            voxel_rel: of the reference cloud's bounding-box diagonal
-            voxel: metres (wins over voxel_rel; regtool.scales)
+        """Options of ``open3d_reference`` and ``open3d_reference_icp`` (the plain Open3D script).
+
+        Attributes:
+            voxel_rel: voxel as a fraction of the reference cloud's bounding-box diagonal
+            voxel: the voxel in metres (wins over voxel_rel; regtool.scales)
+            max_iterations: RANSAC iterations at most (Open3D's RANSACConvergenceCriteria)
+            confidence: RANSAC's stopping confidence (Open3D's RANSACConvergenceCriteria)
         """
 
         voxel_rel: float = 0.04

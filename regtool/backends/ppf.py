@@ -44,10 +44,16 @@ class PpfOptions:
         voxel_rel: sampling and distance step (Drost: 0.05 x diameter)
         voxel: the same in metres
         normal_radius_rel: normals on the full cloud, radius = this x extent
+        normal_radius: the same in metres
         angle_bins: feature angle step pi / 30 = 6 deg
         alpha_bins: rotation angle step 2 pi / 30 = 12 deg
         scene_ref_step: every 5th scene point is a reference point
         peaks_per_ref: accumulator peaks kept per scene reference point
+        cluster_rotation_deg: poses closer than this rotation (deg) and cluster_translation_rel
+            join one cluster
+        cluster_translation_rel: the clustering's translation bound, x reference extent, measured
+            where the poses move the query's centre
+        cluster_translation: the same in metres
         fitness_distance_mult: confidence's inlier distance = this x voxel
         max_model_points: model points kept (farthest-point) if voxelising leaves more
         max_pairs_per_key: model pairs kept per feature key (frequent keys thinned)
@@ -347,6 +353,14 @@ class PpfIcp(Ppf):
 
     @dataclass
     class Options(PpfOptions):
+        """Options of ``ppf_icp``: PpfOptions' fields and the ICP after the voting.
+
+        Attributes:
+            refine_candidates: best clusters given a coarse ICP; the best fit among them is then
+                refined fully
+            refine_method: the regtool.refine method of both ICP runs (REFINE_METHODS)
+        """
+
         refine_candidates: int = 3
         refine_method: str = "point_to_plane"
 

@@ -50,15 +50,24 @@ class VfmFpfhOptions:
     fpfh_ransac).
 
     Attributes:
+        backbone: the frozen image backbone (a regtool.models.backbone name)
+        backbone_weights: None: the packaged ImageNet weights; a local checkpoint path, or "random"
+        device: "cpu" or "cuda", where the backbone runs
         stages: EfficientNet-Lite0 token maps sampled (comma-separated)
         crop_background: "zero" | "keep"
         crop_pad_rel: crop square = mask box x (1 + pad)
+        voxel_rel: voxel = voxel_rel x reference extent (m)
         voxel: metric voxel (m); wins over voxel_rel when given (scenes)
+        normal_radius_mult: normal radius = this x voxel
+        feature_radius_mult: FPFH radius = this x voxel
+        feature_max_nn: neighbours at most within the FPFH radius
         fusion_weight: weight of the image-feature similarity (0..1), tuned on training objects
         centre_fpfh: centre FPFH on the joint mean before normalising
+        centre_vfm: centre the image features on the joint mean before normalising
         matching: "nn" (tuned on training objects) | "mutual" | "ratio"
         ratio: Lowe ratio for matching="ratio"
         min_mutual: fewer mutual matches: fall back to one-way matches
+        ransac_max_iterations: RANSAC hypotheses drawn at most
         ransac_confidence: adaptive stop (Open3D's rule)
         distance_mult: RANSAC inlier distance = this x voxel
         edge_length_ratio: triplet edges must agree to this ratio

@@ -50,11 +50,25 @@ ICP_THREADS = 1
 
 @dataclass
 class RefineOptions:
-    """levels: (voxel_rel, max_distance_rel) pairs, fractions of the reference extent, coarse to
-    fine; kernel: "tukey" | "huber" | "none"; max_iterations per level; normal_radius_rel: normal
-    radius as a fraction of the reference extent (estimated only where the cloud has none).
-    Metric twins (metres, ``regtool.scales``): ``levels_m`` (voxel, max_distance) pairs replace
-    ``levels`` and ``normal_radius`` replaces ``normal_radius_rel`` when given (scenes)."""
+    """Options of the ICP refinement (``register(..., refine_options={...})``). Lengths are
+    fractions of the reference extent unless given by their metric twins (metres,
+    ``regtool.scales``), which win (scenes).
+
+    Attributes:
+        levels: (voxel_rel, max_distance_rel) pairs, coarse to fine: each level's voxel and
+            correspondence distance, fractions of the reference extent
+        kernel: robust kernel, "tukey" | "huber" | "none", scaled by the level's correspondence
+            distance (point-to-point ICP uses none)
+        max_iterations: ICP iterations per level at most
+        normal_radius_rel: normal radius as a fraction of the reference extent (normals are
+            estimated only where the cloud has none)
+        relative_fitness: a level stops once an iteration changes its fitness by less than this
+            and its inlier RMSE by less than relative_rmse (Open3D's ICPConvergenceCriteria)
+        relative_rmse: the inlier RMSE change of that stopping rule (metres)
+        levels_m: (voxel, max_distance) pairs in metres; replace ``levels`` when given
+        normal_radius: the normal radius in metres; replaces ``normal_radius_rel`` when given
+    """
+
     levels: tuple = ((0.04, 0.08), (0.04, 0.04), (0.02, 0.02))
     kernel: str = "tukey"
     max_iterations: int = 30
