@@ -9,6 +9,8 @@ nav:
   - Your own camera data: camera_data.md
   - Methods and their options: methods.md
   - Real queries: real_queries.md
+  - Benchmarks and BOP datasets: benchmarks.md
+  - Training: training.md
   - The registration pipeline: pipeline.md
   - The verifier and res.confidence: verifier.md
   - Adding a backend: adding_a_backend.md

@@ -1,7 +1,7 @@
 """Every field of a user-facing options dataclass (each built-in backend's ``Options`` and the
-dataclasses it extends, ``PreprocessOptions``, ``RefineOptions``) is described in the class
-docstring's Google-style ``Attributes:`` section, the text docs/methods.md renders; a trailing
-``#`` comment on a field is invisible there."""
+dataclasses it extends, ``PreprocessOptions``, ``RefineOptions``, ``BenchSpec``, the training
+configs) is described in the class docstring's Google-style ``Attributes:`` section, the text
+the docs site renders; a trailing ``#`` comment on a field is invisible there."""
 import dataclasses
 import inspect
 import io
@@ -12,8 +12,10 @@ import tokenize
 import pytest
 
 from regtool.backends import registry
+from regtool.eval.bench import BenchSpec
 from regtool.preprocess import PreprocessOptions
 from regtool.refine.icp import RefineOptions
+from regtool.train.config import DataConfig, OptimConfig, TrainConfig
 
 ENTRY = re.compile(r"(\w+)(?: \([^)]*\))?:(?:\s|$)")
 
@@ -42,7 +44,7 @@ def own_fields(cls) -> list[str]:
 
 
 def options_classes():
-    classes = [PreprocessOptions, RefineOptions]
+    classes = [PreprocessOptions, RefineOptions, BenchSpec, TrainConfig, DataConfig, OptimConfig]
     for name in registry.available_backends():
         backend = registry.get_backend_class(name)
         if not backend.__module__.startswith("regtool."):   # one a test registered

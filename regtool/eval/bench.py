@@ -37,7 +37,18 @@ from regtool.geometry.se3 import invert_transform
 
 @dataclass
 class BenchSpec:
-    """What a run evaluates. Every shard of one report must share it."""
+    """What a run evaluates. Every shard of one report must share it.
+
+    Attributes:
+        methods: the method names, in the report's order
+        data: the pairs' source as ``regtool bench --data`` names it (the report's title)
+        n_pairs: the first N pairs only (a protocol renders N); None: the source's default
+        refine: a regtool.refine method applied after every method; None: none
+        seed: the seed of the pair sampling and, unless method_seed is given, of every method
+        gallery_size: failure overlays per method
+        options: method name -> keyword options of that method (``register(..., **options)``)
+        method_seed: the methods' seed; None: ``seed`` (pairs and methods alike)
+    """
 
     methods: list[str]
     data: str = "pairs"
@@ -45,8 +56,8 @@ class BenchSpec:
     refine: str | None = None
     seed: int = 0
     gallery_size: int = 8
-    options: dict = field(default_factory=dict)   # method -> backend keyword options
-    method_seed: int | None = None   # the methods' seed; None: ``seed`` (pairs and methods alike)
+    options: dict = field(default_factory=dict)
+    method_seed: int | None = None
 
     @property
     def register_seed(self) -> int:

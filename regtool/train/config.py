@@ -36,19 +36,37 @@ class DataConfig:
     ``"view-cache"`` (pairs drawn from per-object caches of rendered views, kept on disk in
     ``view_cache_dir``) or a directory written by ``regtool render`` (a rendered set, walked in a
     fresh order every epoch).
+
+    Attributes:
+        source: "on-the-fly", "view-cache" or a ``regtool render`` directory
+        view_cache_dir: the folder the "view-cache" source keeps its caches in, shared by later
+            runs; None: each loader worker renders its caches and keeps them in memory (an LRU)
+        protocol_mix: training protocol name -> weight (the weights need not sum to 1)
+        n_train_objects: procedural training objects the targets come from (the first ones)
+        n_distractor_objects: further training objects used as clutter
+        pool_size: > 0: the on-the-fly source cycles over this many distinct pairs; 0: every
+            pair is new
+        image_width: rendered image width (pixels)
+        image_height: rendered image height (pixels)
+        num_workers: data loader worker processes per rank (0: render in the training process)
+        prefetch_factor: batches each worker prepares ahead (with num_workers > 0)
+        seed: seed of the training stream (sample i is rendered from (seed, i) alone)
+        val_protocols: validation protocols, on objects the training never sees
+        val_pairs_per_protocol: validation pairs per protocol
+        n_val_objects: validation objects the validation pairs come from
+        val_seed: seed of the validation pairs
     """
-    source: str = "on-the-fly"               # | "view-cache" | a `regtool render` directory
-    view_cache_dir: str | None = None        # disk cache of the "view-cache" source
+    source: str = "on-the-fly"
+    view_cache_dir: str | None = None
     protocol_mix: dict[str, float] = field(default_factory=lambda: {"mild": 0.7, "challenging": 0.3})
-    n_train_objects: int = 2000              # procedural training objects the targets come from
-    n_distractor_objects: int = 8            # other training objects used as clutter
-    pool_size: int = 0                       # > 0: cycle over this many distinct on-the-fly pairs
+    n_train_objects: int = 2000
+    n_distractor_objects: int = 8
+    pool_size: int = 0
     image_width: int = 640
     image_height: int = 480
     num_workers: int = 2
     prefetch_factor: int = 2
     seed: int = 0
-    # validation, on objects the training never sees
     val_protocols: list[str] = field(default_factory=lambda: ["view-pairs", "challenging"])
     val_pairs_per_protocol: int = 32
     n_val_objects: int = 10
@@ -57,34 +75,65 @@ class DataConfig:
 
 @dataclass
 class OptimConfig:
-    """Adam with linear warm-up, then cosine decay to ``min_lr_ratio * lr`` at ``max_steps``."""
-    lr: float = 3e-4                          # short schedules; the paper uses 1e-4 over 440K steps
+    """Adam with linear warm-up, then cosine decay to ``min_lr_ratio * lr`` at ``max_steps``.
+
+    Attributes:
+        lr: peak learning rate (sized for short schedules; the paper uses 1e-4 over 440K steps)
+        betas: Adam's betas
+        weight_decay: Adam's weight decay
+        warmup_steps: steps of the linear warm-up
+        min_lr_ratio: the learning rate at ``max_steps``, as a fraction of ``lr``
+        grad_clip_norm: gradient norm clipping (0: no clipping)
+        batch_size: pairs per step and process (rank)
+    """
+    lr: float = 3e-4
     betas: tuple[float, float] = (0.9, 0.999)
     weight_decay: float = 0.0
     warmup_steps: int = 200
     min_lr_ratio: float = 0.01
-    grad_clip_norm: float = 1.0              # 0 disables clipping
-    batch_size: int = 8                      # per process (rank)
+    grad_clip_norm: float = 1.0
+    batch_size: int = 8
 
 
 @dataclass
 class TrainConfig:
+    """Every setting of a training run; saved in each checkpoint. Build one with ``load_config``.
+
+    Attributes:
+        name: the run's name (progress bar, plot title)
+        model: the model's ModelConfig (``regtool.models.config``), e.g. ``model.use_cvsi``
+        data: the training and validation pairs (DataConfig)
+        optim: the optimiser and its schedule (OptimConfig)
+        max_steps: total optimisation steps, the cosine schedule's length
+        seed: seed of the initial weights (the same on every rank) and of each rank's draws
+        device: "auto" (cuda when available), "cpu", "cuda" or "cuda:N"
+        amp: mixed precision, "off" | "bf16" | "fp16" (fp16 uses a GradScaler on CUDA)
+        num_threads: torch CPU threads per process (0: torch's choice)
+        ddp_find_unused_parameters: DDP's find_unused_parameters (ablations switch whole
+            branches off)
+        val_every: validate every N steps and at the last step (0: never)
+        log_every: a train_log.csv row (means over the last N steps) every N steps
+        diag_every: per-loss gradient norms every N steps (0: never; single-process runs only)
+        ckpt_every: write ckpt_last.pt every N steps (and at the end)
+        best_metric: the validation metric (higher is better) that picks ckpt_best.pt
+        plot: draw curves.png from the logs
+        out: the run folder (checkpoints, logs, plots)
+    """
     name: str = "default"
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
-    max_steps: int = 4000                    # the cosine schedule's length
+    max_steps: int = 4000
     seed: int = 0
-    device: str = "auto"                     # auto (cuda when available) | cpu | cuda | cuda:N
-    amp: str = "off"                         # off | bf16 | fp16 (fp16 uses a GradScaler on CUDA)
-    num_threads: int = 0                     # torch CPU threads per process; 0 keeps torch's choice
-    ddp_find_unused_parameters: bool = True  # ablations switch whole branches off
-    val_every: int = 250                     # 0 disables validation (else also at the last step)
+    device: str = "auto"
+    amp: str = "off"
+    num_threads: int = 0
+    ddp_find_unused_parameters: bool = True
+    val_every: int = 250
     log_every: int = 10
-    diag_every: int = 50                     # per-loss gradient norms every N steps (0: never;
-                                             #   single-process runs only)
+    diag_every: int = 50
     ckpt_every: int = 25
-    best_metric: str = "ar"                  # validation metric (higher is better) for ckpt_best.pt
+    best_metric: str = "ar"
     plot: bool = True
     out: str = "runs/default"
 
