@@ -13,6 +13,7 @@ nav:
   - Training: training.md
   - The registration pipeline: pipeline.md
   - The verifier and res.confidence: verifier.md
+  - How the defaults were chosen: choosing_defaults.md
   - Adding a backend: adding_a_backend.md
   - API reference: reference.md
 plugins:

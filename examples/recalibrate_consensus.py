@@ -2,7 +2,7 @@
 ``cvsi`` and ``auto`` pick among candidates) on what the current ``cvsi`` returns.
 
     python examples/recalibrate_consensus.py --data reports/val/data/mild reports/val/data/tune_ch \
-        [--verifier regtool/weights/verifier.json] [--out regtool/weights/verifier.json]
+        [--verifier regtool/weights/verifier.json] [--out regtool/weights/verifier.json] [--weights W.pt]
 
 For every pair of the TUNING folders (validation objects, never the reported pairs), ``cvsi``
 with its pool always on (``stop_above=None``) and the learned-only one (``pool=None``) register
@@ -29,8 +29,9 @@ import numpy as np
 from regtool.verify.scoring import DEFAULT_VERIFIER
 
 
-def pick_examples(pairs, options: dict, verifier_path: Path) -> tuple[list, list]:
-    """Run cvsi with ``options`` and the verifier at ``verifier_path`` on each pair ->
+def pick_examples(pairs, options: dict, verifier_path: Path, weights=None) -> tuple[list, list]:
+    """Run cvsi (``weights``: a checkpoint or a shipped name; None: the default) with ``options``
+    and the verifier at ``verifier_path`` on each pair ->
     (consensus scores, successes) of its picks."""
     import regtool
     from regtool.eval.bench import pose_errors
@@ -39,7 +40,8 @@ def pick_examples(pairs, options: dict, verifier_path: Path) -> tuple[list, list
     verifier = Verifier.load(verifier_path)
     scores, successes = [], []
     for pair in pairs:
-        res = regtool.register(pair.query, pair.ref, method="cvsi", verifier=str(verifier_path), **options)
+        res = regtool.register(pair.query, pair.ref, method="cvsi", weights=weights, verifier=str(verifier_path),
+                               **options)
         if "consensus" not in res.info:
             continue
         pick = res.info["selection_candidates"].index(res.info["selected"])
@@ -57,6 +59,7 @@ def main(argv=None) -> int:
     ap.add_argument("--data", nargs="+", required=True, help="tuning folders written by `regtool render`")
     ap.add_argument("--verifier", type=Path, default=DEFAULT_VERIFIER, help="the verifier JSON to start from")
     ap.add_argument("--out", type=Path, default=DEFAULT_VERIFIER)
+    ap.add_argument("--weights", default=None, help="cvsi checkpoint or shipped name (default: the default weights)")
     a = ap.parse_args(argv)
 
     from regtool.data.pairs import load_pairs
@@ -70,7 +73,7 @@ def main(argv=None) -> int:
     for folder in a.data:
         pairs = load_pairs(folder)
         for options in ({"stop_above": None}, {"pool": None}):
-            s, ok = pick_examples(pairs, options, a.verifier)
+            s, ok = pick_examples(pairs, options, a.verifier, a.weights)
             scores += s
             successes += ok
             print(f"{folder} {options}: {len(s)} picks, {int(np.sum(ok))} right")

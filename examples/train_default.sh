@@ -4,7 +4,8 @@
 #   examples/train_default.sh [OUT_DIR] [extra `regtool train` arguments, e.g. max_steps=3000]
 #   tail -f OUT_DIR/train.out          # progress (a tqdm line at most once a minute)
 #   OUT_DIR/train_log.csv, val_log.csv, curves.png, ckpt_last.pt, ckpt_best.pt, model_final.pt
-#   kill "$(cat OUT_DIR/train.pid)"     # stop; run the script again to continue exactly
+#   P=$(cat OUT_DIR/train.pid); C=$(pgrep -P "$P"); kill "$P" $C   # stop the loop, then the run;
+#                                      # run the script again to continue exactly
 #
 # Crashes are retried (MAX_RESTARTS, default 20), each time from the last checkpoint.
 # Multi-process / multi-GPU: LAUNCHER="torchrun --nproc_per_node 4" examples/train_default.sh ...
