@@ -37,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="report directory")
     parser.add_argument("--gallery", type=int, default=8, help="failure overlays per method (default 8)")
     parser.add_argument("--options", default=None,
-                        help='backend options as JSON per method, e.g. \'{"ppf": {"n_points": 500}}\'')
+                        help='backend options as JSON per method, e.g. \'{"ppf": {"voxel_rel": 0.04}}\'')
     parser.add_argument("--overwrite", action="store_true", help="discard earlier results of these shards")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
