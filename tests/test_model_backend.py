@@ -393,7 +393,22 @@ def test_a_weights_name_brings_its_verifier_unless_the_caller_gives_one(box_pair
     from regtool.backends.named_weights import NAMED_WEIGHTS, WEIGHTS_DIR
     from regtool.backends.registry import get_backend
 
-    cvsi = get_backend("cvsi", {"weights": "b0"})
-    assert _verification({}, [cvsi]).verifier == str(WEIGHTS_DIR / NAMED_WEIGHTS["b0"][1])
+    for name in ("b0", "full"):
+        cvsi = get_backend("cvsi", {"weights": name})
+        assert _verification({}, [cvsi]).verifier == str(WEIGHTS_DIR / NAMED_WEIGHTS[name][1])
+    assert NAMED_WEIGHTS["b0"][1] != NAMED_WEIGHTS["full"][1]
     assert _verification({"verifier": "mine.json"}, [cvsi]).verifier == "mine.json"
     assert _verification({}, [get_backend("cvsi", {})]).verifier is None       # the shipped one
+
+
+def test_the_named_weights_are_the_models_they_claim():
+    """b0 (the default): CVSI, RAGC and IVSP off; full: the paper's model with all three on."""
+    from regtool.backends.named_weights import DEFAULT_WEIGHTS, NAMED_WEIGHTS, WEIGHTS_DIR
+    from regtool.models.model import load_payload
+
+    switches = {}
+    for name, (checkpoint, _) in NAMED_WEIGHTS.items():
+        config = load_payload(WEIGHTS_DIR / checkpoint, "weights")["config"]
+        switches[name] = (config["use_cvsi"], config["use_ragc"], config["use_ivsp"])
+    assert switches == {"b0": (False, False, False), "full": (True, True, True)}
+    assert DEFAULT_WEIGHTS == WEIGHTS_DIR / NAMED_WEIGHTS["b0"][0]

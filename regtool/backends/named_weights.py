@@ -6,7 +6,10 @@ from __future__ import annotations
 from pathlib import Path
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
-NAMED_WEIGHTS = {"b0": ("cvsi_default.pt", "verifier.json")}   # name -> (checkpoint, verifier)
+# name -> (checkpoint, verifier). b0: CVSI, RAGC and IVSP off, the default; full: the paper's model
+# (CVSI with one block stack per direction, RAGC, IVSP at lambda 0.1), 9000 steps, not non-inferior
+# to b0 on challenging pairs (MODEL_CARD.md).
+NAMED_WEIGHTS = {"b0": ("cvsi_default.pt", "verifier.json"), "full": ("cvsi_full.pt", "verifier_full.json")}
 DEFAULT_WEIGHTS_NAME = "b0"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / NAMED_WEIGHTS[DEFAULT_WEIGHTS_NAME][0]
 

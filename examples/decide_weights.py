@@ -1,0 +1,83 @@
+"""Which cvsi weights ship: a non-inferiority rule fixed before the decision pairs are scored.
+
+    python examples/decide_weights.py --out reports/decision \
+        --baseline b0=regtool/weights/cvsi_default.pt,regtool/weights/verifier.json \
+        --candidate full=regtool/weights/cvsi_full.pt,regtool/weights/verifier_full.json \
+        --data reports/decision/data/vp reports/decision/data/ch reports/decision/data/rl
+
+For every data folder (pairs of validation objects rendered with seeds used for nothing else) and
+both modes (``default``: cvsi as shipped, its pool and early stop on; ``learned-only``: pool None),
+``regtool bench`` runs method cvsi with each weights file and ITS OWN verifier (resumable). The
+per-pair (AR_MSSD+AR_MSPD)/2 of the candidate and the baseline are compared by a paired bootstrap
+(10,000 resamples, 95% percentile interval). The candidate ships when, on every folder and in both
+modes, its mean difference is at least ``--min-diff`` (-1.0 point) and the interval's lower end at
+least ``--min-lower`` (-3.0 points). Writes OUT/decision.md and OUT/decision.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from regtool.eval.compare import paired_bootstrap, paired_records
+
+MODES = {"default": {}, "learned-only": {"pool": None}}
+
+
+def weights_spec(text: str) -> tuple[str, str, str]:
+    """NAME=WEIGHTS.pt,VERIFIER.json -> (name, weights, verifier)."""
+    name, files = text.split("=", 1)
+    weights, verifier = files.split(",", 1)
+    return name, weights, verifier
+
+
+def bench(data: Path, out: Path, weights: str, verifier: str, mode_options: dict) -> None:
+    options = {"cvsi": {"weights": weights, "verifier": verifier, **mode_options}}
+    cmd = [sys.executable, "-m", "regtool", "bench", "--no-progress", "--data", str(data), "--methods", "cvsi",
+           "--gallery", "0", "--options", json.dumps(options), "--out", str(out)]
+    print("+", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--baseline", type=weights_spec, required=True, metavar="NAME=W.pt,V.json")
+    ap.add_argument("--candidate", type=weights_spec, required=True, metavar="NAME=W.pt,V.json")
+    ap.add_argument("--data", type=Path, nargs="+", required=True)
+    ap.add_argument("--min-diff", type=float, default=-1.0, help="points of (AR_MSSD+AR_MSPD)/2")
+    ap.add_argument("--min-lower", type=float, default=-3.0, help="points, the interval's lower end")
+    args = ap.parse_args()
+    rows, ships = [], True
+    for data in args.data:
+        for mode, mode_options in MODES.items():
+            dirs = {}
+            for name, weights, verifier in (args.baseline, args.candidate):
+                dirs[name] = args.out / f"{data.name}_{mode}_{name}"
+                bench(data, dirs[name], weights, verifier, mode_options)
+            a, b = paired_records(dirs[args.baseline[0]], dirs[args.candidate[0]], "cvsi", "cvsi")
+            stats = {k: (100 * v if k in ("mean_a", "mean_b", "diff", "lo", "hi") else v)
+                     for k, v in paired_bootstrap(a, b).items()}
+            passes = stats["diff"] >= args.min_diff and stats["lo"] >= args.min_lower
+            ships &= passes
+            rows.append({"data": data.name, "mode": mode, **stats, "non_inferior": passes})
+    base, cand = args.baseline[0], args.candidate[0]
+    lines = [f"# {cand} against {base}: (AR_MSSD+AR_MSPD)/2 %, paired bootstrap 95% interval", "",
+             f"Rule: {cand} ships when on every set and mode diff >= {args.min_diff} and lower end >= "
+             f"{args.min_lower}.", "",
+             f"| pairs | mode | n | {base} | {cand} | {cand} - {base} [95%] | non-inferior |",
+             "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['data']} | {r['mode']} | {r['n']} | {r['mean_a']:.1f} | {r['mean_b']:.1f} | "
+              f"{r['diff']:+.1f} [{r['lo']:+.1f}, {r['hi']:+.1f}] | {'yes' if r['non_inferior'] else 'NO'} |"
+              for r in rows]
+    lines += ["", f"Decision: ship **{cand if ships else base}**."]
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "decision.md").write_text("\n".join(lines) + "\n")
+    (args.out / "decision.json").write_text(json.dumps({"rows": rows, "ships": cand if ships else base}, indent=1))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
