@@ -1,0 +1,67 @@
+"""One reliability diagram of ``res.confidence`` over several `regtool bench` reports.
+
+    python examples/plot_reliability.py --method cvsi --out docs/figures/reliability.png \
+        "view pairs=reports/decision/vp_default_b0" "challenging=reports/decision/ch_default_b0" \
+        "real-like=reports/decision/rl_default_b0"
+
+Each argument is ``LABEL=BENCH_DIR``; per report: the success rate (MSSD < 0.1 x diameter) against
+the mean confidence in 10 equal-width bins, with the AUROC and ECE in the legend.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+SUCCESS_MSSD_FRACTION = 0.1
+
+
+def confidence_and_success(bench_dir: str, method: str) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) res.confidence and (N,) success of ``method``'s records in one bench folder."""
+    from regtool.eval.bench import load_records
+
+    records = [r for r in load_records(bench_dir)[0] if r["method"] == method]
+    conf = np.array([r.get("confidence") or 0.0 for r in records], float)
+    ok = np.array([(r.get("errors") or {}).get("mssd") is not None
+                   and r["errors"]["mssd"] < SUCCESS_MSSD_FRACTION * r["diameter"] for r in records])
+    return conf, ok
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("reports", nargs="+", metavar="LABEL=BENCH_DIR")
+    ap.add_argument("--method", default="cvsi")
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args()
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from regtool.eval.recalls import auroc, reliability
+
+    fig, ax = plt.subplots(figsize=(5, 4.6))
+    ax.plot([0, 1], [0, 1], "k--", lw=1, label="perfect calibration")
+    for spec in args.reports:
+        label, folder = spec.split("=", 1)
+        conf, ok = confidence_and_success(folder, args.method)
+        rel = reliability(conf, ok)
+        filled = rel["count"] > 0
+        ax.plot(rel["mean_confidence"][filled], rel["success_rate"][filled], marker="o",
+                label=f"{label}, {len(ok)} pairs (AUROC {auroc(conf, ok):.2f}, ECE {rel['ece']:.2f})")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("res.confidence (10 bins)")
+    ax.set_ylabel("success rate (MSSD < 0.1 x diameter)")
+    ax.set_title(f"{args.method}: confidence reliability")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=110)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
