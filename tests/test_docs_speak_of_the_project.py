@@ -11,6 +11,7 @@ HISTORY = re.compile(r"\bsession[ -]?\d+|\bissue[ -]?#?\d+|\b(?:commit|checkout)
 
 def _texts():
     yield ROOT / "README.md"
+    yield ROOT / "regtool" / "weights" / "MODEL_CARD.md"
     yield from sorted((ROOT / "regtool").rglob("*.py"))
     yield from sorted((ROOT / "docs").rglob("*.md"))
 
@@ -27,3 +28,9 @@ def test_modules_and_docs_do_not_speak_of_the_work_history():
     found = [f"{path.relative_to(ROOT)}:{n}: {line.strip()}" for path in _texts()
              for n, line in enumerate(path.read_text().splitlines(), 1) if HISTORY.search(line)]
     assert found == []
+
+
+def test_the_guide_and_the_card_stay_short():
+    """README.md is a guide and MODEL_CARD.md a card; the long measurements live in docs/."""
+    assert len((ROOT / "README.md").read_text().splitlines()) < 220
+    assert len((ROOT / "regtool" / "weights" / "MODEL_CARD.md").read_text().splitlines()) < 160

@@ -171,7 +171,9 @@ def test_the_cheap_commands_run(parser):
     out = subprocess.run(command + ["--version"], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.startswith("regtool ")
     if "methods" in _subparsers(parser):
-        import regtool
+        # a fresh interpreter's list: tests register extra backends in this one
+        expected = subprocess.run([sys.executable, "-c", "import regtool; print(*regtool.methods())"],
+                                  capture_output=True, text=True, timeout=60, check=True, cwd=ROOT)
         out = subprocess.run([sys.executable, "-m", "regtool", "methods"], capture_output=True,
                              text=True, timeout=60, check=True, cwd=ROOT)
-        assert out.stdout.split() == list(regtool.methods())
+        assert out.stdout.split() == expected.stdout.split() and "cvsi" in out.stdout.split()

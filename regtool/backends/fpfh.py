@@ -291,15 +291,11 @@ class FpfhRansac(_FpfhBackend):
         the RANSAC, re-scoring and polish options.
 
         Attributes:
-            mutual_filter: default "auto": objects one-way (mutual drops too many true matches on
-                real depth), scenes mutual
-            feature_max_nn: FPFH neighbours, default 50 (100 in FpfhOptions): sharper on partial
-                views, faster
+            mutual_filter: "auto": one-way on objects (mutual drops true matches), mutual on scenes
+            feature_max_nn: FPFH neighbours, 50 here (100 in FpfhOptions): sharper on partial views
             max_iterations: RANSAC hypotheses drawn at most
-            ransac_confidence: RANSAC stops once this confidence of having drawn an all-inlier
-                triplet is reached (Open3D's rule)
-            edge_similarity: a sampled triplet's edge lengths must agree to this ratio between
-                the two clouds (Open3D's CorrespondenceCheckerBasedOnEdgeLength)
+            ransac_confidence: RANSAC stops at this confidence of an all-inlier draw (Open3D's rule)
+            edge_similarity: a triplet's edge lengths must agree to this ratio (Open3D's edge check)
             n_candidates: distinct RANSAC hypotheses re-scored (1: the max-inlier pose)
             pose_scorer: a POSE_SCORERS name; "inliers": most correspondence inliers
             distinct_rotation_deg: hypotheses closer than this AND 1 voxel are one
@@ -416,8 +412,7 @@ class FpfhFgr(_FpfhBackend):
 
         Attributes:
             iterations: FGR iterations (iteration_number)
-            tuple_scale: similarity a tuple's edge lengths must reach between the two clouds in
-                the tuple test (tuple_scale)
+            tuple_scale: edge-length similarity a tuple must reach between the clouds (tuple test)
             max_tuples: tuples kept at most (maximum_tuple_count)
         """
 
