@@ -33,6 +33,16 @@ def weights_spec(text: str) -> tuple[str, str, str]:
     return name, weights, verifier
 
 
+def compare(a, b, min_diff: float, min_lower: float) -> dict:
+    """Per-pair scores of the baseline ``a`` and the candidate ``b`` (N,), in [0, 1] -> the paired
+    bootstrap in points (mean_a, mean_b, diff, lo, hi) and ``non_inferior``: diff >= min_diff and
+    lo >= min_lower (points)."""
+    stats = {k: (100 * v if k in ("mean_a", "mean_b", "diff", "lo", "hi") else v)
+             for k, v in paired_bootstrap(a, b).items()}
+    stats["non_inferior"] = bool(stats["diff"] >= min_diff and stats["lo"] >= min_lower)
+    return stats
+
+
 def bench(data: Path, out: Path, weights: str, verifier: str, mode_options: dict) -> None:
     options = {"cvsi": {"weights": weights, "verifier": verifier, **mode_options}}
     cmd = [sys.executable, "-m", "regtool", "bench", "--no-progress", "--data", str(data), "--methods", "cvsi",
@@ -58,11 +68,9 @@ def main() -> None:
                 dirs[name] = args.out / f"{data.name}_{mode}_{name}"
                 bench(data, dirs[name], weights, verifier, mode_options)
             a, b = paired_records(dirs[args.baseline[0]], dirs[args.candidate[0]], "cvsi", "cvsi")
-            stats = {k: (100 * v if k in ("mean_a", "mean_b", "diff", "lo", "hi") else v)
-                     for k, v in paired_bootstrap(a, b).items()}
-            passes = stats["diff"] >= args.min_diff and stats["lo"] >= args.min_lower
-            ships &= passes
-            rows.append({"data": data.name, "mode": mode, **stats, "non_inferior": passes})
+            stats = compare(a, b, args.min_diff, args.min_lower)
+            ships &= stats["non_inferior"]
+            rows.append({"data": data.name, "mode": mode, **stats})
     base, cand = args.baseline[0], args.candidate[0]
     lines = [f"# {cand} against {base}: (AR_MSSD+AR_MSPD)/2 %, paired bootstrap 95% interval", "",
              f"Rule: {cand} ships when on every set and mode diff >= {args.min_diff} and lower end >= "

@@ -99,3 +99,31 @@ def test_selection_misses_classifies_a_wrong_pick_beside_a_right_candidate():
     assert miss["kind"] == "near miss" and miss["source"] == "ppf" and miss["favouring"] == ["a"]
     assert abs(miss["rotation_deg"] - 20.0) < 1e-6 and abs(miss["margin"] - 0.7) < 1e-9
     assert [misses_mod.miss_kind(d) for d in (5, 15, 90, 170)] == ["slid", "near miss", "wrong pose", "flip"]
+
+
+def _example(name):
+    spec = importlib.util.spec_from_file_location(name, SCRIPT.parent / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_weights_decision_rule_is_non_inferiority_in_points():
+    compare = _example("decide_weights").compare
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0.3, 0.9, 400)
+    same = compare(a, a, -1.0, -3.0)                      # identical runs: diff 0, interval [0, 0]
+    assert same["diff"] == 0 and same["lo"] == 0 and same["non_inferior"]
+    worse = compare(a, np.clip(a - 0.05, 0, 1), -1.0, -3.0)   # 5 points lower on every pair
+    assert abs(worse["diff"] + 5.0) < 0.2 and not worse["non_inferior"]
+    noisy = compare(a, np.clip(a + rng.normal(0, 0.3, 400), 0, 1), -1.0, -3.0)
+    assert noisy["lo"] < noisy["diff"] < noisy["hi"]
+    assert noisy["non_inferior"] == (noisy["diff"] >= -1.0 and noisy["lo"] >= -3.0)
+
+
+def test_training_curves_join_a_resumed_runs_logs_in_step_order(tmp_path):
+    read_curve = _example("plot_training_curves").read_curve
+    first, second = tmp_path / "a.csv", tmp_path / "b.csv"
+    first.write_text("step,ar\n500,0.5\n1000,0.6\n1500,0.55\n")
+    second.write_text("step,ar\n1500,0.58\n2000,0.7\n2500,\n")   # the resumed run re-validates 1500
+    assert read_curve([str(first), str(second)]) == ([500, 1000, 1500, 2000], [0.5, 0.6, 0.58, 0.7])
