@@ -227,7 +227,8 @@ class CVSIBackend(Backend):
         """Options of ``cvsi`` (``regtool.register(q, r, method="cvsi", **options)``).
 
         Attributes:
-            weights: a NAMED_WEIGHTS name ("b0") or a checkpoint path; None: the default
+            weights: a NAMED_WEIGHTS name ("b0", the default; "full", the paper's model with
+                CVSI, RAGC and IVSP) or a checkpoint path; None: the default
                 (DEFAULT_WEIGHTS_NAME). A name brings its own verifier.
             device: "cpu" or "cuda".
             pool: training-free backend(s) whose poses join the selection; None: learned only.
