@@ -5,7 +5,8 @@
         "real-like=reports/decision/rl_default_b0"
 
 Each argument is ``LABEL=BENCH_DIR``; per report: the success rate (MSSD < 0.1 x diameter) against
-the mean confidence in 10 equal-width bins, with the AUROC and ECE in the legend.
+the mean confidence in 10 equal-width bins, with the AUROC and ECE in the legend, computed by
+``regtool.eval.report.confidence_stats`` as the bench report computes them.
 """
 from __future__ import annotations
 
@@ -14,18 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
-SUCCESS_MSSD_FRACTION = 0.1
 
-
-def confidence_and_success(bench_dir: str, method: str) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) res.confidence and (N,) success of ``method``'s records in one bench folder."""
+def method_records(bench_dir: str, method: str) -> list[dict]:
+    """The records of ``method`` in one bench folder."""
     from regtool.eval.bench import load_records
 
-    records = [r for r in load_records(bench_dir)[0] if r["method"] == method]
-    conf = np.array([r.get("confidence") or 0.0 for r in records], float)
-    ok = np.array([(r.get("errors") or {}).get("mssd") is not None
-                   and r["errors"]["mssd"] < SUCCESS_MSSD_FRACTION * r["diameter"] for r in records])
-    return conf, ok
+    return [r for r in load_records(bench_dir)[0] if r["method"] == method]
 
 
 def main() -> None:
@@ -39,17 +34,16 @@ def main() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from regtool.eval.recalls import auroc, reliability
+    from regtool.eval.report import confidence_stats
 
     fig, ax = plt.subplots(figsize=(5, 4.6))
     ax.plot([0, 1], [0, 1], "k--", lw=1, label="perfect calibration")
     for spec in args.reports:
         label, folder = spec.split("=", 1)
-        conf, ok = confidence_and_success(folder, args.method)
-        rel = reliability(conf, ok)
-        filled = rel["count"] > 0
-        ax.plot(rel["mean_confidence"][filled], rel["success_rate"][filled], marker="o",
-                label=f"{label}, {len(ok)} pairs (AUROC {auroc(conf, ok):.2f}, ECE {rel['ece']:.2f})")
+        stats = confidence_stats(method_records(folder, args.method))   # as the bench report computes it
+        filled = np.array(stats["bins"]["count"]) > 0
+        ax.plot(np.array(stats["bins"]["mean_confidence"])[filled], np.array(stats["bins"]["success_rate"])[filled],
+                marker="o", label=f"{label}, {stats['n']} pairs (AUROC {stats['auroc']:.2f}, ECE {stats['ece']:.2f})")
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.set_xlabel("res.confidence (10 bins)")

@@ -8,11 +8,16 @@ import numpy as np
 SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "selection_study.py"
 
 
-def _study():
-    spec = importlib.util.spec_from_file_location("selection_study", SCRIPT)
+def _example(name):
+    """examples/NAME.py as a module."""
+    spec = importlib.util.spec_from_file_location(name, SCRIPT.parent / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def _study():
+    return _example("selection_study")
 
 
 def _record(group, ar, fitness, agreement, names=("learned_0", "learned_1", "ppf")):
@@ -82,9 +87,7 @@ def test_selection_misses_classifies_a_wrong_pick_beside_a_right_candidate():
 
     from regtool.geometry.se3 import make_transform, random_rotation
 
-    spec = importlib.util.spec_from_file_location("selection_misses", SCRIPT.parent / "selection_misses.py")
-    misses_mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(misses_mod)
+    misses_mod = _example("selection_misses")
     T_q = make_transform(np.eye(3), [0.0, 0.0, 0.8])
     T_r = make_transform(random_rotation(np.random.default_rng(0), 40.0, 40.0), [0.1, 0.0, 0.9])
     pair = SimpleNamespace(T_query_m2c=T_q, T_ref_m2c=T_r, symmetries=np.eye(4)[None])
@@ -99,13 +102,6 @@ def test_selection_misses_classifies_a_wrong_pick_beside_a_right_candidate():
     assert miss["kind"] == "near miss" and miss["source"] == "ppf" and miss["favouring"] == ["a"]
     assert abs(miss["rotation_deg"] - 20.0) < 1e-6 and abs(miss["margin"] - 0.7) < 1e-9
     assert [misses_mod.miss_kind(d) for d in (5, 15, 90, 170)] == ["slid", "near miss", "wrong pose", "flip"]
-
-
-def _example(name):
-    spec = importlib.util.spec_from_file_location(name, SCRIPT.parent / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_the_weights_decision_rule_is_non_inferiority_in_points():
