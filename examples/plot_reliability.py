@@ -6,7 +6,9 @@
 
 Each argument is ``LABEL=BENCH_DIR``; per report: the success rate (MSSD < 0.1 x diameter) against
 the mean confidence in 10 equal-width bins, with the AUROC and ECE in the legend, computed by
-``regtool.eval.report.confidence_stats`` as the bench report computes them.
+``regtool.eval.report.confidence_stats`` as the bench report computes them. Also prints, per
+report, the precision and recall of the flag ``res.confidence >= t`` for t in THRESHOLDS (the
+table of docs/verifier.md).
 """
 from __future__ import annotations
 
@@ -15,12 +17,25 @@ from pathlib import Path
 
 import numpy as np
 
+THRESHOLDS = (0.5, 0.75, 0.9)
+
 
 def method_records(bench_dir: str, method: str) -> list[dict]:
     """The records of ``method`` in one bench folder."""
     from regtool.eval.bench import load_records
 
     return [r for r in load_records(bench_dir)[0] if r["method"] == method]
+
+
+def flag_precision_recall(records: list[dict], threshold: float) -> tuple[float, float, int]:
+    """(precision, recall, number flagged) of ``confidence >= threshold`` as a success flag
+    (precision NaN when nothing is flagged)."""
+    from regtool.eval.records import is_success
+
+    flagged = np.array([(r.get("confidence") or 0.0) >= threshold for r in records], bool)
+    ok = np.array([is_success(r) for r in records], bool)
+    precision = float(ok[flagged].mean()) if flagged.any() else float("nan")
+    return precision, float((flagged & ok).sum() / max(ok.sum(), 1)), int(flagged.sum())
 
 
 def main() -> None:
@@ -40,7 +55,12 @@ def main() -> None:
     ax.plot([0, 1], [0, 1], "k--", lw=1, label="perfect calibration")
     for spec in args.reports:
         label, folder = spec.split("=", 1)
-        stats = confidence_stats(method_records(folder, args.method))   # as the bench report computes it
+        records = method_records(folder, args.method)
+        stats = confidence_stats(records)   # as the bench report computes it
+        cells = [f"t={t}: {100 * p:.0f}% / {100 * r:.0f}% ({n})" for t in THRESHOLDS
+                 for p, r, n in [flag_precision_recall(records, t)]]
+        print(f"{label}: right {100 * stats['n_success'] / max(stats['n'], 1):.0f}%; precision / recall (flagged): "
+              + "; ".join(cells))
         filled = np.array(stats["bins"]["count"]) > 0
         ax.plot(np.array(stats["bins"]["mean_confidence"])[filled], np.array(stats["bins"]["success_rate"])[filled],
                 marker="o", label=f"{label}, {stats['n']} pairs (AUROC {stats['auroc']:.2f}, ECE {stats['ece']:.2f})")

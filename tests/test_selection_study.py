@@ -123,3 +123,14 @@ def test_training_curves_join_a_resumed_runs_logs_in_step_order(tmp_path):
     first.write_text("step,ar\n500,0.5\n1000,0.6\n1500,0.55\n")
     second.write_text("step,ar\n1500,0.58\n2000,0.7\n2500,\n")   # the resumed run re-validates 1500
     assert read_curve([str(first), str(second)]) == ([500, 1000, 1500, 2000], [0.5, 0.6, 0.58, 0.7])
+
+
+def test_the_confidence_flag_counts_precision_and_recall_by_hand():
+    flag_precision_recall = _example("plot_reliability").flag_precision_recall
+    right = {"errors": {"mssd": 0.01}, "diameter": 1.0}
+    wrong = {"errors": {"mssd": 0.5}, "diameter": 1.0}
+    records = [dict(right, confidence=0.9), dict(wrong, confidence=0.8), dict(right, confidence=0.3),
+               dict(wrong, confidence=0.1)]
+    assert flag_precision_recall(records, 0.5) == (0.5, 0.5, 2)     # flags 0.9 (right) and 0.8 (wrong)
+    precision, recall, n = flag_precision_recall(records, 0.95)
+    assert np.isnan(precision) and recall == 0.0 and n == 0
