@@ -22,10 +22,12 @@ cvsi's selection and auto's fallback): writes regtool/weights/verifier.json.
    reported validation pairs are never used here.
 4. Consensus (the confidence of a pose picked among candidates, ``regtool.verify.consensus``):
    logistic regression of success on the pick's confidence score, mode mass, margin and source
-   agreement, over cvsi's picks (pooled and learned-only) of the training-object pairs; kept when
-   its AUROC on the tuning pairs' cvsi picks beats the pick's own confidence score, with its own
-   centred isotonic calibration on those picks (examples/recalibrate_consensus.py refits that one
-   on what cvsi returns now, its candidates refined).
+   agreement (and, as the other feature set tried, every verifier term of the pick), over cvsi's
+   picks (pooled and learned-only) of the training-object pairs, at each ``--consensus-l2``; the
+   one of the highest AUROC on the tuning pairs' cvsi picks is kept where it beats the pick's own
+   confidence score, with its own centred isotonic calibration on those picks
+   (examples/recalibrate.py refits that one, and each method's own map, on what the methods
+   return now).
 """
 import argparse
 import json
@@ -43,6 +45,10 @@ from regtool.verify.consensus import CONSENSUS_TERMS  # noqa: E402
 from regtool.verify.scoring import CONSENSUS_FEATURES, HandScorer, LinearScorer, feature_matrix  # noqa: E402
 
 FEATURES = list(TERM_NAMES) + [f"{d}_consistent_colour" for d in DIRECTIONS]
+# what the consensus scorer may read of a pick: its confidence score and how its rivals agree, or
+# those and every verifier term of the pick
+CONSENSUS_FEATURE_SETS = {"consensus terms": list(CONSENSUS_FEATURES),
+                          "consensus and pick terms": list(CONSENSUS_FEATURES) + FEATURES}
 CALIBRATION_METHODS = ("cvsi", "cvsi_learned", "vfm_fpfh", "ppf", "fpfh_ransac", "fpfh_fgr")
 
 
@@ -138,9 +144,11 @@ def returned_poses(recs, selection, confidence):
     return np.array(scores), np.array(ok)
 
 
-def cvsi_picks(recs, selection, confidence):
-    """(K, len(CONSENSUS_FEATURES)) consensus features and (K,) successes of cvsi's picks
-    (learned-only and pooled with the default pool) on ``recs``, picked by ``selection``."""
+def cvsi_picks(recs, selection, confidence, features=CONSENSUS_FEATURES):
+    """(K, len(features)) features of cvsi's picks (learned-only and pooled with the default pool)
+    on ``recs``, picked by ``selection``, and their (K,) successes; the features as
+    ``Verifier.pick_features`` gives them: the pick's terms, its confidence score (by
+    ``confidence``) and its consensus terms."""
     rule = lambda r: selection(r["terms"])  # noqa: E731
     X, ok = [], []
     for r in recs:
@@ -149,16 +157,19 @@ def cvsi_picks(recs, selection, confidence):
         conf = confidence(r["terms"])
         for pool in ([], DEFAULT_POOL):
             i, consensus = pick_consensus(r, rule, pool)
-            X.append([conf[i], *(consensus[k] for k in CONSENSUS_TERMS)])
+            row = {k: v[i:i + 1] for k, v in r["terms"].items()}
+            row.update(confidence_score=conf[i:i + 1], **{k: np.array([consensus[k]]) for k in CONSENSUS_TERMS})
+            X.append(feature_matrix(row, features)[0])
             ok.append(bool(r["success"][i]))
     return np.array(X, float), np.array(ok)
 
 
-def consensus_scorer(train, selection, confidence, l2: float) -> LinearScorer:
-    X, ok = cvsi_picks(train, selection, confidence)
+def consensus_scorer(train, selection, confidence, l2: float, features=CONSENSUS_FEATURES) -> LinearScorer:
+    """Logistic regression of success of cvsi's training-object picks on ``features``."""
+    X, ok = cvsi_picks(train, selection, confidence, features)
     mean, std = X.mean(axis=0), np.maximum(X.std(axis=0), 1e-6)
     w, b = fit_logistic((X - mean) / std, ok.astype(float), l2)
-    return LinearScorer(CONSENSUS_FEATURES, mean, std, w, b)
+    return LinearScorer(features, mean, std, w, b)
 
 
 def main():
@@ -171,6 +182,8 @@ def main():
     ap.add_argument("--l2", type=float, default=1.0, help="L2 weight of both learned scorers")
     ap.add_argument("--temperature", type=float, default=0.05, help="of the listwise AR targets")
     ap.add_argument("--hard-k", type=int, default=8, help="best candidates per pair the confidence scorer learns on")
+    ap.add_argument("--consensus-l2", type=float, nargs="+", default=[1.0, 10.0, 100.0],
+                    help="L2 weights tried for the consensus scorer (chosen on the tuning picks)")
     ap.add_argument("--out", default="regtool/weights/verifier.json")
     args = ap.parse_args()
     cache = Path(args.cache)
@@ -193,22 +206,27 @@ def main():
     chosen_conf = max(confidences, key=lambda n: summary["confidence"][n]["auroc_returned_poses"])
     s, ok = returned_poses(tune, selection, confidences[chosen_conf])
     calibration = fit_isotonic(s, ok).compact()
-    consensus = consensus_scorer(train, selection, confidences[chosen_conf], args.l2)
-    X_tune, ok_tune = cvsi_picks(tune, selection, confidences[chosen_conf])
-    consensus_tune = consensus.linear({f: X_tune[:, k] for k, f in enumerate(CONSENSUS_FEATURES)})
-    summary["consensus"] = {"auroc_cvsi_picks": auroc(consensus_tune, ok_tune),
-                            "auroc_cvsi_picks_own_confidence": auroc(X_tune[:, 0], ok_tune),
-                            "weights": dict(zip(CONSENSUS_FEATURES, consensus.weights.round(3).tolist()))}
-    print(f"consensus: AUROC of the tuning pairs' cvsi picks {summary['consensus']['auroc_cvsi_picks']:.3f} "
-          f"vs their own confidence {summary['consensus']['auroc_cvsi_picks_own_confidence']:.3f} "
-          f"({len(ok_tune)} picks); weights {summary['consensus']['weights']}")
-    keep_consensus = summary["consensus"]["auroc_cvsi_picks"] > summary["consensus"]["auroc_cvsi_picks_own_confidence"]
-    verifier = Verifier(selection, calibration, confidences[chosen_conf],
-                        consensus if keep_consensus else None,
-                        fit_isotonic(consensus_tune, ok_tune, centred=True) if keep_consensus else None)
+    conf = confidences[chosen_conf]
+    own_scores, ok_tune = cvsi_picks(tune, selection, conf, ["confidence_score"])
+    summary["consensus"] = {"own confidence": {"auroc_cvsi_picks": auroc(own_scores[:, 0], ok_tune)}}
+    fitted = {}
+    for features_name, features in CONSENSUS_FEATURE_SETS.items():
+        for l2 in args.consensus_l2:
+            scorer = consensus_scorer(train, selection, conf, l2, features)
+            X_tune, _ = cvsi_picks(tune, selection, conf, features)
+            score = scorer.linear({f: X_tune[:, k] for k, f in enumerate(features)})
+            name = f"{features_name}, l2 {l2:g}"
+            fitted[name] = (scorer, score)
+            summary["consensus"][name] = {"auroc_cvsi_picks": auroc(score, ok_tune)}
+    for name, row in summary["consensus"].items():
+        print(f"consensus {name}: AUROC of the tuning pairs' {len(ok_tune)} cvsi picks {row['auroc_cvsi_picks']:.3f}")
+    chosen_consensus = max(summary["consensus"], key=lambda n: summary["consensus"][n]["auroc_cvsi_picks"])
+    consensus, consensus_tune = fitted.get(chosen_consensus, (None, None))
+    verifier = Verifier(selection, calibration, conf, consensus,
+                        None if consensus is None else fit_isotonic(consensus_tune, ok_tune, centred=True))
     out = {"success": "MSSD < 0.1 x diameter",
            **verifier.to_dict(),
-           "chosen": {"selection": chosen_sel, "confidence": chosen_conf, "consensus": keep_consensus},
+           "chosen": {"selection": chosen_sel, "confidence": chosen_conf, "consensus": chosen_consensus},
            "trained_on": [str(cache / f"{n}.jsonl") for n in args.train],
            "calibrated_on": [str(cache / f"{n}.jsonl") for n in args.tune],
            "calibration_methods": list(CALIBRATION_METHODS),

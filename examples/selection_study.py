@@ -4,9 +4,10 @@ pose: every candidate of every pair, scored offline against the ground truth.
     python examples/selection_study.py --data DATA/vp DATA/ch --cache reports/cands [--weights W.pt]
 
 Step 1 (``collect``, cached in ``--cache``, resumes): per pair, cvsi runs once with all four pool
-backends; its info holds every candidate (the learned hypotheses, then vfm_fpfh, ppf, fpfh_ransac,
-fpfh_fgr; the pool backends' poses are exactly what those methods return alone) with the
-fitness / coverage at 3%. Each candidate gets its ground-truth per-pair AR
+backends and no early stop; its info holds every candidate (refined where cvsi refined it before
+its pick): the learned hypotheses, then vfm_fpfh, ppf, fpfh_ransac and fpfh_fgr (a pool
+backend's pose is what that method returns alone, unless cvsi refined it), with the fitness /
+coverage at 3%. Each candidate gets its ground-truth per-pair AR
 ((MSSD recall + MSPD recall) / 2) and success (MSSD < 0.1 d). ``--pool-from OTHER_CACHE``: the model
 runs learned-only and the (training-free) pool candidates come from another model's records of
 the same pairs. Step 2: the verifier's terms of every candidate (``regtool.verify.PoseVerifier``,
@@ -14,7 +15,8 @@ cached too, with the query points and reference extent that the consensus terms 
 the tables, per protocol:
 - selection: mean AR (%) of the candidate each rule picks, learned-only and pooled (vfm_fpfh +
   ppf, cvsi's default), the share of the oracle gap each rule closes, and the paired bootstrap CI
-  of (verifier - current rule);
+  of (verifier - current rule); the current rule is ``--baseline-verifier``'s pick (without it,
+  cvsi's first rule, fitness + coverage);
 - confidence: AUROC (success = MSSD < 0.1 d) of the calibrated verifier probability of each
   method's own pose (cvsi default, cvsi learned-only, the pool backends, auto emulated from the
   candidates) and the ECE of that probability.
@@ -44,7 +46,10 @@ def candidates_of(pair, weights, verify: int = 32, pool_record: dict | None = No
     from regtool.eval.compare import pair_ar
 
     pool = None if pool_record is not None else POOL
-    res = regtool.register(pair.query, pair.ref, method="cvsi", weights=weights, verify=verify, pool=pool)
+    # stop_above=None: the pool runs on every pair (the default's early stop would skip it where the
+    # learned pick looks sure, and leave those pairs without pool candidates)
+    res = regtool.register(pair.query, pair.ref, method="cvsi", weights=weights, verify=verify, pool=pool,
+                           stop_above=None)
     names, Ts = res.info["selection_candidates"], np.array(res.info["selection_poses"])
     sel = res.info["selection_scores"]
     record = {"diameter": float(pair.diameter), "image_width": int(pair.query.width)}
@@ -304,7 +309,7 @@ def emulate(rec, method: str, verifier, rule, fallback_below: float = 0.5):
         i, consensus = pick_consensus(rec, rule, pool)
         if method == "auto" and probs[i] < fallback_below:
             i, consensus = pick_consensus(rec, rule, DEFAULT_POOL)
-        return i, verifier.probability_in_set(float(verifier.confidence_scorer(rec["terms"])[i]), consensus)
+        return i, verifier.probability_in_set({k: v[i:i + 1] for k, v in rec["terms"].items()}, consensus)
     i = method_pose_index(rec, method, rule)
     return i, (None if i is None else float(probs[i]))
 
@@ -316,6 +321,8 @@ def main():
     ap.add_argument("--weights", default=None, help="cvsi checkpoint (default: the shipped weights)")
     ap.add_argument("--verify", type=int, default=32)
     ap.add_argument("--verifier", default=None, help="verifier JSON (default: the shipped one)")
+    ap.add_argument("--baseline-verifier", default=None,
+                    help="verifier JSON whose pick is the 'current' rule (default: fitness + coverage)")
     ap.add_argument("--pairs", type=int, default=None, help="the first N pairs of each folder (default: all)")
     ap.add_argument("--collect-only", action="store_true")
     ap.add_argument("--pool-from", type=Path, default=None,
@@ -334,8 +341,11 @@ def main():
     verifier = Verifier.load(args.verifier)
     hand = Verifier(HandScorer(), None)
     recs = [r for data in args.data for r in load_cache(Path(args.cache) / f"{Path(data).name}.jsonl")[:args.pairs]]
-    rules = {"current (cvsi)": legacy_total, "crude check (issue)": crude_check,
+    current = verifier_rule(Verifier.load(args.baseline_verifier)) if args.baseline_verifier else legacy_total
+    rules = {"current (cvsi)": current, "fitness + coverage": legacy_total, "crude check": crude_check,
              "hand verifier": verifier_rule(hand), "verifier": verifier_rule(verifier)}
+    if not args.baseline_verifier:
+        del rules["fitness + coverage"]
     print(f"verifier: {args.verifier or 'shipped'} ({verifier.scorer.kind}); {len(recs)} pairs\n")
     for pool in ([], DEFAULT_POOL):
         print(selection_table(recs, rules, pool), end="\n\n")

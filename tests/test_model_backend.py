@@ -242,10 +242,11 @@ def test_selection_keeps_the_learned_candidate_of_highest_score(coarse_weights, 
     assert all(((scores[k] >= 0) & (scores[k] <= 1)).all() for k in ("fitness", "coverage", "probability"))
     pick = int(np.argmax(scores["total"]))
     # the confidence of a pick weighs its rivals (regtool.verify.consensus) when the verifier has a consensus scorer
-    from regtool.verify import Verifier
+    from regtool.verify import TERM_NAMES, Verifier
 
     consensus = verified.info["consensus"]
-    assert verified.confidence == pytest.approx(Verifier.load().probability_in_set(scores["confidence_score"][pick], consensus))
+    pick_terms = {k: v for k, v in verified.info["verification"].items() if k in TERM_NAMES}
+    assert verified.confidence == pytest.approx(Verifier.load().probability_in_set(pick_terms, consensus))
     assert verified.info["verification"]["mode_mass"] == pytest.approx(consensus["mode_mass"])
     assert verified.info["verification"]["score"] == pytest.approx(scores["verifier"][pick])
     with pytest.raises(regtool.InputError, match="verify"):

@@ -1,4 +1,5 @@
 """regtool.verify: the render-and-compare pose verifier, on hand-built scenes."""
+import json
 import subprocess
 import sys
 
@@ -8,8 +9,8 @@ import pytest
 import regtool
 from regtool.geometry.se3 import make_transform
 from regtool.preprocess import PreparedView, prepare_pair
-from regtool.verify import PoseVerifier, Verifier, score_poses, verify_pose
-from regtool.verify.render_compare import ViewImages, direction_terms, invert_many
+from regtool.verify import IsotonicCalibration, PoseVerifier, Verifier, score_poses, verify_pose
+from regtool.verify.render_compare import ViewImages, depth_normals, direction_terms, invert_many
 from regtool.verify.scoring import HandScorer, LinearScorer, scorer_from_dict
 from tests._classical_shapes import K_TEST, asymmetric_mesh, object_pose, render_view, rotation_about
 
@@ -112,12 +113,39 @@ def test_direction_terms_classify_each_point_as_hand_computed():
     src = ViewImages(_flat_view(1.0))
     src.points = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.5], [0.0, 0.0, 2.0], [5.0, 0.0, 1.0]])
     src.point_colour = dst.colour_at(np.array([20, 20, 20, 20]), np.array([25, 25, 25, 25]))
+    src.point_normal = np.tile([0.0, 0.0, -1.0], (4, 1))     # the plane's, facing the camera
     t = direction_terms(src, dst, np.eye(4)[None], tau=0.05)
     expected = {"consistent": 0.25, "violation": 0.25, "occluded": 0.25, "out_of_image": 0.25,
-                "outside_mask": 0.0, "unknown": 0.0, "tight": 0.25}
+                "outside_mask": 0.0, "unknown": 0.0, "tight": 0.25,
+                "normal": 1.0,       # the consistent point's normal is the plane's
+                "residual": 0.0,     # and it lies on the plane
+                "explained": 1.0 / dst.mask_cells.sum()}    # one point explains one cell of the mask
     for name, value in expected.items():
         assert t[name][0] == pytest.approx(value), name
     assert t["colour"][0] == pytest.approx(1.0)             # the consistent point sees its own colour
+    tilted = rotation_about(np.array([0.0, 0.0, 1.0]), rotation_matrix([0, 1, 0], 60.0))
+    src.points = np.array([[0.0, 0.0, 1.0]])
+    src.point_colour, src.point_normal = src.point_colour[:1], src.point_normal[:1]
+    t = direction_terms(src, dst, tilted[None], tau=0.05)
+    assert t["consistent"][0] == 1.0 and t["residual"][0] == pytest.approx(0.0)   # the point stays ...
+    assert t["normal"][0] == pytest.approx(np.cos(np.deg2rad(60.0)))   # ... its normal turns by 60 deg
+
+
+def test_depth_normals_of_planes_are_exact_and_face_the_camera():
+    """A plane z = 1 + 0.5 x (camera frame) has the normal (0.5, 0, -1) / |.| towards the camera;
+    pixels next to missing depth or an occluding step get none."""
+    H, W = 40, 50
+    K = np.array([[60.0, 0, 25.0], [0, 60.0, 20.0], [0, 0, 1]])
+    v, u = np.mgrid[0:H, 0:W].astype(float)
+    # the depth of the ray through (u, v) on the plane z = 1 + 0.5 x, x = (u - cx) z / fx
+    depth = 1.0 / (1.0 - 0.5 * (u - K[0, 2]) / K[0, 0])
+    depth[:5, :] = 3.0                                       # a step at the top
+    depth[:, 45:] = 0.0                                      # missing depth on the right
+    n = depth_normals(depth.astype(np.float32), K, stride=2)
+    expected = np.array([0.5, 0.0, -1.0]) / np.linalg.norm([0.5, 0.0, -1.0])
+    np.testing.assert_allclose(n[20, 10:40], np.tile(expected, (30, 1)), atol=1e-4)
+    assert np.all(n[:, 43:] == 0) and np.all(n[3:7, 20] == 0)   # next to missing depth, across the step
+    assert np.all(n[0:2] == 0) and np.all(n[:, :2] == 0)       # the border lacks neighbours
 
 
 def test_poses_are_inverted_exactly_and_bad_poses_are_input_errors(scene):
@@ -142,6 +170,20 @@ def test_learned_scorer_round_trips_and_ranks_by_its_weights():
     assert np.allclose(back(terms), expected)
     with pytest.raises(regtool.InputError, match="features"):
         LinearScorer(["magic"], [0], [1], [1], 0)
+
+
+def test_a_method_with_its_own_calibration_gets_its_own_probability(tmp_path):
+    """Shared map: score 0 -> 0.2, 1 -> 0.8; ppf's own: 0 -> 0.1, 1 -> 0.3. A pose ppf returned
+    reads ppf's map, any other method's (or an unnamed pose) the shared one; both survive JSON."""
+    shared = IsotonicCalibration(np.array([0.0, 1.0]), np.array([0.2, 0.8]))
+    ppf = IsotonicCalibration(np.array([0.0, 1.0]), np.array([0.1, 0.3]))
+    verifier = Verifier(HandScorer(), shared, method_calibrations={"ppf": ppf})
+    path = tmp_path / "verifier.json"
+    path.write_text(json.dumps(verifier.to_dict()))
+    for v in (verifier, Verifier.load(path)):
+        np.testing.assert_allclose(v.probability([0.5], "ppf"), [0.2])
+        np.testing.assert_allclose(v.probability([0.5], "vfm_fpfh"), [0.5])
+        np.testing.assert_allclose(v.probability([0.5]), [0.5])
 
 
 def test_shipped_verifier_gives_a_calibrated_probability_and_json_terms(scene):

@@ -53,6 +53,9 @@ def test_sources_count_the_best_candidate_of_each_source():
     assert source_of("learned_12") == "learned" and source_of("ppf") == "ppf"
 
 
+ZERO_TERMS = {"fitness": 0.0, "coverage": 0.0}     # a pick's terms: hand confidence score 0
+
+
 def _consensus_verifier():
     from regtool.verify import IsotonicCalibration, Verifier
     from regtool.verify.scoring import CONSENSUS_FEATURES, HandScorer, LinearScorer
@@ -73,13 +76,13 @@ def test_a_pick_s_probability_comes_from_its_consensus_when_the_verifier_has_a_c
     alone = {"mode_mass": 0.2, "margin": 0.0, "sources": 1 / 3}
     agreed = {"mode_mass": 1.0, "margin": MARGIN_CAP, "sources": 1.0}
     # score -0.8 -> 0.1 + 0.4 x 0.2 on the calibration's line; score 1.8 -> clipped at 0.9
-    assert verifier.probability_in_set(0.0, alone) == pytest.approx(0.1 + 0.8 * (0.2 / 2))
-    assert verifier.probability_in_set(0.0, agreed) == pytest.approx(0.9)
-    assert Verifier(verifier.scorer, verifier.calibration).probability_in_set(0.0, agreed) == pytest.approx(0.5)
+    assert verifier.probability_in_set(ZERO_TERMS, alone) == pytest.approx(0.1 + 0.8 * (0.2 / 2))
+    assert verifier.probability_in_set(ZERO_TERMS, agreed) == pytest.approx(0.9)
+    assert Verifier(verifier.scorer, verifier.calibration).probability_in_set(ZERO_TERMS, agreed) == pytest.approx(0.5)
     path = tmp_path / "verifier.json"
     path.write_text(json.dumps(verifier.to_dict()))
     back = Verifier.load(path)
-    assert back.probability_in_set(0.0, alone) == pytest.approx(verifier.probability_in_set(0.0, alone))
+    assert back.probability_in_set(ZERO_TERMS, alone) == pytest.approx(verifier.probability_in_set(ZERO_TERMS, alone))
 
 
 def test_a_consensus_scorer_without_its_calibration_or_over_other_features_is_an_input_error(tmp_path):
@@ -92,8 +95,27 @@ def test_a_consensus_scorer_without_its_calibration_or_over_other_features_is_an
     with pytest.raises(regtool.InputError, match="calibration"):
         Verifier(verifier.scorer, verifier.calibration, None, verifier.consensus_scorer, None)
     d = verifier.to_dict()
-    d["consensus"]["scorer"]["features"] = ["mode_mass", "confidence_score", "margin", "sources"]
+    d["consensus"]["scorer"]["features"] = ["mode_mass", "confidence_score", "margin", "magic"]
     path = tmp_path / "bad.json"
+    path.write_text(json.dumps(d))
+    with pytest.raises(regtool.InputError, match="features"):
+        Verifier.load(path)
+    d["consensus"]["scorer"] = {"kind": "hand"}
     path.write_text(json.dumps(d))
     with pytest.raises(regtool.InputError, match="consensus scorer"):
         Verifier.load(path)
+
+
+def test_a_consensus_scorer_reads_the_pick_s_own_terms_beside_its_rivals():
+    """score = 4 q2r_normal + mode_mass - 3: a pick whose normals agree is surer, rivals equal."""
+    from regtool.verify import IsotonicCalibration, Verifier
+    from regtool.verify.scoring import HandScorer, LinearScorer
+
+    scorer = LinearScorer(["q2r_normal", "mode_mass"], [0, 0], [1, 1], [4.0, 1.0], -3.0)
+    calibration = IsotonicCalibration(np.array([-3.0, 2.0]), np.array([0.0, 1.0]))
+    verifier = Verifier(HandScorer(), calibration, None, scorer, calibration)
+    consensus = {"mode_mass": 1.0, "margin": 0.0, "sources": 1.0}
+    tilted, aligned = {**ZERO_TERMS, "q2r_normal": 0.5}, {**ZERO_TERMS, "q2r_normal": 1.0}
+    assert verifier.consensus_score(tilted, consensus) == pytest.approx(0.0)
+    assert verifier.probability_in_set(tilted, consensus) == pytest.approx(0.6)
+    assert verifier.probability_in_set(aligned, consensus) == pytest.approx(1.0)

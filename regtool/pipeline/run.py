@@ -281,7 +281,7 @@ def finish_result(run: MethodRun, stage: SelectionStage, query_view, ref_view, t
             T = T_refined if np.all(np.isfinite(T_refined)) else T
         timings["refine"] = perf_counter() - t0
     t0 = perf_counter()
-    probability, terms = stage.verify(T, run.consensus)
+    probability, terms = stage.verify(T, run.consensus, run.name)
     timings["verify"] = perf_counter() - t0
     backend_confidence = float(np.clip(out.confidence, 0.0, 1.0)) if run.ok else 0.0
     geometric_only = "q2r_consistent" not in terms

@@ -86,12 +86,16 @@ class SelectionStage:
         self._refined: dict = {}    # (levels, iterations, pose bytes) -> (refined pose, its scores)
 
     # ----------------------------------------------------------------- scores
+    def terms(self, Ts: np.ndarray) -> dict:
+        """Ts (K, 4, 4) T_ref_from_query -> the verifier's terms {name: (K,)}."""
+        return PoseVerifier.of_pair(self.query_view, self.ref_view, tau_rel=self.tau_rel).terms(
+            np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4))
+
     def score(self, Ts: np.ndarray) -> dict:
         """Ts (K, 4, 4) T_ref_from_query -> {name: (K,)}: verifier (the selection score),
         confidence_score, probability (each pose's calibrated P(MSSD < 0.1 d) on its own),
         fitness, coverage, total (what the pick maximises: the selection score)."""
-        terms = PoseVerifier.of_pair(self.query_view, self.ref_view, tau_rel=self.tau_rel).terms(
-            np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4))
+        terms = self.terms(Ts)
         confidence_score = self.verifier.confidence_scorer(terms)
         scores = {"verifier": self.verifier.scorer(terms), "confidence_score": confidence_score,
                   "probability": self.verifier.probability(confidence_score),
@@ -165,11 +169,11 @@ class SelectionStage:
             refine["seconds"] = perf_counter() - t0
         pick = int(np.argmax(scores["total"]))
         consensus = consensus_terms(Ts, scores["total"], pick, self.query_view.points, self.ref_view.extent, names)
-        probability = self.verifier.probability_in_set(scores["confidence_score"][pick], consensus)
+        probability = self.verifier.probability_in_set(self.terms(Ts[pick][None]), consensus)
         return Selection(pick, Ts, scores, consensus, float(probability), refine)
 
     # ------------------------------------------------------------ confidence
-    def verify(self, T: np.ndarray, consensus: dict | None = None) -> tuple[float, dict]:
-        """The returned pose's calibrated P(MSSD < 0.1 d) (given its rivals when ``consensus``)
-        and its verification terms (``regtool.verify.verify_pose``)."""
-        return verify_pose(self.query_view, self.ref_view, T, self.verifier, consensus, self.tau_rel)
+    def verify(self, T: np.ndarray, consensus: dict | None = None, method: str | None = None) -> tuple[float, dict]:
+        """The calibrated P(MSSD < 0.1 d) of the pose ``method`` returned (given its rivals when
+        ``consensus``) and its verification terms (``regtool.verify.verify_pose``)."""
+        return verify_pose(self.query_view, self.ref_view, T, self.verifier, consensus, self.tau_rel, method)

@@ -30,6 +30,15 @@ a fraction of the direction's sampled points. Also per direction:
                  view's RGB normalised per channel by its mask's mean and std (lighting-robust);
                  0 where no point is consistent
 
+  normal         mean cosine between each consistent point's surface normal, rotated into dst,
+                 and the normal dst observed at its pixel (both from the depth images, facing
+                 their camera; 0 where no point is consistent): a pose 10-30 deg off keeps its
+                 points within tau of the surface but tilts their normals
+  residual       mean |z - observed depth| / tau of the consistent points (1 where none): how
+                 tightly the depths agree, continuous where ``tight`` is a count
+  explained      fraction of the mask's coarse cells holding at least one consistent point: how
+                 much of the observed object the pose explains, per region instead of on average
+
 and, from ``FitScorer`` (3-D nearest neighbours, no cameras, on FIT_MAX_POINTS points of each
 view), fitness and coverage at tau.
 Everything is vectorised over the K candidates; no ground truth anywhere.
@@ -50,9 +59,12 @@ FIT_MAX_POINTS = 256      # of them, for fitness and coverage (k-d tree queries 
 SILHOUETTE_CELLS = 100    # about this many grid cells cover a mask
 COLOUR_STD_FLOOR = 0.05   # of the [0, 1] RGB range, per channel
 LOOSE_FACTOR = 4.0        # the "loose" term's tolerance, x tau
+NORMAL_STRIDE_CELLS = 0.5  # normals from depth differences this many silhouette cells apart (at least 2 px)
+NORMAL_MAX_JUMP_REL = 0.1  # a depth step over this x the depth between the differenced pixels: no normal
 
 CLASSES = ("consistent", "outside_mask", "occluded", "violation", "unknown", "out_of_image")
-DIRECTION_TERMS = CLASSES + ("tight", "loose", "silhouette", "sil_precision", "colour")
+DIRECTION_TERMS = CLASSES + ("tight", "loose", "silhouette", "sil_precision", "colour", "normal", "residual",
+                             "explained")
 DIRECTIONS = ("q2r", "r2q")
 TERM_NAMES = tuple(f"{d}_{t}" for d in DIRECTIONS for t in DIRECTION_TERMS) + ("fitness", "coverage")
 
@@ -63,8 +75,10 @@ class ViewImages:
     depth (H, W) metres (0 missing); depth_lo / depth_hi (H, W): min / max valid depth in the
     window (inf / 0 where none); mask (H, W) bool dilated by MASK_TOLERANCE_PX; mask_cells (h, w)
     bool coarse silhouette, cell (px); rgb (H, W, 3) uint8 (None without RGB) with the mask's
-    per-channel colour_mean / colour_std (``colour_at`` gives normalised colours); points (M, 3)
-    sampled camera-frame points (m) with their normalised colours point_colour (M, 3) or None.
+    per-channel colour_mean / colour_std (``colour_at`` gives normalised colours); normals (H, W, 3)
+    unit surface normals facing the camera (0 where none, ``depth_normals``); points (M, 3)
+    sampled camera-frame points (m) with their normalised colours point_colour (M, 3) or None and
+    their normals point_normal (M, 3) (0 where none).
     """
 
     def __init__(self, view, max_points: int = MAX_POINTS, name: str = "view"):
@@ -89,8 +103,11 @@ class ViewImages:
         self.cell = max(2, int(round(np.sqrt(area / SILHOUETTE_CELLS))))
         self.cells_w, self.cells_h = -(-self.W // self.cell), -(-self.H // self.cell)
         self.mask_cells = self._cells_of_mask(mask)
+        self.normals = depth_normals(depth, self.K, max(2, int(round(NORMAL_STRIDE_CELLS * self.cell))))
         idx = even_indices(len(view.points), max_points)
         self.points = np.asarray(view.points, dtype=np.float64)[idx]
+        pixels = np.rint(np.asarray(view.pixels, dtype=np.float64)[idx]).astype(np.int64)
+        self.point_normal = self.normals[np.clip(pixels[:, 1], 0, self.H - 1), np.clip(pixels[:, 0], 0, self.W - 1)]
         self.rgb, self.point_colour = None, None
         if view.rgb is not None and view.colors is not None:
             self.rgb = np.asarray(view.rgb)
@@ -109,6 +126,35 @@ class ViewImages:
         padded[:self.H, :self.W] = mask
         blocks = padded.reshape(self.cells_h, self.cell, self.cells_w, self.cell)
         return blocks.mean(axis=(1, 3)) >= 0.5
+
+
+def depth_normals(depth: np.ndarray, K: np.ndarray, stride: int) -> np.ndarray:
+    """depth (H, W) metres (0 missing), K (3, 3), stride (px) -> (H, W, 3) float32 unit normals,
+    camera frame, facing the camera: the cross product of the back-projected points' central
+    differences ``stride`` pixels either side along the rows and the columns. 0 where a pixel or
+    one of its four neighbours has no depth or the depth steps by more than NORMAL_MAX_JUMP_REL x
+    the depth (an occluding edge)."""
+    H, W = depth.shape
+    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
+    z = depth.astype(np.float32)
+    P = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=2)
+    out = np.zeros((H, W, 3), np.float32)
+    s = int(stride)
+    if H <= 2 * s or W <= 2 * s:
+        return out
+    du = P[s:-s, 2 * s:] - P[s:-s, :-2 * s]
+    dv = P[2 * s:, s:-s] - P[:-2 * s, s:-s]
+    n = np.cross(du, dv)
+    zc = z[s:-s, s:-s]
+    limit = NORMAL_MAX_JUMP_REL * zc
+    ok = ((zc > 0) & (z[s:-s, 2 * s:] > 0) & (z[s:-s, :-2 * s] > 0) & (z[2 * s:, s:-s] > 0) & (z[:-2 * s, s:-s] > 0)
+          & (np.abs(du[..., 2]) < limit) & (np.abs(dv[..., 2]) < limit))
+    norm = np.linalg.norm(n, axis=2)
+    ok &= norm > 0
+    n = np.where(ok[..., None], n / np.maximum(norm, 1e-12)[..., None], 0.0)
+    facing = (n * P[s:-s, s:-s]).sum(axis=2) > 0          # pointing away from the camera: flip
+    out[s:-s, s:-s] = np.where(facing[..., None], -n, n)
+    return out
 
 
 def direction_terms(src: ViewImages, dst: ViewImages, Ts_dst_from_src: np.ndarray, tau: float) -> dict:
@@ -144,6 +190,16 @@ def direction_terms(src: ViewImages, dst: ViewImages, Ts_dst_from_src: np.ndarra
              "tight": fraction(tight), "loose": fraction(loose)}
     terms.update(_silhouette_terms(dst, ui, vi, agrees | violation))
     terms["colour"] = _colour_terms(src, dst, ui, vi, consistent)
+    normals = np.einsum("kij,nj->kni", Ts[:, :3, :3], src.point_normal)        # (K, N, 3)
+    cosine = (normals * dst.normals[vi, ui]).sum(axis=2)
+    with_normal = consistent & (np.abs(cosine) > 0)
+    terms["normal"] = np.where(with_normal.any(axis=1), (cosine * with_normal).sum(axis=1)
+                               / np.maximum(with_normal.sum(axis=1), 1), 0.0)
+    measured = consistent & (centre > 0)
+    residual = np.minimum(np.abs(z - centre) / tau, 1.0) * measured
+    n_measured = measured.sum(axis=1)
+    terms["residual"] = np.where(n_measured > 0, residual.sum(axis=1) / np.maximum(n_measured, 1), 1.0)
+    terms["explained"] = _explained_cells(dst, ui, vi, consistent)
     return terms
 
 
@@ -158,6 +214,15 @@ def _silhouette_terms(dst: ViewImages, ui: np.ndarray, vi: np.ndarray, visible: 
     union = (hit | mask).sum(axis=1)
     n_hit = hit.sum(axis=1)
     return {"silhouette": both / np.maximum(union, 1), "sil_precision": both / np.maximum(n_hit, 1)}
+
+
+def _explained_cells(dst: ViewImages, ui: np.ndarray, vi: np.ndarray, consistent: np.ndarray) -> np.ndarray:
+    """(K,) fraction of dst's mask cells that hold at least one of the (K, N) consistent points."""
+    n_cand, n_cells = len(ui), dst.cells_h * dst.cells_w
+    cell = (vi // dst.cell) * dst.cells_w + ui // dst.cell + np.arange(n_cand)[:, None] * n_cells
+    hit = np.bincount(cell[consistent], minlength=n_cand * n_cells).reshape(n_cand, n_cells) > 0
+    mask = dst.mask_cells.reshape(-1)
+    return (hit & mask).sum(axis=1) / max(int(mask.sum()), 1)
 
 
 def _colour_terms(src: ViewImages, dst: ViewImages, ui, vi, consistent: np.ndarray) -> np.ndarray:

@@ -21,10 +21,13 @@ of methods, ``score_poses``), a confidence scorer and the isotonic map of the co
 P(MSSD < 0.1 d), fitted on TUNING pairs of validation objects (a mix of protocols and methods),
 never on reported pairs. Optionally a CONSENSUS scorer for a pose picked among candidates
 (cvsi's selection): a linear function of the pose's confidence score and how much its rivals
-agree with it (``regtool.verify.consensus``), with its own isotonic calibration.
+agree with it (``regtool.verify.consensus``), with its own isotonic calibration. Optionally one
+isotonic map per returned METHOD (``method_calibration``): a method's poses are right at its own
+rate for the same score (a classical backend's near misses look like a learned pick's), so each
+method named there gets its own map of the confidence score; other methods use the shared one.
 ``regtool/weights/verifier.json`` = {"selection": {...}, "confidence": {...}, "calibration": {x, y,
-n_pairs}, "consensus": {"scorer": {...}, "calibration": {...}}, ...}; each scorer is {"kind": "hand"}
-or a linear one.
+n_pairs}, "method_calibration": {method: {x, y, n_pairs}}, "consensus": {"scorer": {...},
+"calibration": {...}}, ...}; each scorer is {"kind": "hand"} or a linear one.
 """
 from __future__ import annotations
 
@@ -124,15 +127,20 @@ def scorer_from_dict(d: dict):
 class Verifier:
     """A selection scorer, a confidence scorer and the isotonic calibration of the confidence
     score (None: uncalibrated). ``scorer`` (the selection scorer) defaults to the hand-set one,
-    ``confidence_scorer`` to the selection scorer. ``consensus_scorer`` (a LinearScorer over
-    CONSENSUS_FEATURES) with ``consensus_calibration``: the confidence of a pose picked among
-    candidates (None: the pose's own confidence is used)."""
+    ``confidence_scorer`` to the selection scorer. ``consensus_scorer`` (a LinearScorer over the
+    pick's terms, its confidence_score and its consensus terms: ``pick_features``) with
+    ``consensus_calibration``: the confidence of a pose picked among
+    candidates (None: the pose's own confidence is used). ``method_calibrations`` {method name:
+    IsotonicCalibration}: the map of the confidence score for a pose that method returned (a
+    method not named there uses ``calibration``)."""
 
     def __init__(self, scorer=None, calibration: IsotonicCalibration | None = None, confidence_scorer=None,
-                 consensus_scorer: LinearScorer | None = None, consensus_calibration: IsotonicCalibration | None = None):
+                 consensus_scorer: LinearScorer | None = None, consensus_calibration: IsotonicCalibration | None = None,
+                 method_calibrations: dict | None = None):
         self.scorer = scorer or HandScorer()
         self.confidence_scorer = confidence_scorer or self.scorer
         self.calibration = calibration
+        self.method_calibrations = dict(method_calibrations or {})
         if (consensus_scorer is None) != (consensus_calibration is None):
             raise InputError("verifier: a consensus scorer needs its calibration and the reverse")
         self.consensus_scorer, self.consensus_calibration = consensus_scorer, consensus_calibration
@@ -148,35 +156,47 @@ class Verifier:
         """terms {name: (K,)} -> (K,) calibrated P(MSSD < 0.1 d) of each pose."""
         return self.probability(self.confidence_scorer(terms))
 
-    def probability(self, scores) -> np.ndarray:
-        """(K,) CONFIDENCE scores -> (K,) calibrated P(MSSD < 0.1 d); a logistic squash without
-        calibration."""
+    def probability(self, scores, method: str | None = None) -> np.ndarray:
+        """(K,) CONFIDENCE scores of poses ``method`` returned (None: any pose) -> (K,) calibrated
+        P(MSSD < 0.1 d), by the method's own map where there is one, else the shared map; a
+        logistic squash without calibration."""
         scores = np.asarray(scores, float)
-        if self.calibration is not None:
-            return np.asarray(self.calibration(scores), float).reshape(scores.shape)
+        calibration = self.method_calibrations.get(method, self.calibration)
+        if calibration is not None:
+            return np.asarray(calibration(scores), float).reshape(scores.shape)
         return 1.0 / (1.0 + np.exp(-np.clip(scores, -30, 30)))
 
-    def consensus_score(self, confidence_score: float, consensus: dict) -> float | None:
-        """A picked pose's confidence score and its consensus terms {mode_mass, margin, sources}
-        (``regtool.verify.consensus``) -> the consensus scorer's score (None without one)."""
+    def pick_features(self, terms: dict, consensus: dict) -> dict:
+        """A picked pose's verifier terms {name: (1,) or float} and its consensus terms {mode_mass,
+        margin, sources} (``regtool.verify.consensus``) -> {name: (1,)}: the terms, its
+        confidence_score and the consensus terms (what a consensus scorer reads)."""
+        features = {k: np.atleast_1d(np.asarray(v, float)) for k, v in terms.items()
+                    if k in TERM_NAMES or k in _DERIVED}
+        features["confidence_score"] = np.atleast_1d(np.asarray(self.confidence_scorer(features), float))
+        features.update({k: np.array([float(consensus[k])]) for k in CONSENSUS_TERMS})
+        return features
+
+    def consensus_score(self, terms: dict, consensus: dict) -> float | None:
+        """A picked pose's verifier terms and consensus terms (``pick_features``) -> the consensus
+        scorer's score (None without one)."""
         if self.consensus_scorer is None:
             return None
-        features = {"confidence_score": np.array([float(confidence_score)]),
-                    **{k: np.array([float(consensus[k])]) for k in CONSENSUS_TERMS}}
-        return float(self.consensus_scorer.linear(features)[0])
+        return float(self.consensus_scorer.linear(self.pick_features(terms, consensus))[0])
 
-    def probability_in_set(self, confidence_score: float, consensus: dict) -> float:
-        """Calibrated P(MSSD < 0.1 d) of a pose picked among candidates (its confidence score and
+    def probability_in_set(self, terms: dict, consensus: dict) -> float:
+        """Calibrated P(MSSD < 0.1 d) of a pose picked among candidates (its verifier terms and
         consensus terms); the pose's own probability when this verifier has no consensus scorer."""
-        score = self.consensus_score(confidence_score, consensus)
+        score = self.consensus_score(terms, consensus)
         if score is None:
-            return float(self.probability(np.array([confidence_score]))[0])
+            return float(self.probability(self.pick_features(terms, consensus)["confidence_score"])[0])
         return float(np.asarray(self.consensus_calibration(np.array([score])), float).reshape(-1)[0])
 
     def to_dict(self) -> dict:
         out = {"selection": self.scorer.to_dict(), "confidence": self.confidence_scorer.to_dict()}
         if self.calibration is not None:
             out["calibration"] = self.calibration.to_dict()
+        if self.method_calibrations:
+            out["method_calibration"] = {m: c.to_dict() for m, c in self.method_calibrations.items()}
         if self.consensus_scorer is not None:
             out["consensus"] = {"scorer": self.consensus_scorer.to_dict(),
                                 "calibration": self.consensus_calibration.to_dict()}
@@ -195,10 +215,12 @@ def _load(path: str) -> Verifier:
     consensus, consensus_cal = None, None
     if "consensus" in data:
         consensus = scorer_from_dict(data["consensus"]["scorer"])
-        if not isinstance(consensus, LinearScorer) or consensus.features != list(CONSENSUS_FEATURES):
-            raise InputError(f"verifier: the consensus scorer must be linear over {list(CONSENSUS_FEATURES)}")
+        if not isinstance(consensus, LinearScorer):
+            raise InputError("verifier: the consensus scorer must be a linear one")
         consensus_cal = IsotonicCalibration.from_dict(data["consensus"]["calibration"])
-    return Verifier(selection, IsotonicCalibration.from_dict(cal) if cal else None, confidence, consensus, consensus_cal)
+    methods = {m: IsotonicCalibration.from_dict(c) for m, c in data.get("method_calibration", {}).items()}
+    return Verifier(selection, IsotonicCalibration.from_dict(cal) if cal else None, confidence, consensus, consensus_cal,
+                    methods)
 
 
 def _default_verifier() -> Verifier:
@@ -248,10 +270,11 @@ def refine_checked(query_view, ref_view, T_init: np.ndarray, method: str = "poin
 
 
 def verify_pose(query_view, ref_view, T: np.ndarray, verifier: Verifier | None = None,
-                consensus: dict | None = None, tau_rel: float = TAU_REL) -> tuple[float, dict]:
+                consensus: dict | None = None, tau_rel: float = TAU_REL, method: str | None = None) -> tuple[float, dict]:
     """One pose (4, 4) T_ref_from_query -> (calibrated P(MSSD < 0.1 d), {term: float} with
     "score" (selection) and "confidence_score" (what the calibration maps)); ``verifier``: None
-    for the shipped one. ``consensus``: the pose's consensus terms when it was picked among
+    for the shipped one; ``method``: the method that returned the pose (its own calibration, where
+    the verifier has one). ``consensus``: the pose's consensus terms when it was picked among
     candidates (``regtool.verify.consensus``): with a verifier that has a consensus scorer, the
     probability is that scorer's (the terms and "consensus_score" join the dict)."""
     verifier = verifier or Verifier.load()
@@ -259,9 +282,9 @@ def verify_pose(query_view, ref_view, T: np.ndarray, verifier: Verifier | None =
     out = {k: float(v[0]) for k, v in terms.items()}
     confidence_score = float(verifier.confidence_scorer(terms)[0])
     out["score"], out["confidence_score"] = float(scores[0]), confidence_score
-    probability = float(verifier.probability(np.array([confidence_score]))[0])
+    probability = float(verifier.probability(np.array([confidence_score]), method)[0])
     if consensus is not None and "q2r_consistent" in terms and verifier.consensus_scorer is not None:
         out.update({k: float(consensus[k]) for k in CONSENSUS_TERMS})
-        out["consensus_score"] = verifier.consensus_score(confidence_score, consensus)
-        probability = verifier.probability_in_set(confidence_score, consensus)
+        out["consensus_score"] = verifier.consensus_score(terms, consensus)
+        probability = verifier.probability_in_set(terms, consensus)
     return probability, out
