@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # Validation of a cvsi checkpoint against the baselines, as reported in regtool/weights/MODEL_CARD.md.
 #
-#   examples/evaluate_weights.sh WEIGHTS.pt OUT_DIR [PAIRS]      # TRAIN_PAIRS=125 per training-object set
+#   examples/evaluate_weights.sh WEIGHTS.pt OUT_DIR [PAIRS]
 #
 # Renders (once) validation pairs of objects the training never sees (view-pairs, challenging, and
-# separate "mild" and challenging sets for calibration and tuning), then benches on them, each
+# separate "mild" and challenging sets for choosing checkpoints), then benches on them, each
 # without and with ICP: the baselines; cvsi (default: learned + training-free hypothesis pool);
-# cvsi learned only. Finally fits the verifier's scorers on training-object pairs and its calibration
-# on the two separate sets, and benches auto with it on the view-pairs and challenging sets.
+# cvsi learned only. Finally fits the weights' verifier (examples/fit_verifier.sh) and benches
+# auto with it on the view-pairs and challenging sets.
 # Every step resumes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -30,16 +30,9 @@ for s in vp ch; do
       --out "$OUT/${s}_cvsi_learned_${refine}"
   done
 done
-for spec in "train_vp view-pairs 500" "train_ch challenging 600" "train_mild mild 700"; do
-  set -- $spec
-  [ -f "$DATA/$1/pairs.json" ] || regtool render --out "$DATA/$1" --pairs "${TRAIN_PAIRS:-125}" --protocol "$2" --split train --objects 30 --seed "$3"
-done
-# the verifier (regtool/weights/verifier.json): scorers learned on training-object pairs, calibrated on the tuning pairs
-python examples/selection_study.py --collect-only --weights "$W" --cache "$OUT/candidates" \
-  --data "$DATA"/{train_vp,train_ch,train_mild,mild,tune_ch}
-python examples/calibrate_auto.py --cache "$OUT/candidates" --train train_vp train_ch train_mild --tune mild tune_ch \
-  --out "$OUT/verifier.json"
+# the verifier of these weights: scorers learned on training-object pairs, calibrated on tuning pairs
+examples/fit_verifier.sh "$W" "$OUT/verifier"
 for s in vp ch; do
   bench --data "$DATA/$s" --methods auto \
-    --options "{\"auto\": {\"weights\": \"$W\", \"calibration\": \"$OUT/verifier.json\"}}" --out "$OUT/${s}_auto"
+    --options "{\"auto\": {\"weights\": \"$W\", \"calibration\": \"$OUT/verifier/verifier.json\"}}" --out "$OUT/${s}_auto"
 done

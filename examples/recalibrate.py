@@ -18,8 +18,15 @@ registers the query as a user calls it, and each returned pose gives one (score,
 Each map is the centred isotonic regression of success on the score (``fit_isotonic(centred=True)``:
 strictly increasing between the lowest and the highest block, so distinct scores keep their
 order). The scorers, the selection and the shared calibration stay as they were. Examples are
-cached per folder and method in ``--cache`` (resumable; ``--collect-only`` lets several processes
-collect different folders). Rerun whenever what a method returns or the scorers change.
+cached per folder and method in ``--cache`` (resumable, for one ``--verifier``; ``--collect-only``
+lets several processes collect different folders). Rerun whenever what a method returns or the
+scorers change.
+
+``--fit-consensus-on TRAIN_FOLDERS`` first refits the consensus scorer itself on cvsi's returned
+picks of pairs of TRAINING objects (the scorer of ``calibrate_auto.py`` learns on offline picks of
+unrefined candidates; these are the refined picks ``res.confidence`` sees), each feature set of
+``calibrate_auto.CONSENSUS_FEATURE_SETS`` at L2 weights 1, 10 and 100, and keeps the one of the
+highest AUROC on the tuning picks where it beats the current scorer.
 """
 from __future__ import annotations
 
@@ -40,8 +47,9 @@ def runs_of(method: str) -> dict:
 
 
 def examples(pairs, method: str, options: dict, verifier_path: Path, weights=None) -> list[dict]:
-    """Register each pair with ``method`` and ``options`` -> [{pair_id, score, success}] of the
-    returned poses (the score as ``res.confidence`` maps it; pairs with no such score are left out)."""
+    """Register each pair with ``method`` and ``options`` -> [{pair_id, score, verification,
+    success}] of the returned poses (the score as ``res.confidence`` maps it, and every term
+    ``res.info["verification"]`` holds; pairs with no such score are left out)."""
     import regtool
     from regtool.eval.bench import pose_errors
 
@@ -54,7 +62,7 @@ def examples(pairs, method: str, options: dict, verifier_path: Path, weights=Non
         if score is None or "failure" in res.info:
             continue
         errors = pose_errors(np.linalg.inv(res.transformation) @ np.asarray(pair.T_ref_m2c, float), pair, None, None)
-        out.append({"pair_id": pair.pair_id, "score": float(score),
+        out.append({"pair_id": pair.pair_id, "score": float(score), "verification": res.info["verification"],
                     "success": bool(errors["mssd"] is not None and errors["mssd"] < 0.1 * pair.diameter)})
     return out
 
@@ -71,6 +79,48 @@ def collect(folder: str, run: str, method: str, options: dict, cache: Path, veri
     return rows
 
 
+def row_terms(row: dict) -> dict:
+    """One example's verification terms -> {name: (1,)}, what a scorer reads."""
+    return {k: np.array([float(x)]) for k, x in row["verification"].items() if isinstance(x, (int, float))}
+
+
+def fit_consensus(a, data: dict):
+    """The consensus scorer refitted on what cvsi returns: logistic regression of success on the
+    returned picks of the --fit-consensus-on folders (both kinds of pick), for each feature set of
+    ``calibrate_auto.CONSENSUS_FEATURE_SETS`` and each L2 weight; the one of the highest AUROC on
+    the --data folders' picks, or None where the current scorer is at least as good there."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from calibrate_auto import CONSENSUS_FEATURE_SETS, fit_logistic
+
+    from regtool.eval.recalls import auroc
+    from regtool.verify.scoring import LinearScorer, feature_matrix
+
+    def rows_of(folders):
+        return [r for f in folders for run, options in runs_of("cvsi").items()
+                for r in collect(f, run, "cvsi", options, a.cache, a.verifier, a.weights)]
+
+    train, tune = rows_of(a.fit_consensus_on), rows_of(a.data)
+    ok_train = np.array([r["success"] for r in train], float)
+    ok_tune = np.array([r["success"] for r in tune], bool)
+    best_name, best_auroc, best = "current", auroc([r["score"] for r in tune], ok_tune), None
+    print(f"consensus current: AUROC of the {len(tune)} tuning picks {best_auroc:.3f}")
+    for name, features in CONSENSUS_FEATURE_SETS.items():
+        X = np.concatenate([feature_matrix(row_terms(r), features) for r in train])
+        mean, std = X.mean(axis=0), np.maximum(X.std(axis=0), 1e-6)
+        for l2 in (1.0, 10.0, 100.0):
+            w, b = fit_logistic((X - mean) / std, ok_train, l2)
+            scorer = LinearScorer(features, mean, std, w, b)
+            value = auroc([scorer.linear(row_terms(r))[0] for r in tune], ok_tune)
+            print(f"consensus {name}, l2 {l2:g}, fitted on {len(train)} returned picks: AUROC of the tuning picks {value:.3f}")
+            if value > best_auroc:
+                best_name, best_auroc, best = f"{name}, l2 {l2:g}", value, scorer
+    print(f"consensus scorer: {best_name}")
+    data["consensus_fitted_on"] = {"folders": list(a.fit_consensus_on), "chosen": best_name}
+    return best
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", nargs="+", required=True, help="tuning folders written by `regtool render`")
@@ -80,6 +130,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=DEFAULT_VERIFIER)
     ap.add_argument("--weights", default=None, help="cvsi checkpoint or shipped name (default: the default weights)")
     ap.add_argument("--collect-only", action="store_true")
+    ap.add_argument("--fit-consensus-on", nargs="+", default=None, metavar="TRAIN_FOLDER",
+                    help="first refit the consensus scorer on cvsi's returned picks of these TRAINING-object "
+                         "folders (feature set and L2 chosen by AUROC on the --data picks)")
     a = ap.parse_args(argv)
 
     from regtool.eval.recalls import auroc, reliability
@@ -88,6 +141,13 @@ def main(argv=None) -> int:
     data = json.loads(a.verifier.read_text())
     if "cvsi" in a.methods and "consensus" not in data:
         raise SystemExit(f"{a.verifier} has no consensus scorer to recalibrate")
+    consensus_fit = None
+    if a.fit_consensus_on:
+        consensus_fit = fit_consensus(a, data)
+        if consensus_fit is not None:
+            data["consensus"]["scorer"] = consensus_fit.to_dict()
+            a.verifier = a.cache / "verifier_with_consensus.json"
+            a.verifier.write_text(json.dumps(data, indent=1))
     maps = {}
     for method in a.methods:
         rows = []
@@ -98,6 +158,9 @@ def main(argv=None) -> int:
                 rows += got
         if a.collect_only:
             continue
+        if method == "cvsi" and consensus_fit is not None:     # the rows' scores are the old scorer's
+            for r in rows:
+                r["score"] = float(consensus_fit.linear(row_terms(r))[0])
         scores = np.array([r["score"] for r in rows])
         ok = np.array([r["success"] for r in rows], bool)
         maps[method] = fit_isotonic(scores, ok, centred=True)

@@ -302,16 +302,20 @@ def emulate(rec, method: str, verifier, rule, fallback_below: float = 0.5):
     """(candidate index, calibrated verifier probability) of ``method``'s returned pose, emulated
     from the candidates: cvsi's pick with its consensus probability (``Verifier.probability_in_set``);
     auto = cvsi learned-only, and when that pick's own probability is below ``fallback_below`` the
-    best by ``rule`` among it and the default pool's poses (vfm_fpfh, ppf)."""
-    probs = verifier.probability_of(rec["terms"])
+    best by ``rule`` among it and the default pool's poses (vfm_fpfh, ppf); a pool backend's pose
+    with that method's own calibration where the verifier has one."""
     if method in ("cvsi", "cvsi_learned", "auto"):
+        probs = verifier.probability_of(rec["terms"])
         pool = [] if method in ("cvsi_learned", "auto") else DEFAULT_POOL
         i, consensus = pick_consensus(rec, rule, pool)
         if method == "auto" and probs[i] < fallback_below:
             i, consensus = pick_consensus(rec, rule, DEFAULT_POOL)
         return i, verifier.probability_in_set({k: v[i:i + 1] for k, v in rec["terms"].items()}, consensus)
     i = method_pose_index(rec, method, rule)
-    return i, (None if i is None else float(probs[i]))
+    if i is None:
+        return None, None
+    return i, float(verifier.probability(verifier.confidence_scorer({k: v[i:i + 1] for k, v in rec["terms"].items()}),
+                                         method)[0])
 
 
 def main():

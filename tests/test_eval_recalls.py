@@ -69,3 +69,14 @@ def test_reliability_bins_and_expected_calibration_error():
     assert np.isnan(rel["success_rate"][5])
     assert rel["ece"] == pytest.approx((0.05 + 0.15 + 2 * 0.45) / 4)
     assert R.reliability([1.0], [True])["count"][9] == 1
+
+
+def test_the_ece_of_calibrated_confidences_is_zero_when_certain_and_the_binomial_spread_at_one_half():
+    from regtool.eval.recalls import calibrated_ece
+
+    certain = calibrated_ece(np.r_[np.zeros(50), np.ones(50)], draws=50)
+    assert certain["mean"] == 0.0 and certain["p95"] == 0.0
+    # all at 0.5, one bin: ECE = |k / N - 0.5|, k ~ Binomial(N, 0.5); E = sqrt(2 / pi) x 0.5 / sqrt(N)
+    half = calibrated_ece(np.full(100, 0.5), draws=4000, seed=1)
+    assert half["mean"] == pytest.approx(np.sqrt(2 / np.pi) * 0.5 / np.sqrt(100), rel=0.05)
+    assert half["p95"] > half["mean"]

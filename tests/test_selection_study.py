@@ -134,3 +134,54 @@ def test_the_confidence_flag_counts_precision_and_recall_by_hand():
     assert flag_precision_recall(records, 0.5) == (0.5, 0.5, 2)     # flags 0.9 (right) and 0.8 (wrong)
     precision, recall, n = flag_precision_recall(records, 0.95)
     assert np.isnan(precision) and recall == 0.0 and n == 0
+
+
+def test_recalibrate_refits_the_consensus_scorer_on_returned_picks_and_maps_each_method(tmp_path):
+    """Cached examples (no registration runs): on the training picks success follows q2r_normal
+    and the current consensus score is noise, so the refitted scorer must read q2r_normal, rank
+    the tuning picks better than the current score, and its map must be non-decreasing; ppf's
+    scores get their own map."""
+    import json
+
+    from regtool.eval.recalls import auroc
+    from regtool.verify import TERM_NAMES, Verifier
+
+    recal = _example("recalibrate")
+    rng = np.random.default_rng(0)
+    cache = tmp_path / "cache"
+    cache.mkdir()
+
+    def rows(n):
+        normal = rng.random(n)
+        ok = rng.random(n) < normal                     # P(right) = q2r_normal
+        noise = {t: rng.random(n) for t in TERM_NAMES}     # every other term: noise
+        return [{"pair_id": f"p{k}", "score": float(rng.normal()), "success": bool(s),
+                 "verification": {**{t: float(noise[t][k]) for t in TERM_NAMES}, "q2r_normal": float(v),
+                                  "confidence_score": float(rng.normal()), "mode_mass": 0.5, "margin": 1.0,
+                                  "sources": 0.5}}
+                for k, (v, s) in enumerate(zip(normal, ok))]
+
+    for folder, n in (("train", 300), ("tune", 200)):
+        for run in ("cvsi_pooled", "cvsi_learned"):
+            (cache / f"{folder}__{run}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows(n)))
+    ppf = [{"pair_id": f"p{k}", "score": float(k), "success": k >= 100} for k in range(200)]
+    (cache / "tune__ppf.jsonl").write_text("".join(json.dumps(r) + "\n" for r in ppf))
+    start = {"selection": {"kind": "hand"}, "confidence": {"kind": "hand"},
+             "consensus": {"scorer": {"kind": "linear", "features": ["mode_mass"], "mean": [0.0], "std": [1.0],
+                                      "weights": [1.0], "bias": 0.0},
+                           "calibration": {"x": [0.0, 1.0], "y": [0.0, 1.0]}}}
+    (tmp_path / "start.json").write_text(json.dumps(start))
+    out = tmp_path / "verifier.json"
+    assert recal.main(["--data", "tune", "--fit-consensus-on", "train", "--cache", str(cache), "--methods", "cvsi",
+                       "ppf", "--verifier", str(tmp_path / "start.json"), "--out", str(out)]) == 0
+    verifier = Verifier.load(out)
+    scorer = verifier.consensus_scorer
+    assert "q2r_normal" in scorer.features
+    assert scorer.weights[scorer.features.index("q2r_normal")] > 0
+    tune = [json.loads(line) for run in ("cvsi_pooled", "cvsi_learned")
+            for line in (cache / f"tune__{run}.jsonl").read_text().splitlines()]
+    new = [verifier.consensus_score(recal.row_terms(r), r["verification"]) for r in tune]
+    ok = [r["success"] for r in tune]
+    assert auroc(new, ok) > auroc([r["score"] for r in tune], ok) + 0.1
+    assert np.all(np.diff(verifier.consensus_calibration.y) >= 0)
+    assert verifier.probability([50.0], "ppf")[0] < 0.1 and verifier.probability([150.0], "ppf")[0] > 0.9

@@ -10,7 +10,7 @@ import regtool
 from regtool.geometry.se3 import make_transform
 from regtool.preprocess import PreparedView, prepare_pair
 from regtool.verify import IsotonicCalibration, PoseVerifier, Verifier, score_poses, verify_pose
-from regtool.verify.render_compare import ViewImages, depth_normals, direction_terms, invert_many
+from regtool.verify.render_compare import NORMAL_STRIDE_CELLS, ViewImages, depth_normals, direction_terms, invert_many
 from regtool.verify.scoring import HandScorer, LinearScorer, scorer_from_dict
 from tests._classical_shapes import K_TEST, asymmetric_mesh, object_pose, render_view, rotation_about
 
@@ -248,3 +248,14 @@ def test_the_verifier_of_a_pair_is_built_once_and_scores_as_a_fresh_one(scene):
     assert PoseVerifier.of_pair(qv2, rv2) is not kept
     assert PoseVerifier.of_pair(qv2, rv2).ref is not kept.ref
     assert PoseVerifier.of_pair(qv, rv2).ref is PoseVerifier.of_pair(qv2, rv2).ref   # images kept per view
+
+
+def test_a_view_s_normals_on_its_mask_are_those_of_the_whole_depth_image(scene):
+    """ViewImages computes normals only around the mask; on the mask they equal depth_normals of
+    the whole image at the same stride."""
+    qv, _ = prepare_pair(scene["q"], scene["r"])
+    images = ViewImages(qv)
+    stride = max(2, int(round(NORMAL_STRIDE_CELLS * images.cell)))
+    whole = depth_normals(images.depth, images.K, stride)
+    assert np.abs(images.normals[images.mask]).sum() > 0
+    np.testing.assert_array_equal(images.normals[images.mask], whole[images.mask])

@@ -133,6 +133,17 @@ def auroc(scores, labels) -> float:
     return float(u / (n_pos * n_neg))
 
 
+def calibrated_ece(confidences, n_bins: int = 10, draws: int = 2000, seed: int = 0) -> dict:
+    """The ECE that PERFECTLY calibrated confidences (N,) in [0, 1] would show on N pairs: each
+    draw labels every pose right with its own probability (Bernoulli(confidence)) and measures the
+    ECE of ``reliability``; over ``draws`` draws -> {"mean", "p95"}. An observed ECE near this is
+    what N pairs can resolve, not a calibration error."""
+    conf = np.clip(np.nan_to_num(np.asarray(confidences, dtype=np.float64), nan=0.0), 0.0, 1.0)
+    rng = np.random.default_rng(seed)
+    eces = np.array([reliability(conf, rng.random(conf.shape) < conf, n_bins)["ece"] for _ in range(draws)])
+    return {"mean": float(eces.mean()), "p95": float(np.percentile(eces, 95))}
+
+
 def reliability(confidences, successes, n_bins: int = 10) -> dict:
     """Reliability diagram data for (N,) confidences in [0, 1] vs (N,) boolean successes.
 

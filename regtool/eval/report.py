@@ -81,8 +81,9 @@ def confidence_stats(records: list[dict]) -> dict:
     conf = np.array([r.get("confidence") or 0.0 for r in records], dtype=float)
     ok = np.array([is_success(r) for r in records], dtype=bool)
     rel = recalls.reliability(conf, ok)
-    return {"auroc": recalls.auroc(conf, ok), "ece": rel["ece"], "n": len(records),
-            "n_success": int(ok.sum()),
+    floor = recalls.calibrated_ece(conf, draws=500) if len(records) else {"mean": float("nan"), "p95": float("nan")}
+    return {"auroc": recalls.auroc(conf, ok), "ece": rel["ece"], "ece_if_calibrated": floor["mean"],
+            "ece_if_calibrated_p95": floor["p95"], "n": len(records), "n_success": int(ok.sum()),
             "bins": {k: np.asarray(v).tolist() for k, v in rel.items() if k != "ece"}}
 
 
@@ -376,12 +377,17 @@ def write_report(out_dir: Path, records: list[dict], metas: list[dict]) -> Path:
         md.append(f"- {mach.get('cpu')}: {mach.get('usable_cores')} usable of {mach.get('logical_cores')} "
                   f"logical cores, torch threads {mach.get('torch_threads')}, GPU {mach.get('gpu')}, "
                   f"torch {mach.get('torch')}, open3d {mach.get('open3d')}, host {mach.get('hostname')}")
+    conf = {m: summary["accuracy"][m]["confidence"] for m in methods}
     md += ["", "## Confidence quality", "",
-           _md_table(["Method", "AUROC (success = MSSD < 0.1 d)", "ECE", "successes / pairs"],
-                     [[m, _num(summary["accuracy"][m]["confidence"]["auroc"], "{:.3f}"),
-                       _num(summary["accuracy"][m]["confidence"]["ece"], "{:.3f}"),
-                       f"{summary['accuracy'][m]['confidence']['n_success']} / {summary['accuracy'][m]['confidence']['n']}"]
-                      for m in methods]), "", "![reliability](reliability.png)", ""]
+           _md_table(["Method", "AUROC (success = MSSD < 0.1 d)", "ECE", "ECE if calibrated (mean, 95%)",
+                      "successes / pairs"],
+                     [[m, _num(conf[m]["auroc"], "{:.3f}"), _num(conf[m]["ece"], "{:.3f}"),
+                       f"{_num(conf[m].get('ece_if_calibrated'), '{:.3f}')}, {_num(conf[m].get('ece_if_calibrated_p95'), '{:.3f}')}",
+                       f"{conf[m]['n_success']} / {conf[m]['n']}"]
+                      for m in methods]), "",
+           "ECE: 10 equal-width bins. ECE if calibrated: the ECE these confidences would show on this many "
+           "pairs if each were exactly the probability of success (Bernoulli draws): a floor set by the "
+           "number of pairs.", "", "![reliability](reliability.png)", ""]
     md += ["## Accuracy per rotation bin", "", "![rotation bins](rotation_bins.png)", ""]
     los = sorted({b["lo_deg"] for m in methods for b in summary["accuracy"][m]["rotation_bins"]})
     if los:

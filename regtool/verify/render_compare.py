@@ -103,7 +103,7 @@ class ViewImages:
         self.cell = max(2, int(round(np.sqrt(area / SILHOUETTE_CELLS))))
         self.cells_w, self.cells_h = -(-self.W // self.cell), -(-self.H // self.cell)
         self.mask_cells = self._cells_of_mask(mask)
-        self.normals = depth_normals(depth, self.K, max(2, int(round(NORMAL_STRIDE_CELLS * self.cell))))
+        self.normals = self._normals_near_mask(max(2, int(round(NORMAL_STRIDE_CELLS * self.cell))))
         idx = even_indices(len(view.points), max_points)
         self.points = np.asarray(view.points, dtype=np.float64)[idx]
         pixels = np.rint(np.asarray(view.pixels, dtype=np.float64)[idx]).astype(np.int64)
@@ -115,6 +115,21 @@ class ViewImages:
             self.colour_mean = on_mask.mean(axis=0)
             self.colour_std = np.maximum(on_mask.std(axis=0), COLOUR_STD_FLOOR)
             self.point_colour = (np.asarray(view.colors, dtype=np.float32)[idx] - self.colour_mean) / self.colour_std
+
+    def _normals_near_mask(self, stride: int) -> np.ndarray:
+        """(H, W, 3) ``depth_normals`` inside the dilated mask's bounding box (0 elsewhere): only
+        points on the mask are consistent, so only there are normals compared."""
+        out = np.zeros((self.H, self.W, 3), np.float32)
+        rows, cols = np.nonzero(self.mask.any(axis=1))[0], np.nonzero(self.mask.any(axis=0))[0]
+        if len(rows) == 0:
+            return out
+        v0, v1 = max(rows[0] - stride, 0), min(rows[-1] + stride + 1, self.H)
+        u0, u1 = max(cols[0] - stride, 0), min(cols[-1] + stride + 1, self.W)
+        K = self.K.copy()
+        K[0, 2] -= u0
+        K[1, 2] -= v0
+        out[v0:v1, u0:u1] = depth_normals(self.depth[v0:v1, u0:u1], K, stride)
+        return out
 
     def colour_at(self, vi: np.ndarray, ui: np.ndarray) -> np.ndarray:
         """Normalised RGB (..., 3) float32 observed at pixels (vi, ui) (row, column arrays)."""
