@@ -14,7 +14,8 @@ cvsi's selection and auto's fallback): writes regtool/weights/verifier.json.
    poses, not the many easy wrong hypotheses), both L2-regularised.
 2. Choice, on the TUNING pairs of validation objects (``--tune``): the selection scorer (hand-set
    or listwise) of the higher mean AR of the pick, learned-only and pooled, over the tuning
-   protocols; the confidence scorer (hand-set, logistic) of the higher AUROC of the returned
+   protocols (``--keep-selection V.json``: V's selection scorer, where a refitted one did not
+   hold up on fresh pairs); the confidence scorer (hand-set, logistic) of the higher AUROC of the returned
    poses (below).
 3. Calibration: the isotonic map of the chosen confidence score to success, fitted on the tuning
    pairs' returned poses of cvsi (pooled and learned-only, as the chosen selection scorer picks
@@ -22,10 +23,11 @@ cvsi's selection and auto's fallback): writes regtool/weights/verifier.json.
    reported validation pairs are never used here.
 4. Consensus (the confidence of a pose picked among candidates, ``regtool.verify.consensus``):
    logistic regression of success on the pick's confidence score, mode mass, margin and source
-   agreement (and, as the other feature set tried, every verifier term of the pick), over cvsi's
-   picks (pooled and learned-only) of the training-object pairs, at each ``--consensus-l2``; the
-   one of the highest AUROC on the tuning pairs' cvsi picks is kept where it beats the pick's own
-   confidence score, with its own centred isotonic calibration on those picks
+   agreement (``--consensus-features pick``: and every verifier term of the pick; ``both``: each
+   tried), over cvsi's picks (pooled and learned-only) of the training-object pairs, at each
+   ``--consensus-l2``; the one of the highest AUROC on the tuning pairs' cvsi picks is kept where
+   it beats the pick's own confidence score, with its own centred isotonic calibration on those
+   picks
    (examples/recalibrate.py refits that one, and each method's own map, on what the methods
    return now).
 """
@@ -47,8 +49,7 @@ from regtool.verify.scoring import CONSENSUS_FEATURES, HandScorer, LinearScorer,
 FEATURES = list(TERM_NAMES) + [f"{d}_consistent_colour" for d in DIRECTIONS]
 # what the consensus scorer may read of a pick: its confidence score and how its rivals agree, or
 # those and every verifier term of the pick
-CONSENSUS_FEATURE_SETS = {"consensus terms": list(CONSENSUS_FEATURES),
-                          "consensus and pick terms": list(CONSENSUS_FEATURES) + FEATURES}
+CONSENSUS_FEATURE_SETS = {"consensus": list(CONSENSUS_FEATURES), "pick": list(CONSENSUS_FEATURES) + FEATURES}
 CALIBRATION_METHODS = ("cvsi", "cvsi_learned", "vfm_fpfh", "ppf", "fpfh_ransac", "fpfh_fgr")
 
 
@@ -182,14 +183,21 @@ def main():
     ap.add_argument("--l2", type=float, default=1.0, help="L2 weight of both learned scorers")
     ap.add_argument("--temperature", type=float, default=0.05, help="of the listwise AR targets")
     ap.add_argument("--hard-k", type=int, default=8, help="best candidates per pair the confidence scorer learns on")
-    ap.add_argument("--consensus-l2", type=float, nargs="+", default=[1.0, 10.0, 100.0],
-                    help="L2 weights tried for the consensus scorer (chosen on the tuning picks)")
+    ap.add_argument("--consensus-features", choices=[*CONSENSUS_FEATURE_SETS, "both"], default="consensus",
+                    help="what the consensus scorer reads: the pick's confidence score and consensus terms, those "
+                         "and every verifier term of the pick, or both tried (chosen on the tuning picks)")
+    ap.add_argument("--consensus-l2", type=float, nargs="+", default=None,
+                    help="L2 weights tried for the consensus scorer, chosen on the tuning picks (default: --l2)")
     ap.add_argument("--out", default="regtool/weights/verifier.json")
+    ap.add_argument("--keep-selection", default=None, metavar="VERIFIER.json",
+                    help="take the selection scorer from this verifier instead of choosing one (the rest is fitted with it)")
     args = ap.parse_args()
     cache = Path(args.cache)
     train = [r for name in args.train for r in load_cache(cache / f"{name}.jsonl")]
     tune = [r for name in args.tune for r in load_cache(cache / f"{name}.jsonl")]
     selections = {"hand": HandScorer(), "listwise": selection_scorer(train, args.l2, args.temperature)}
+    if args.keep_selection:
+        selections = {"kept": Verifier.load(args.keep_selection).scorer}
     summary = {"selection": {}, "confidence": {}}
     for name, scorer in selections.items():
         sel = selection_ar(tune, scorer)
@@ -210,8 +218,9 @@ def main():
     own_scores, ok_tune = cvsi_picks(tune, selection, conf, ["confidence_score"])
     summary["consensus"] = {"own confidence": {"auroc_cvsi_picks": auroc(own_scores[:, 0], ok_tune)}}
     fitted = {}
-    for features_name, features in CONSENSUS_FEATURE_SETS.items():
-        for l2 in args.consensus_l2:
+    feature_sets = {n: f for n, f in CONSENSUS_FEATURE_SETS.items() if args.consensus_features in ("both", n)}
+    for features_name, features in feature_sets.items():
+        for l2 in args.consensus_l2 or [args.l2]:
             scorer = consensus_scorer(train, selection, conf, l2, features)
             X_tune, _ = cvsi_picks(tune, selection, conf, features)
             score = scorer.linear({f: X_tune[:, k] for k, f in enumerate(features)})

@@ -1,16 +1,22 @@
 #!/usr/bin/env bash
-# Fit the pose verifier of a cvsi checkpoint, as regtool/weights/verifier.json was fitted.
+# Fit a pose verifier for a cvsi checkpoint: scorers over every verifier term, per-method maps.
 #
 #   examples/fit_verifier.sh WEIGHTS.pt OUT_DIR       # writes OUT_DIR/verifier.json
+#   KEEP_SELECTION=V.json examples/fit_verifier.sh ...  # V's selection scorer, the rest refitted
 #
+# The shipped regtool/weights/verifier.json (and verifier_full.json) come from regtool 0.2.0's
+# recipe (git checkout v0.2.0; examples/evaluate_weights.sh, then recalibrate_consensus.py).
+# This recipe's verifier for the default weights, with KEEP_SELECTION=that verifier.json, was
+# measured against it on fresh pairs and real queries and not shipped (docs/choosing_defaults.md).
 # 1. Renders (once) pairs of TRAINING objects (view pairs, challenging, mild, real-like: the
 #    scorers learn on their candidates) and TUNING pairs of validation objects (view pairs,
 #    challenging, real-like: choices and calibration only), with seeds used for nothing else.
 # 2. Collects every candidate of cvsi with that checkpoint, pool always on
 #    (examples/selection_study.py --collect-only).
 # 3. Fits the selection, confidence and consensus scorers and the shared calibration
-#    (examples/calibrate_auto.py), then each method's map and the consensus map on what the
-#    methods return on the tuning pairs (examples/recalibrate.py).
+#    (examples/calibrate_auto.py); then refits the consensus scorer on cvsi's returned picks of
+#    the training pairs, and each method's map and the consensus map on what the methods return
+#    on the tuning pairs (examples/recalibrate.py).
 # Every step resumes. About 40 min on a 2-core CPU.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -30,7 +36,10 @@ render tune_ch 60 challenging val 20 400
 render tune_rl 60 real-like val 20 500
 python examples/selection_study.py --collect-only --weights "$W" --cache "$OUT/candidates" \
   --data "$DATA"/{train_vp,train_ch,train_mild,train_rl,tune_vp,tune_ch,tune_rl}
+KEEP=(); [ -n "${KEEP_SELECTION:-}" ] && KEEP=(--keep-selection "$KEEP_SELECTION")
 python examples/calibrate_auto.py --cache "$OUT/candidates" --train train_vp train_ch train_mild train_rl \
-  --tune tune_vp tune_ch tune_rl --out "$OUT/verifier_scorers.json"
+  --tune tune_vp tune_ch tune_rl --consensus-features both --consensus-l2 1 10 100 "${KEEP[@]}" \
+  --out "$OUT/verifier_scorers.json"
 python examples/recalibrate.py --data "$DATA"/{tune_vp,tune_ch,tune_rl} --cache "$OUT/recalibration" \
+  --fit-consensus-on "$DATA"/{train_vp,train_ch,train_mild,train_rl} \
   --weights "$W" --verifier "$OUT/verifier_scorers.json" --out "$OUT/verifier.json"

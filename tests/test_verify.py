@@ -259,3 +259,24 @@ def test_a_view_s_normals_on_its_mask_are_those_of_the_whole_depth_image(scene):
     whole = depth_normals(images.depth, images.K, stride)
     assert np.abs(images.normals[images.mask]).sum() > 0
     np.testing.assert_array_equal(images.normals[images.mask], whole[images.mask])
+
+
+def test_the_extended_terms_are_computed_only_for_a_verifier_that_reads_them(scene):
+    """PoseVerifier(extended=False) gives every other term unchanged; a verifier reads the extended
+    terms only where one of its scorers names one."""
+    from regtool.verify.render_compare import EXTENDED_TERM_NAMES, TERM_NAMES
+
+    qv, rv = prepare_pair(scene["q"], scene["r"])
+    Ts = np.stack([scene["T_gt"], scene["T_gt"] @ rotation_about(qv.centre, rotation_matrix([0, 1, 0], 20.0))])
+    full = PoseVerifier(qv, rv).terms(Ts)
+    base = PoseVerifier(qv, rv, extended=False).terms(Ts)
+    assert set(full) == set(TERM_NAMES) and set(base) == set(TERM_NAMES) - set(EXTENDED_TERM_NAMES)
+    for name in base:
+        np.testing.assert_array_equal(base[name], full[name])
+    assert full["q2r_normal"][0] > full["q2r_normal"][1]         # the turned pose tilts the normals
+    reads_normals = Verifier(LinearScorer(["q2r_normal"], [0.0], [1.0], [1.0], 0.0))
+    assert reads_normals.extended_terms and not HAND.extended_terms
+    _, terms = score_poses(qv, rv, Ts, reads_normals)
+    assert "q2r_normal" in terms
+    _, terms = score_poses(qv, rv, Ts, HAND)
+    assert "q2r_normal" not in terms

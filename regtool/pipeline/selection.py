@@ -88,8 +88,8 @@ class SelectionStage:
     # ----------------------------------------------------------------- scores
     def terms(self, Ts: np.ndarray) -> dict:
         """Ts (K, 4, 4) T_ref_from_query -> the verifier's terms {name: (K,)}."""
-        return PoseVerifier.of_pair(self.query_view, self.ref_view, tau_rel=self.tau_rel).terms(
-            np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4))
+        return PoseVerifier.of_pair(self.query_view, self.ref_view, tau_rel=self.tau_rel,
+                                    extended=self.verifier.extended_terms).terms(np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4))
 
     def score(self, Ts: np.ndarray) -> dict:
         """Ts (K, 4, 4) T_ref_from_query -> {name: (K,)}: verifier (the selection score),

@@ -4,7 +4,8 @@
     scores, terms = score_poses(query_view, ref_view, poses)   # poses (K, 4, 4) T_ref_from_query
 
 - ``render_compare``: the render-and-compare terms (depth consistency both ways, free-space
-  violations, silhouette, colour) of many poses at once (``PoseVerifier``);
+  violations, silhouette, colour; and, for a verifier that reads them, surface-normal agreement,
+  depth residual, the share of the mask explained) of many poses at once (``PoseVerifier``);
 - ``scoring``: the hand-set and the learned combination, the calibrated confidence
   (``Verifier``, ``score_poses``, ``verify_pose``) and the keep-if-better rule of refinements
   (``keep_if_better``, ``refine_checked``);

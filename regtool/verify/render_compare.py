@@ -45,6 +45,8 @@ Everything is vectorised over the K candidates; no ground truth anywhere.
 """
 from __future__ import annotations
 
+from functools import cached_property
+
 import numpy as np
 
 from regtool.errors import InputError
@@ -63,10 +65,11 @@ NORMAL_STRIDE_CELLS = 0.5  # normals from depth differences this many silhouette
 NORMAL_MAX_JUMP_REL = 0.1  # a depth step over this x the depth between the differenced pixels: no normal
 
 CLASSES = ("consistent", "outside_mask", "occluded", "violation", "unknown", "out_of_image")
-DIRECTION_TERMS = CLASSES + ("tight", "loose", "silhouette", "sil_precision", "colour", "normal", "residual",
-                             "explained")
+EXTENDED_TERMS = ("normal", "residual", "explained")    # computed only for a verifier that reads them
+DIRECTION_TERMS = CLASSES + ("tight", "loose", "silhouette", "sil_precision", "colour") + EXTENDED_TERMS
 DIRECTIONS = ("q2r", "r2q")
 TERM_NAMES = tuple(f"{d}_{t}" for d in DIRECTIONS for t in DIRECTION_TERMS) + ("fitness", "coverage")
+EXTENDED_TERM_NAMES = tuple(f"{d}_{t}" for d in DIRECTIONS for t in EXTENDED_TERMS)
 
 
 class ViewImages:
@@ -75,10 +78,10 @@ class ViewImages:
     depth (H, W) metres (0 missing); depth_lo / depth_hi (H, W): min / max valid depth in the
     window (inf / 0 where none); mask (H, W) bool dilated by MASK_TOLERANCE_PX; mask_cells (h, w)
     bool coarse silhouette, cell (px); rgb (H, W, 3) uint8 (None without RGB) with the mask's
-    per-channel colour_mean / colour_std (``colour_at`` gives normalised colours); normals (H, W, 3)
-    unit surface normals facing the camera (0 where none, ``depth_normals``); points (M, 3)
-    sampled camera-frame points (m) with their normalised colours point_colour (M, 3) or None and
-    their normals point_normal (M, 3) (0 where none).
+    per-channel colour_mean / colour_std (``colour_at`` gives normalised colours); points (M, 3)
+    sampled camera-frame points (m) with their normalised colours point_colour (M, 3) or None.
+    Computed on first use: normals (H, W, 3) unit surface normals facing the camera (0 where none,
+    ``depth_normals``) and the points' normals point_normal (M, 3) (0 where none).
     """
 
     def __init__(self, view, max_points: int = MAX_POINTS, name: str = "view"):
@@ -103,11 +106,9 @@ class ViewImages:
         self.cell = max(2, int(round(np.sqrt(area / SILHOUETTE_CELLS))))
         self.cells_w, self.cells_h = -(-self.W // self.cell), -(-self.H // self.cell)
         self.mask_cells = self._cells_of_mask(mask)
-        self.normals = self._normals_near_mask(max(2, int(round(NORMAL_STRIDE_CELLS * self.cell))))
         idx = even_indices(len(view.points), max_points)
         self.points = np.asarray(view.points, dtype=np.float64)[idx]
-        pixels = np.rint(np.asarray(view.pixels, dtype=np.float64)[idx]).astype(np.int64)
-        self.point_normal = self.normals[np.clip(pixels[:, 1], 0, self.H - 1), np.clip(pixels[:, 0], 0, self.W - 1)]
+        self.point_pixels = np.rint(np.asarray(view.pixels, dtype=np.float64)[idx]).astype(np.int64)   # (M, 2) u, v
         self.rgb, self.point_colour = None, None
         if view.rgb is not None and view.colors is not None:
             self.rgb = np.asarray(view.rgb)
@@ -116,9 +117,18 @@ class ViewImages:
             self.colour_std = np.maximum(on_mask.std(axis=0), COLOUR_STD_FLOOR)
             self.point_colour = (np.asarray(view.colors, dtype=np.float32)[idx] - self.colour_mean) / self.colour_std
 
-    def _normals_near_mask(self, stride: int) -> np.ndarray:
+    @cached_property
+    def point_normal(self) -> np.ndarray:
+        """(M, 3) the normals at the sampled points' pixels."""
+        u = np.clip(self.point_pixels[:, 0], 0, self.W - 1)
+        v = np.clip(self.point_pixels[:, 1], 0, self.H - 1)
+        return self.normals[v, u]
+
+    @cached_property
+    def normals(self) -> np.ndarray:
         """(H, W, 3) ``depth_normals`` inside the dilated mask's bounding box (0 elsewhere): only
         points on the mask are consistent, so only there are normals compared."""
+        stride = max(2, int(round(NORMAL_STRIDE_CELLS * self.cell)))
         out = np.zeros((self.H, self.W, 3), np.float32)
         rows, cols = np.nonzero(self.mask.any(axis=1))[0], np.nonzero(self.mask.any(axis=0))[0]
         if len(rows) == 0:
@@ -172,13 +182,15 @@ def depth_normals(depth: np.ndarray, K: np.ndarray, stride: int) -> np.ndarray:
     return out
 
 
-def direction_terms(src: ViewImages, dst: ViewImages, Ts_dst_from_src: np.ndarray, tau: float) -> dict:
+def direction_terms(src: ViewImages, dst: ViewImages, Ts_dst_from_src: np.ndarray, tau: float,
+                    extended: bool = True) -> dict:
     """src's sampled points moved by each of Ts (K, 4, 4) into dst's camera and compared with
-    dst's observation -> {term: (K,) float64} for the terms of DIRECTION_TERMS (module docstring)."""
+    dst's observation -> {term: (K,) float64} for the terms of DIRECTION_TERMS (module docstring);
+    without EXTENDED_TERMS unless ``extended``."""
     Ts = np.asarray(Ts_dst_from_src, dtype=np.float64)
     n_cand, n_pts = len(Ts), len(src.points)
     if n_pts == 0:
-        return {t: np.zeros(n_cand) for t in DIRECTION_TERMS}
+        return {t: np.zeros(n_cand) for t in DIRECTION_TERMS if extended or t not in EXTENDED_TERMS}
     X = src.points[None] @ np.transpose(Ts[:, :3, :3], (0, 2, 1)) + Ts[:, None, :3, 3]   # (K, N, 3)
     z = X[..., 2]
     in_front = z > 1e-6
@@ -205,6 +217,15 @@ def direction_terms(src: ViewImages, dst: ViewImages, Ts_dst_from_src: np.ndarra
              "tight": fraction(tight), "loose": fraction(loose)}
     terms.update(_silhouette_terms(dst, ui, vi, agrees | violation))
     terms["colour"] = _colour_terms(src, dst, ui, vi, consistent)
+    if extended:
+        terms.update(_extended_terms(src, dst, Ts, ui, vi, z, centre, consistent, tau))
+    return terms
+
+
+def _extended_terms(src: ViewImages, dst: ViewImages, Ts, ui, vi, z, centre, consistent, tau: float) -> dict:
+    """(K, N) pixels, depths, observed centre depths and consistent flags -> {normal, residual,
+    explained} (K,) (module docstring)."""
+    terms = {}
     normals = np.einsum("kij,nj->kni", Ts[:, :3, :3], src.point_normal)        # (K, N, 3)
     cosine = (normals * dst.normals[vi, ui]).sum(axis=2)
     with_normal = consistent & (np.abs(cosine) > 0)
@@ -256,10 +277,14 @@ class PoseVerifier:
     verifier = PoseVerifier(query_view, ref_view)       # PreparedViews with depth, K, mask
     terms = verifier.terms(Ts)                          # Ts (K, 4, 4) T_ref_from_query
                                                         # -> {name: (K,)} for TERM_NAMES
-    Views without images (point-cloud input) get only fitness and coverage (``geometric_only``).
+    Views without images (point-cloud input) get only fitness and coverage (``geometric_only``);
+    ``extended=False`` leaves out EXTENDED_TERM_NAMES (what a verifier that does not read them
+    need not pay for).
     """
 
-    def __init__(self, query_view, ref_view, tau_rel: float = TAU_REL, max_points: int = MAX_POINTS):
+    def __init__(self, query_view, ref_view, tau_rel: float = TAU_REL, max_points: int = MAX_POINTS,
+                 extended: bool = True):
+        self.extended = bool(extended)
         if not 0 < tau_rel < 1:
             raise InputError(f"tau_rel: expected a fraction in (0, 1), got {tau_rel}")
         self.tau = float(tau_rel * ref_view.extent)
@@ -272,15 +297,17 @@ class PoseVerifier:
             self.ref = view_cached(ref_view, ("verifier_images", max_points), lambda: ViewImages(ref_view, max_points, "ref"))
 
     @classmethod
-    def of_pair(cls, query_view, ref_view, tau_rel: float = TAU_REL, max_points: int = MAX_POINTS) -> "PoseVerifier":
+    def of_pair(cls, query_view, ref_view, tau_rel: float = TAU_REL, max_points: int = MAX_POINTS,
+                extended: bool = True) -> "PoseVerifier":
         """The verifier of this pair of PreparedViews, built once and kept on the query view: a later
         call with the same two view objects and settings (cvsi's selection, then ``register``'s
         verification of the returned pose) reuses it. Each view's images are kept on the view
         itself, so a ``regtool.Reference``'s view builds its own once for every query."""
-        key = ("verifier_pair", id(ref_view), float(tau_rel), int(max_points))
-        kept_ref, verifier = view_cached(query_view, key, lambda: (ref_view, cls(query_view, ref_view, tau_rel, max_points)))
+        key = ("verifier_pair", id(ref_view), float(tau_rel), int(max_points), bool(extended))
+        kept_ref, verifier = view_cached(query_view, key,
+                                         lambda: (ref_view, cls(query_view, ref_view, tau_rel, max_points, extended)))
         if kept_ref is not ref_view:     # an id reused by a newer object: build, uncached
-            return cls(query_view, ref_view, tau_rel, max_points)
+            return cls(query_view, ref_view, tau_rel, max_points, extended)
         return verifier
 
     def terms(self, Ts: np.ndarray) -> dict:
@@ -295,9 +322,9 @@ class PoseVerifier:
             return out
         Ts_inv = invert_many(Ts)
         for name, src, dst, T in (("q2r", self.query, self.ref, Ts), ("r2q", self.ref, self.query, Ts_inv)):
-            for term, value in direction_terms(src, dst, T, self.tau).items():
+            for term, value in direction_terms(src, dst, T, self.tau, self.extended).items():
                 out[f"{name}_{term}"] = value
-        return {k: out[k] for k in TERM_NAMES}
+        return {k: out[k] for k in TERM_NAMES if k in out}
 
 
 def invert_many(Ts: np.ndarray) -> np.ndarray:

@@ -40,7 +40,7 @@ import numpy as np
 from regtool.errors import InputError
 from regtool.verify.calibration import IsotonicCalibration
 from regtool.verify.consensus import CONSENSUS_TERMS
-from regtool.verify.render_compare import DIRECTIONS, TAU_REL, TERM_NAMES, PoseVerifier
+from regtool.verify.render_compare import DIRECTIONS, EXTENDED_TERM_NAMES, TAU_REL, TERM_NAMES, PoseVerifier
 
 DEFAULT_VERIFIER = Path(__file__).resolve().parents[1] / "weights" / "verifier.json"
 HAND_DIRECTION_WEIGHTS = {"consistent": 1.0, "tight": 0.5, "violation": -2.0, "outside_mask": -0.5,
@@ -152,6 +152,13 @@ class Verifier:
             return _default_verifier()
         return _load(str(Path(path).expanduser()))
 
+    @property
+    def extended_terms(self) -> bool:
+        """Whether a scorer of this verifier reads one of the EXTENDED_TERM_NAMES (else they need not
+        be computed)."""
+        scorers = (self.scorer, self.confidence_scorer, self.consensus_scorer)
+        return any(set(getattr(s, "features", ())) & set(EXTENDED_TERM_NAMES) for s in scorers)
+
     def probability_of(self, terms: dict) -> np.ndarray:
         """terms {name: (K,)} -> (K,) calibrated P(MSSD < 0.1 d) of each pose."""
         return self.probability(self.confidence_scorer(terms))
@@ -239,7 +246,8 @@ def score_poses(query_view, ref_view, poses, verifier: Verifier | None = None,
     tau_rel: the depth tolerance (and fitness / coverage distance), x the reference extent.
     """
     verifier = verifier or Verifier.load()
-    terms = PoseVerifier.of_pair(query_view, ref_view, tau_rel=tau_rel).terms(np.asarray(poses, float).reshape(-1, 4, 4))
+    terms = PoseVerifier.of_pair(query_view, ref_view, tau_rel=tau_rel, extended=verifier.extended_terms).terms(
+        np.asarray(poses, float).reshape(-1, 4, 4))
     return verifier.scorer(terms), terms
 
 
