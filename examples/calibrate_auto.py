@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from selection_study import DEFAULT_POOL, load_cache, method_pose_index, pick, pick_consensus  # noqa: E402
+from selection_study import DEFAULT_POOL, load_cache, method_pose_index, pick, pick_consensus, terms_of  # noqa: E402
 
 from regtool.verify import Verifier, fit_isotonic  # noqa: E402
 from regtool.verify.render_compare import DIRECTIONS, TERM_NAMES  # noqa: E402
@@ -158,7 +158,7 @@ def cvsi_picks(recs, selection, confidence, features=CONSENSUS_FEATURES):
         conf = confidence(r["terms"])
         for pool in ([], DEFAULT_POOL):
             i, consensus = pick_consensus(r, rule, pool)
-            row = {k: v[i:i + 1] for k, v in r["terms"].items()}
+            row = terms_of(r, i)
             row.update(confidence_score=conf[i:i + 1], **{k: np.array([consensus[k]]) for k in CONSENSUS_TERMS})
             X.append(feature_matrix(row, features)[0])
             ok.append(bool(r["success"][i]))

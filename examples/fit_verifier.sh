@@ -17,7 +17,7 @@
 #    (examples/calibrate_auto.py); then refits the consensus scorer on cvsi's returned picks of
 #    the training pairs, and each method's map and the consensus map on what the methods return
 #    on the tuning pairs (examples/recalibrate.py).
-# Every step resumes. About 40 min on a 2-core CPU.
+# Every step resumes. About an hour on a 2-core CPU.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 W="$1"; OUT="$2"

@@ -310,12 +310,16 @@ def emulate(rec, method: str, verifier, rule, fallback_below: float = 0.5):
         i, consensus = pick_consensus(rec, rule, pool)
         if method == "auto" and probs[i] < fallback_below:
             i, consensus = pick_consensus(rec, rule, DEFAULT_POOL)
-        return i, verifier.probability_in_set({k: v[i:i + 1] for k, v in rec["terms"].items()}, consensus)
+        return i, verifier.probability_in_set(terms_of(rec, i), consensus)
     i = method_pose_index(rec, method, rule)
     if i is None:
         return None, None
-    return i, float(verifier.probability(verifier.confidence_scorer({k: v[i:i + 1] for k, v in rec["terms"].items()}),
-                                         method)[0])
+    return i, float(verifier.probability(verifier.confidence_scorer(terms_of(rec, i)), method)[0])
+
+
+def terms_of(rec, i: int) -> dict:
+    """The verifier terms {name: (1,)} of candidate i of a record."""
+    return {k: v[i:i + 1] for k, v in rec["terms"].items()}
 
 
 def main():
