@@ -22,9 +22,9 @@ P(MSSD < 0.1 d), fitted on TUNING pairs of validation objects (a mix of protocol
 never on reported pairs. Optionally a CONSENSUS scorer for a pose picked among candidates
 (cvsi's selection): a linear function of the pose's confidence score and how much its rivals
 agree with it (``regtool.verify.consensus``), with its own isotonic calibration. Optionally one
-isotonic map per returned METHOD (``method_calibration``): a method's poses are right at its own
-rate for the same score (a classical backend's near misses look like a learned pick's), so each
-method named there gets its own map of the confidence score; other methods use the shared one.
+isotonic map per returned METHOD (``method_calibration``, fitted by ``examples/recalibrate.py``):
+methods whose poses are right at different rates for the same score get their own map of the
+confidence score; other methods use the shared one.
 ``regtool/weights/verifier.json`` = {"selection": {...}, "confidence": {...}, "calibration": {x, y,
 n_pairs}, "method_calibration": {method: {x, y, n_pairs}}, "consensus": {"scorer": {...},
 "calibration": {...}}, ...}; each scorer is {"kind": "hand"} or a linear one.
