@@ -72,6 +72,14 @@ def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1.0, iterations: int 
     return w[:-1], float(w[-1])
 
 
+def logistic_scorer(X: np.ndarray, y: np.ndarray, features, l2: float) -> LinearScorer:
+    """X (N, F) raw features named ``features``, y (N,) successes -> the LinearScorer of the
+    L2-regularised logistic regression on the standardised features (its logit is the score)."""
+    mean, std = X.mean(axis=0), np.maximum(X.std(axis=0), 1e-6)
+    w, b = fit_logistic((X - mean) / std, np.asarray(y, float), l2)
+    return LinearScorer(features, mean, std, w, b)
+
+
 def standardise(train):
     X = np.concatenate([feature_matrix(r["terms"], FEATURES) for r in train])
     return X.mean(axis=0), np.maximum(X.std(axis=0), 1e-6)
@@ -86,11 +94,7 @@ def confidence_scorer(train, l2: float, selection, hard_k: int) -> LinearScorer:
         idx = sorted(best | {i for i, n in enumerate(r["names"]) if not n.startswith("learned_")})
         X.append(feature_matrix(r["terms"], FEATURES)[idx])
         y.append(r["success"][idx])
-    X, y = np.concatenate(X), np.concatenate(y).astype(float)
-    mean, std = X.mean(axis=0), np.maximum(X.std(axis=0), 1e-6)
-    X = (X - mean) / std
-    w, b = fit_logistic(X, y, l2)
-    return LinearScorer(FEATURES, mean, std, w, b)
+    return logistic_scorer(np.concatenate(X), np.concatenate(y), FEATURES, l2)
 
 
 def selection_scorer(train, l2: float, temperature: float) -> LinearScorer:
@@ -165,14 +169,6 @@ def cvsi_picks(recs, selection, confidence, features=CONSENSUS_FEATURES):
     return np.array(X, float), np.array(ok)
 
 
-def consensus_scorer(train, selection, confidence, l2: float, features=CONSENSUS_FEATURES) -> LinearScorer:
-    """Logistic regression of success of cvsi's training-object picks on ``features``."""
-    X, ok = cvsi_picks(train, selection, confidence, features)
-    mean, std = X.mean(axis=0), np.maximum(X.std(axis=0), 1e-6)
-    w, b = fit_logistic((X - mean) / std, ok.astype(float), l2)
-    return LinearScorer(features, mean, std, w, b)
-
-
 def main():
     from regtool.eval.recalls import auroc
 
@@ -195,9 +191,10 @@ def main():
     cache = Path(args.cache)
     train = [r for name in args.train for r in load_cache(cache / f"{name}.jsonl")]
     tune = [r for name in args.tune for r in load_cache(cache / f"{name}.jsonl")]
-    selections = {"hand": HandScorer(), "listwise": selection_scorer(train, args.l2, args.temperature)}
     if args.keep_selection:
         selections = {"kept": Verifier.load(args.keep_selection).scorer}
+    else:
+        selections = {"hand": HandScorer(), "listwise": selection_scorer(train, args.l2, args.temperature)}
     summary = {"selection": {}, "confidence": {}}
     for name, scorer in selections.items():
         sel = selection_ar(tune, scorer)
@@ -220,9 +217,10 @@ def main():
     fitted = {}
     feature_sets = {n: f for n, f in CONSENSUS_FEATURE_SETS.items() if args.consensus_features in ("both", n)}
     for features_name, features in feature_sets.items():
+        X_train, ok_train = cvsi_picks(train, selection, conf, features)
+        X_tune, _ = cvsi_picks(tune, selection, conf, features)
         for l2 in args.consensus_l2 or [args.l2]:
-            scorer = consensus_scorer(train, selection, conf, l2, features)
-            X_tune, _ = cvsi_picks(tune, selection, conf, features)
+            scorer = logistic_scorer(X_train, ok_train, features, l2)
             score = scorer.linear({f: X_tune[:, k] for k, f in enumerate(features)})
             name = f"{features_name}, l2 {l2:g}"
             fitted[name] = (scorer, score)

@@ -92,26 +92,24 @@ def fit_consensus(a, data: dict):
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from calibrate_auto import CONSENSUS_FEATURE_SETS, fit_logistic
+    from calibrate_auto import CONSENSUS_FEATURE_SETS, logistic_scorer
 
     from regtool.eval.recalls import auroc
-    from regtool.verify.scoring import LinearScorer, feature_matrix
+    from regtool.verify.scoring import feature_matrix
 
     def rows_of(folders):
         return [r for f in folders for run, options in runs_of("cvsi").items()
                 for r in collect(f, run, "cvsi", options, a.cache, a.verifier, a.weights)]
 
     train, tune = rows_of(a.fit_consensus_on), rows_of(a.data)
-    ok_train = np.array([r["success"] for r in train], float)
+    ok_train = np.array([r["success"] for r in train])
     ok_tune = np.array([r["success"] for r in tune], bool)
     best_name, best_auroc, best = "current", auroc([r["score"] for r in tune], ok_tune), None
     print(f"consensus current: AUROC of the {len(tune)} tuning picks {best_auroc:.3f}")
     for name, features in CONSENSUS_FEATURE_SETS.items():
         X = np.concatenate([feature_matrix(row_terms(r), features) for r in train])
-        mean, std = X.mean(axis=0), np.maximum(X.std(axis=0), 1e-6)
         for l2 in (1.0, 10.0, 100.0):
-            w, b = fit_logistic((X - mean) / std, ok_train, l2)
-            scorer = LinearScorer(features, mean, std, w, b)
+            scorer = logistic_scorer(X, ok_train, features, l2)
             value = auroc([scorer.linear(row_terms(r))[0] for r in tune], ok_tune)
             print(f"consensus {name}, l2 {l2:g}, fitted on {len(train)} returned picks: AUROC of the tuning picks {value:.3f}")
             if value > best_auroc:

@@ -239,12 +239,17 @@ def _extended_terms(src: ViewImages, dst: ViewImages, Ts, ui, vi, z, centre, con
     return terms
 
 
+def _cells_hit(dst: ViewImages, ui: np.ndarray, vi: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """ui, vi (K, N) pixels, points (K, N) bool -> (K, h * w) bool: the coarse cells of dst that
+    hold at least one of each candidate's selected points."""
+    n_cand, n_cells = len(ui), dst.cells_h * dst.cells_w
+    cell = (vi // dst.cell) * dst.cells_w + ui // dst.cell + np.arange(n_cand)[:, None] * n_cells
+    return np.bincount(cell[points], minlength=n_cand * n_cells).reshape(n_cand, n_cells) > 0
+
+
 def _silhouette_terms(dst: ViewImages, ui: np.ndarray, vi: np.ndarray, visible: np.ndarray) -> dict:
     """ui, vi (K, N) pixels, visible (K, N) bool -> {"silhouette": IoU, "sil_precision"} (K,)."""
-    n_cand = len(ui)
-    n_cells = dst.cells_h * dst.cells_w
-    cell = (vi // dst.cell) * dst.cells_w + ui // dst.cell + np.arange(n_cand)[:, None] * n_cells
-    hit = np.bincount(cell[visible], minlength=n_cand * n_cells).reshape(n_cand, n_cells) > 0
+    hit = _cells_hit(dst, ui, vi, visible)
     mask = dst.mask_cells.reshape(-1)
     both = (hit & mask).sum(axis=1)
     union = (hit | mask).sum(axis=1)
@@ -254,11 +259,8 @@ def _silhouette_terms(dst: ViewImages, ui: np.ndarray, vi: np.ndarray, visible: 
 
 def _explained_cells(dst: ViewImages, ui: np.ndarray, vi: np.ndarray, consistent: np.ndarray) -> np.ndarray:
     """(K,) fraction of dst's mask cells that hold at least one of the (K, N) consistent points."""
-    n_cand, n_cells = len(ui), dst.cells_h * dst.cells_w
-    cell = (vi // dst.cell) * dst.cells_w + ui // dst.cell + np.arange(n_cand)[:, None] * n_cells
-    hit = np.bincount(cell[consistent], minlength=n_cand * n_cells).reshape(n_cand, n_cells) > 0
     mask = dst.mask_cells.reshape(-1)
-    return (hit & mask).sum(axis=1) / max(int(mask.sum()), 1)
+    return (_cells_hit(dst, ui, vi, consistent) & mask).sum(axis=1) / max(int(mask.sum()), 1)
 
 
 def _colour_terms(src: ViewImages, dst: ViewImages, ui, vi, consistent: np.ndarray) -> np.ndarray:
