@@ -350,10 +350,10 @@ def main():
     hand = Verifier(HandScorer(), None)
     recs = [r for data in args.data for r in load_cache(Path(args.cache) / f"{Path(data).name}.jsonl")[:args.pairs]]
     current = verifier_rule(Verifier.load(args.baseline_verifier)) if args.baseline_verifier else legacy_total
-    rules = {"current (cvsi)": current, "fitness + coverage": legacy_total, "crude check": crude_check,
-             "hand verifier": verifier_rule(hand), "verifier": verifier_rule(verifier)}
-    if not args.baseline_verifier:
-        del rules["fitness + coverage"]
+    rules = {"current (cvsi)": current}
+    if args.baseline_verifier:
+        rules["fitness + coverage"] = legacy_total
+    rules.update({"crude check": crude_check, "hand verifier": verifier_rule(hand), "verifier": verifier_rule(verifier)})
     print(f"verifier: {args.verifier or 'shipped'} ({verifier.scorer.kind}); {len(recs)} pairs\n")
     for pool in ([], DEFAULT_POOL):
         print(selection_table(recs, rules, pool), end="\n\n")
