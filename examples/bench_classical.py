@@ -7,7 +7,7 @@ Pairs: the real YCB-V frame's objects (query = the object's back-projected point
 the same points moved by a known random motion plus 1 mm noise) and a synthetic non-symmetric
 shape. Timings are medians over ``--repeats`` interleaved runs (the machine may be shared).
 
-    python examples/bench_classical.py [--real /work/shared/real/ycbv_000001] [--repeats 5]
+    python examples/bench_classical.py [--real data_samples/real/ycbv_000001] [--repeats 5]
 """
 from __future__ import annotations
 
@@ -108,7 +108,8 @@ def median_time(fn, repeats: int) -> tuple[float, object]:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--real", type=Path, default=Path("/work/shared/real/ycbv_000001"))
+    parser.add_argument("--real", type=Path, default=Path(__file__).resolve().parents[1] / "data_samples" / "real" / "ycbv_000001",
+                        help="a real frame folder (default: the repository's YCB-Video frame)")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)

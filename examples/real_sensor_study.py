@@ -1,7 +1,7 @@
 """What real depth does to an object, measured against its ground-truth render, next to what the
 simulated sensor (``SensorConfig``) does to the same render.
 
-    python examples/real_sensor_study.py --frames ../shared/real/ycbv_000629,../shared/real/ycbv_000001 \
+    python examples/real_sensor_study.py --frames data_samples/real/ycbv_000629,data_samples/real/ycbv_000001 \
         --out reports/sensor_study [--config real_like] [--sim-seeds 8] [--figure docs/figures/sensor_residuals.png]
 
 For every object of a real frame with a mesh, the frame's meshes are rendered at their

@@ -83,7 +83,7 @@ def main(argv=None) -> int:
                         help="rendered view pairs (default: regtool render --split val --objects 20 --pairs 40 "
                              "--protocol view-pairs --seed 100)")
     parser.add_argument("--challenging", default="reports/readme_pairs/ch", help="rendered challenging pairs (seed 200)")
-    parser.add_argument("--real", default="../shared/real/ycbv_000629,../shared/real/ycbv_000001")
+    parser.add_argument("--real", default="data_samples/real/ycbv_000629,data_samples/real/ycbv_000001")
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--pairs", type=int, default=None, help="the first N pairs of each set (default: all)")
     args = parser.parse_args(argv)

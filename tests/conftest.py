@@ -1,27 +1,17 @@
 import json
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-REAL_DIR = Path(__file__).resolve().parent / "data" / "real" / "ycbv_000001"
-
-
-def _find_real_dir() -> Path | None:
-    for cand in (REAL_DIR, Path(__file__).resolve().parents[2] / "shared" / "real" / "ycbv_000001"):
-        if (cand / "scene.json").exists():
-            return cand
-    return None
+from tests._real_data import real_data
 
 
 @pytest.fixture(scope="session")
 def real_frame():
     """The real YCB-V frame: dict with rgb (RGB uint8), depth (uint16), label, K, depth_scale,
     objects (name, label_id, T_model_to_camera), model_points {name: (M, 3) metres}."""
-    d = _find_real_dir()
-    if d is None:
-        pytest.fail("the real test frame tests/data/real/ycbv_000001 is missing")
+    d = real_data("ycbv_000001")
     scene = json.loads((d / "scene.json").read_text())
     rgb = cv2.cvtColor(cv2.imread(str(d / "rgb.png"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     depth = cv2.imread(str(d / "depth.png"), cv2.IMREAD_UNCHANGED)

@@ -5,15 +5,14 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from regtool.data.pairs import load_pairs
-from regtool.data.real import occlude_half_plane, zbuffer_view
+from regtool.data.real import occlude_half_plane, real_frame_pairs, zbuffer_view
 from regtool.geometry.se3 import transform_points
 from regtool.preprocess import backproject
 
 
 @pytest.fixture(scope="module")
 def real_pairs(real_frame):
-    return load_pairs(str(real_frame["dir"]), n_pairs=3, seed=0)
+    return real_frame_pairs(real_frame["dir"], n_pairs=3, seed=0)
 
 
 def test_real_pairs_take_each_object_in_turn_with_the_frames_pose(real_pairs, real_frame):

@@ -2,7 +2,7 @@
 from the object's mesh at a known relative rotation. The ground truth is checked against the
 data itself: the mesh rendered at the query pose covers the real mask and meets the real depth;
 rendered at the reference pose it meets the reference's (noisy) depth."""
-from pathlib import Path
+import shutil
 
 import numpy as np
 import pytest
@@ -13,15 +13,12 @@ from regtool.data.real_query import ANGLE_RANGE_DEG, REAL_QUERY_PROTOCOL, real_q
 from regtool.data.render import render_depth
 from regtool.geometry.se3 import rotation_angle_deg
 
-SHARED_REAL = Path(__file__).resolve().parents[2] / "shared" / "real"
+from tests._real_data import real_data
 
 
 @pytest.fixture(scope="module")
 def frame_dir():
-    folder = SHARED_REAL / "ycbv_000629"
-    if not (folder / "scene.json").is_file():
-        pytest.fail(f"the real frame {folder} is missing (the project's shared/real data)")
-    return folder
+    return real_data("ycbv_000629")
 
 
 @pytest.fixture(scope="module")
@@ -67,16 +64,16 @@ def test_the_reference_is_rendered_at_its_pose_and_the_relative_rotation_is_as_d
         assert rotation_angle_deg(pair.T_ref_from_query) == pytest.approx(pair.rotation_deg, abs=1e-6)
 
 
-def test_load_pairs_builds_real_queries_where_the_frame_has_meshes(frame_dir):
-    from tests.conftest import REAL_DIR
-
+def test_load_pairs_builds_real_queries_where_the_frame_has_meshes(frame_dir, tmp_path):
     assert load_pairs(str(frame_dir), n_pairs=1)[0].protocol == REAL_QUERY_PROTOCOL
-    assert load_pairs(str(REAL_DIR), n_pairs=1)[0].protocol == "real-frame"   # no mesh there
+    no_mesh = tmp_path / "ycbv_000001"
+    shutil.copytree(real_data("ycbv_000001"), no_mesh, ignore=shutil.ignore_patterns("*.ply"))
+    assert load_pairs(str(no_mesh), n_pairs=1)[0].protocol == "real-frame"   # the same frame, no mesh
 
 
 def test_bench_data_takes_several_sources_separated_by_commas(frame_dir):
     from regtool.eval.bench import _load_pairs
 
-    pairs = _load_pairs(f"{frame_dir},{SHARED_REAL / 'ycbv_000001'}", 2, seed=0)
+    pairs = _load_pairs(f"{frame_dir},{real_data('ycbv_000001')}", 2, seed=0)
     assert [p.meta["frame"] for p in pairs] == ["ycbv_000629"] * 2 + ["ycbv_000001"] * 2
     assert len({p.pair_id for p in pairs}) == 4

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "real_sensor_study.py"
-FRAME = Path(__file__).resolve().parents[2] / "shared" / "real" / "ycbv_000001"
 
 
 @pytest.fixture(scope="module")
@@ -44,11 +43,10 @@ def test_a_shifted_depth_with_a_missing_rim_is_measured_as_such(study):
 
 
 def test_the_study_runs_on_a_real_frame_and_the_simulated_depth_differs_from_the_real(study):
-    if not (FRAME / "scene.json").is_file():
-        pytest.fail(f"the real frame {FRAME} is missing (the project's shared/real data)")
+    from tests._real_data import real_data
     from regtool.data.sensor import SensorConfig
 
-    rows = study.study([str(FRAME)], SensorConfig.real_like(), sim_seeds=2)
+    rows = study.study([str(real_data('ycbv_000001'))], SensorConfig.real_like(), sim_seeds=2)
     assert [r["object"] for r in rows] == ["009_gelatin_box"]
     real, sim = rows[0]["real"], rows[0]["simulated"]
     assert 0 <= real["missing_interior"] < 0.1 and 0.5 < real["sigma_mm"] < 5.0   # mm-level, as the README says

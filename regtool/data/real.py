@@ -12,7 +12,7 @@ Ground truth (metres, model -> camera): T_query_m2c = the frame's pose; T_ref_m2
 T_motion @ T_query_m2c, so T_ref_from_query = T_motion. Model points come from
 ``models/NAME.xyz``; no symmetries are assumed (stricter) and there is no mesh (AR without VSD).
 
-Folder layout (``/work/shared/real/ycbv_000001`` is one): rgb.png (BGR as OpenCV writes it),
+Folder layout (``data_samples/real/ycbv_000001`` of the repository is one): rgb.png (BGR as OpenCV writes it),
 depth.png (uint16), label.png (uint8 label ids), scene.json (K, depth_scale metres per unit,
 objects: name, label_id, T_model_to_camera), models/NAME.xyz.
 """

@@ -12,7 +12,7 @@ Ground truth (metres, model -> camera): T_query_m2c is the frame's pose of the o
 the pose the reference was rendered at, so T_ref_from_query = T_ref_m2c @ inv(T_query_m2c). Pair k
 of an object is a pure function of (seed, the object's name, k).
 
-Folder layout (``scene.json`` beside ``rgb.png`` and ``depth.png``; see ../shared/real/README.md):
+Folder layout (``scene.json`` beside ``rgb.png`` and ``depth.png``; see data_samples/real/README.md in the repository):
 per object ``name``, ``T_model_to_camera`` (4, 4) metres, and either ``mask`` (a 0/255 PNG path
 relative to the folder) or ``label_id`` (a value of ``label.png``); the mesh is ``mesh`` (a path) or
 ``models/NAME.ply`` when that file exists; model points ``model_points`` or ``models/NAME.xyz``.

@@ -3,7 +3,7 @@
     regtool bench --data DIR_or_protocol --methods cvsi,fpfh_ransac,ppf_icp [--refine icp]
                   [--pairs N] [--seed S] [--shard K/N] --out REPORT_DIR
     regtool bench --merge --out REPORT_DIR            # report from the shards in REPORT_DIR
-    regtool bench --data ../shared/real/ycbv_000629 --seeds 0,1,2 --out REPORT_DIR   # real queries, 3 method seeds
+    regtool bench --data data_samples/real/ycbv_000629 --seeds 0,1,2 --out REPORT_DIR   # real queries, 3 method seeds
     torchrun --nproc_per_node 4 -m regtool bench ...  # each rank one shard, rank 0 merges
 
 A Slurm array runs ``--shard $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT`` per task, then one
