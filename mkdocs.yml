@@ -5,17 +5,19 @@ site_dir: site
 theme:
   name: mkdocs
 nav:
-  - Getting started: index.md
-  - Your own camera data: camera_data.md
-  - Methods and their options: methods.md
-  - Real queries: real_queries.md
-  - Benchmarks and BOP datasets: benchmarks.md
-  - Training: training.md
-  - The registration pipeline: pipeline.md
-  - The verifier and res.confidence: verifier.md
-  - How the defaults were chosen: choosing_defaults.md
-  - Adding a backend: adding_a_backend.md
-  - API reference: reference.md
+  - User guide:
+    - Getting started: index.md
+    - Your own camera data: camera_data.md
+    - Methods and their options: methods.md
+    - The verifier and res.confidence: verifier.md
+    - Real queries: real_queries.md
+    - Benchmarks and BOP datasets: benchmarks.md
+    - Training: training.md
+    - The registration pipeline: pipeline.md
+    - Adding a backend: adding_a_backend.md
+    - API reference: reference.md
+  - Design notes:
+    - How the defaults were chosen: design/choosing_defaults.md
 plugins:
   - search
   - mkdocstrings:

@@ -7,7 +7,7 @@
 # The shipped regtool/weights/verifier.json (and verifier_full.json) come from regtool 0.2.0's
 # scripts (examples/evaluate_weights.sh, then recalibrate_consensus.py, in the git history).
 # This recipe's verifier for the default weights, with KEEP_SELECTION=that verifier.json, was
-# measured against it on fresh pairs and real queries and not shipped (docs/choosing_defaults.md).
+# measured against it on fresh pairs and real queries and not shipped (docs/design/choosing_defaults.md).
 # 1. Renders (once) pairs of TRAINING objects (view pairs, challenging, mild, real-like: the
 #    scorers learn on their candidates) and TUNING pairs of validation objects (view pairs,
 #    challenging, real-like: choices and calibration only), with seeds used for nothing else.
