@@ -66,15 +66,18 @@ class Observation:
     """One RGB-D view with an object mask.
 
     rgb: (H, W, 3) uint8 RGB or None (geometry-only methods); depth: (H, W) uint16 or float in raw
-    sensor units (0, NaN and inf mean missing); K: (3, 3) pinhole intrinsics in pixels;
-    mask: (H, W) bool or 0/255 (None: every pixel with depth); depth_scale: metres per depth unit.
+    sensor units (0, NaN and inf mean missing); K: (3, 3) pinhole intrinsics in pixels,
+    (fx, fy, cx, cy), or the path of a BOP/SAM-6D camera.json (``read_camera_json``; stored as
+    the (3, 3) matrix); mask: (H, W) bool or 0/255 (None: every pixel with depth); depth_scale:
+    metres per depth unit (None: the camera.json's ``depth_scale`` when K is one that has it,
+    else 0.001).
     """
 
     rgb: np.ndarray | None = None
     depth: np.ndarray | None = None
     K: np.ndarray | None = None
     mask: np.ndarray | None = None
-    depth_scale: float = 0.001
+    depth_scale: float | None = None
     meta: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -90,7 +93,13 @@ class Observation:
         self.depth = depth
         if self.K is None:
             raise InputError("K: required, (3, 3) intrinsics")
+        if isinstance(self.K, (str, os.PathLike)):
+            self.K, json_scale = read_camera_json(self.K)
+            if self.depth_scale is None:
+                self.depth_scale = json_scale
         self.K = _as_K(self.K)
+        if self.depth_scale is None:
+            self.depth_scale = 0.001
         try:
             scale = float(self.depth_scale)
         except (TypeError, ValueError) as exc:
@@ -270,22 +279,32 @@ def read_camera_json(path, image_id: int | None = None) -> tuple[np.ndarray, flo
         raise InputError(f"K: camera file {path} does not exist") from exc
     except json.JSONDecodeError as exc:
         raise InputError(f"K: {path} is not valid JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise InputError(f"K: {path} holds a JSON {type(data).__name__}, not a camera object with 'cam_K'")
     if "cam_K" not in data and "fx" not in data:
         keys = sorted(data.keys(), key=str)
         if image_id is None:
             if len(keys) != 1:
-                raise InputError(f"K: {path} holds several images; pass image_id (one of {keys[:5]}...)")
-            image_id = int(keys[0])
+                raise InputError(f"K: {path} holds several images; pass image_id to Observation.from_files "
+                                 f"(one of {keys[:5]}...)")
+            image_id = keys[0]
         if str(image_id) not in data:
             raise InputError(f"K: {path} has no entry for image_id {image_id}")
         data = data[str(image_id)]
+    if not isinstance(data, dict):
+        raise InputError(f"K: {path}'s entry for image_id {image_id} is not a camera object")
     if "cam_K" in data:
-        K = np.asarray(data["cam_K"], dtype=np.float64).reshape(3, 3)
+        try:
+            K = np.asarray(data["cam_K"], dtype=np.float64).reshape(3, 3)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"K: {path}'s cam_K is not 9 numbers ({exc})") from exc
     elif all(k in data for k in ("fx", "fy", "cx", "cy")):
         K = np.array([[data["fx"], 0, data["cx"]], [0, data["fy"], data["cy"]], [0, 0, 1.0]])
     else:
         raise InputError(f"K: {path} has neither 'cam_K' nor fx/fy/cx/cy")
     scale_mm = data.get("depth_scale")
+    if scale_mm is not None and (isinstance(scale_mm, bool) or not isinstance(scale_mm, (int, float))):
+        raise InputError(f"K: {path}'s depth_scale must be a number (mm per unit), got {scale_mm!r}")
     return K, (None if scale_mm is None else float(scale_mm) * 1e-3)
 
 

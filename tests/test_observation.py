@@ -109,6 +109,41 @@ def test_from_files_reads_png_npy_and_camera_json(tmp_path):
     assert b.depth_scale == 1.0 and np.allclose(b.K, K)
 
 
+def test_a_camera_json_path_is_a_K_for_the_constructor_too_with_its_depth_scale(tmp_path):
+    depth_m, mask, K = make_box_depth()
+    depth_01mm = np.round(depth_m * 10000).astype(np.uint16)
+    (tmp_path / "camera.json").write_text(json.dumps({"cam_K": K.ravel().tolist(), "depth_scale": 0.1}))
+    a = regtool.Observation(depth=depth_01mm, K=tmp_path / "camera.json", mask=mask)
+    assert a.K.shape == (3, 3) and np.array_equal(a.K, K)
+    assert a.depth_scale == pytest.approx(1e-4)   # the file's 0.1 mm per unit, in metres per unit
+    assert np.allclose(a.depth_m[mask], depth_m[mask], atol=1e-4)
+    b = regtool.Observation(depth=depth_01mm, K=str(tmp_path / "camera.json"), mask=mask, depth_scale=1e-4)
+    assert b.depth_scale == 1e-4 and np.array_equal(b.K, K)          # a given depth_scale wins
+    (tmp_path / "no_scale.json").write_text(json.dumps({"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}))
+    c = regtool.Observation(depth=np.round(depth_m * 1000).astype(np.uint16), K=tmp_path / "no_scale.json", mask=mask)
+    assert c.depth_scale == 0.001 and np.allclose(c.K, K)           # no scale in the file: the default
+
+
+@pytest.mark.parametrize("content,message", [
+    (None, "does not exist"),
+    ("{not json", "not valid JSON"),
+    ("[1, 2, 3]", "holds a JSON list"),
+    ('{"cam_K": [1, 2, 3]}', "cam_K is not 9 numbers"),
+    ('{"width": 640}', "is not a camera object"),
+    ('{"1": {"fx": 500}}', "has neither 'cam_K' nor fx/fy/cx/cy"),
+    ('{"1": {"cam_K": [500, 0, 320, 0, 500, 240, 0, 0, 1]}, "2": {}}', "holds several images"),
+    ('{"cam_K": [500, 0, 320, 0, 500, 240, 0, 0, 1], "depth_scale": "mm"}', "depth_scale must be a number"),
+    ('{"cam_K": [500, 0, 320, 0, -500, 240, 0, 0, 1]}', "focal lengths must be positive"),
+])
+def test_a_bad_camera_json_as_K_is_an_input_error_naming_K(tmp_path, content, message):
+    depth_m, mask, _ = make_box_depth()
+    path = tmp_path / "camera.json"
+    if content is not None:
+        path.write_text(content)
+    with pytest.raises(InputError, match=f"^K: .*{message}"):
+        regtool.Observation(depth=depth_m, K=path, mask=mask, depth_scale=1.0)
+
+
 def test_from_files_missing_file_names_it(tmp_path):
     with pytest.raises(InputError, match="does not exist"):
         regtool.Observation.from_files(depth=tmp_path / "nope.png", K=np.eye(3))
