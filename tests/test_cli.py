@@ -47,6 +47,85 @@ def test_register_command_reports_bad_input_with_exit_code_2(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
+def _register_args(folder, extra=()):
+    args = ["register", "--out", str(folder / "res.json"), *extra]
+    for side, name in (("query", "q"), ("ref", "r")):
+        args += [f"--{side}-rgb", str(folder / f"{name}_rgb.png"), f"--{side}-depth", str(folder / f"{name}_depth.png"),
+                 f"--{side}-mask", str(folder / f"{name}_mask.png"), f"--{side}-K", str(folder / f"{name}_camera.json")]
+    return args
+
+
+@pytest.fixture()
+def captured_register(monkeypatch, sample_pair):
+    """regtool.register replaced by a recorder of its arguments that returns one real (fast) result."""
+    import regtool
+
+    result = regtool.register(sample_pair.query, sample_pair.ref, method="fpfh_fgr")
+    calls = []
+
+    def fake(query, ref, **kwargs):
+        calls.append({"query": query, "ref": ref, **kwargs})
+        return result
+
+    monkeypatch.setattr(regtool, "register", fake)
+    return calls
+
+
+def test_register_command_passes_backend_options_weights_and_device_to_the_method(tmp_path, sample_pair,
+                                                                                  captured_register):
+    _write_view(tmp_path, "q", sample_pair.query)
+    _write_view(tmp_path, "r", sample_pair.ref)
+    extra = ["--method", "cvsi", "--options", '{"cvsi": {"pool": null, "stop_above": 0.5}}',
+             "--weights", "full", "--device", "cpu", "--seed", "3"]
+    assert main(_register_args(tmp_path, extra)) == 0
+    (call,) = captured_register
+    assert call["method"] == "cvsi" and call["seed"] == 3
+    assert {k: call[k] for k in ("pool", "stop_above", "weights", "device")} == \
+        {"pool": None, "stop_above": 0.5, "weights": "full", "device": "cpu"}
+
+
+def test_register_command_with_several_methods_gives_each_its_own_options(tmp_path, sample_pair, captured_register):
+    _write_view(tmp_path, "q", sample_pair.query)
+    _write_view(tmp_path, "r", sample_pair.ref)
+    extra = ["--method", "ppf_icp,vfm_fpfh", "--options", '{"ppf_icp": {"voxel_rel": 0.06}}', "--device", "cpu"]
+    assert main(_register_args(tmp_path, extra)) == 0
+    (call,) = captured_register
+    assert call["method"] == ["ppf_icp", "vfm_fpfh"]
+    assert call["ppf_icp"] == {"voxel_rel": 0.06} and call["vfm_fpfh"] == {"device": "cpu"}   # ppf_icp has no device
+
+
+def test_register_command_takes_a_depth_scale_per_view(tmp_path, sample_pair, captured_register):
+    """The reference's depth written in 0.1 mm units, the query's in mm, neither camera.json with a
+    depth_scale: --depth-scale sets the query's, --ref-depth-scale overrides it for the reference."""
+    _write_view(tmp_path, "q", sample_pair.query)
+    _write_view(tmp_path, "r", sample_pair.ref)
+    ref = sample_pair.ref
+    cv2.imwrite(str(tmp_path / "r_depth.png"), np.round(ref.depth_m * 10000).astype(np.uint16))
+    for name, obs in (("q", sample_pair.query), ("r", ref)):
+        (tmp_path / f"{name}_camera.json").write_text(json.dumps({"cam_K": obs.K.ravel().tolist()}))
+    extra = ["--method", "fpfh_fgr", "--depth-scale", "0.001", "--ref-depth-scale", "0.0001"]
+    assert main(_register_args(tmp_path, extra)) == 0
+    (call,) = captured_register
+    assert call["query"].depth_scale == 0.001 and call["ref"].depth_scale == 0.0001
+    for obs, truth in ((call["query"], sample_pair.query), (call["ref"], ref)):
+        inside = truth.valid_depth() & obs.valid_depth()
+        assert np.abs(obs.depth_m[inside] - truth.depth_m[inside]).max() < 1e-3   # metres, both views
+
+
+@pytest.mark.parametrize("extra,message", [
+    (["--method", "fpfh_fgr", "--options", "{not json"], "--options: not valid JSON"),
+    (["--method", "fpfh_fgr", "--options", '{"ppf": {"voxel_rel": 0.04}}'], "which --method does not run"),
+    (["--method", "fpfh_fgr", "--options", '{"fpfh_fgr": 3}'], '--options: expected {"method"'),
+    (["--method", "fpfh_fgr", "--weights", "b0"], "unknown option(s) ['weights']"),
+    (["--method", "fpfh_fgr,ppf", "--weights", "b0"], "--weights: none of the methods"),
+])
+def test_register_command_rejects_bad_options_with_exit_code_2(tmp_path, sample_pair, capsys, extra, message):
+    _write_view(tmp_path, "q", sample_pair.query)
+    _write_view(tmp_path, "r", sample_pair.ref)
+    assert main(_register_args(tmp_path, extra)) == 2
+    assert message in capsys.readouterr().err
+
+
 def test_methods_command_lists_the_contract_methods():
     out = subprocess.run([sys.executable, "-m", "regtool", "methods"], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0
