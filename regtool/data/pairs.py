@@ -187,7 +187,8 @@ def generate_pairs(protocol: str, n_pairs: int, seed: int = 0, split: str = "val
 def load_pairs(source: str | os.PathLike, n_pairs: int | None = None, seed: int = 0) -> list[Pair]:
     """Pairs from a directory written by ``regtool render`` (BOP scenes + pairs.json), from a real
     frame folder with a ``scene.json`` (with meshes: ``regtool.data.real_query``, 12 pairs per
-    object; without: ``regtool.data.real``, default 12 pairs), or rendered on
+    object; without: ``regtool.data.real``, default 12 pairs), from a real-reference pair list
+    (``regtool.data.real_pairs``: a pairs.json naming real frame folders), or rendered on
     the fly from the VALIDATION objects for a protocol name (default 20 pairs)."""
     if isinstance(source, str) and source in PROTOCOLS:
         return generate_pairs(source, 20 if n_pairs is None else int(n_pairs), seed=seed)
@@ -203,6 +204,10 @@ def load_pairs(source: str | os.PathLike, n_pairs: int | None = None, seed: int 
         from regtool.data.real import real_frame_pairs    # without: the real view against itself
 
         return real_frame_pairs(path, n_pairs=12 if n_pairs is None else int(n_pairs), seed=seed)
+    from regtool.data.real_pairs import is_real_pair_list, real_reference_pairs
+
+    if is_real_pair_list(path):      # real query against real reference, views named by frame folder
+        return real_reference_pairs(path, n_pairs=n_pairs)
     if not (path / "pairs.json").exists():
         raise InputError(f"source: {path} has no pairs.json; render one with `regtool render --out {path}` "
                          "or, for a real BOP dataset, build a pair list with regtool.data.bop.bop_protocol_pairs "

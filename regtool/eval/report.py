@@ -22,6 +22,10 @@ from regtool.eval import recalls
 from regtool.eval.records import CANDIDATE_DIR, gallery_candidates, is_success
 
 ROTATION_BIN_DEG = 10.0
+# The viewpoint-gap bins of the real-reference protocols (deg, [lo, hi); the last one includes 180)
+GAP_BINS_DEG = ((0.0, 60.0), (60.0, 90.0), (90.0, 120.0), (120.0, 180.0))
+WRONG_LOW_CONFIDENCE = 0.3     # a wrong pose below this is "flagged"
+RIGHT_LOW_CONFIDENCE = 0.1     # a right pose below this is "distrusted"
 PER_PAIR_FIELDS = ("pair_index", "pair_id", "method", "group", "obj_id", "rotation_deg", "diameter",
                    "image_width", "symmetric", "status", "error", "failure", "confidence", "fitness", "inlier_rmse",
                    "errors", "seconds", "timings", "T_est", "T_gt")
@@ -118,6 +122,27 @@ def rotation_bins(records: list[dict], bin_deg: float = ROTATION_BIN_DEG) -> lis
     return bins
 
 
+def gap_bins(records: list[dict], bins=GAP_BINS_DEG) -> list[dict]:
+    """Per viewpoint-gap bin of ``rotation_deg``: n, AR, the success rate (MSSD < 0.1 d), the mean
+    confidence, its AUROC, the share of wrong poses below WRONG_LOW_CONFIDENCE and the number of
+    right poses below RIGHT_LOW_CONFIDENCE. Bins without records are left out."""
+    out = []
+    for i, (lo, hi) in enumerate(bins):
+        last = i == len(bins) - 1
+        sel = [r for r in records if r.get("rotation_deg") is not None
+               and lo <= r["rotation_deg"] and (r["rotation_deg"] < hi or (last and r["rotation_deg"] <= hi))]
+        if not sel:
+            continue
+        conf = np.array([r.get("confidence") or 0.0 for r in sel], dtype=float)
+        ok = np.array([is_success(r) for r in sel], dtype=bool)
+        out.append({"lo_deg": lo, "hi_deg": hi, "n": len(sel), "AR": accuracy_stats(sel)["AR"],
+                    "success": float(ok.mean()), "mean_confidence": float(conf.mean()),
+                    "auroc": recalls.auroc(conf, ok), "n_wrong": int((~ok).sum()),
+                    "wrong_below": float(np.mean(conf[~ok] < WRONG_LOW_CONFIDENCE)) if (~ok).any() else float("nan"),
+                    "n_right_below": int((conf[ok] < RIGHT_LOW_CONFIDENCE).sum())})
+    return out
+
+
 def summarize(records: list[dict], methods: list[str]) -> dict:
     """{"accuracy": per method {"groups": {group: stats}, "all": stats, "rotation_bins", "confidence"},
     "timing": per method timing stats, "groups": [...]}"""
@@ -127,7 +152,7 @@ def summarize(records: list[dict], methods: list[str]) -> dict:
         mine = [r for r in records if r["method"] == m]
         accuracy[m] = {"groups": {g: accuracy_stats([r for r in mine if r["group"] == g]) for g in groups},
                        "all": accuracy_stats(mine), "rotation_bins": rotation_bins(mine),
-                       "confidence": confidence_stats(mine)}
+                       "gap_bins": gap_bins(mine), "confidence": confidence_stats(mine)}
         group_ars = [accuracy[m]["groups"][g].get("AR") for g in groups]
         accuracy[m]["mean_AR_over_groups"] = float(np.mean(group_ars)) if groups else None
         timing[m] = timing_stats(mine)
@@ -396,6 +421,15 @@ def write_report(out_dir: Path, records: list[dict], metas: list[dict]) -> Path:
             by_lo = {b["lo_deg"]: b for b in summary["accuracy"][m]["rotation_bins"]}
             bin_rows.append([m] + [_pct(by_lo[lo]["AR"]) if lo in by_lo else "" for lo in los])
         md += [_md_table(["Method"] + [f"{lo:.0f}-{lo + ROTATION_BIN_DEG:.0f} deg" for lo in los], bin_rows), ""]
+    gap_rows = [[m, f"{b['lo_deg']:.0f}-{b['hi_deg']:.0f}", b["n"], _pct(b["AR"]), _pct(b["success"]),
+                 _num(b["mean_confidence"]), _num(b["auroc"]), f"{_pct(b['wrong_below'])} of {b['n_wrong']}",
+                 b["n_right_below"]]
+                for m in methods for b in summary["accuracy"][m]["gap_bins"]]
+    if gap_rows:
+        md += ["## Accuracy and confidence per viewpoint gap", "",
+               _md_table(["Method", "gap (deg)", "pairs", "AR (%)", "right (%)", "mean confidence", "AUROC",
+                          f"wrong below {WRONG_LOW_CONFIDENCE} (%)", f"right below {RIGHT_LOW_CONFIDENCE}"], gap_rows),
+               "", "Right: MSSD < 0.1 d. AUROC is n/a where a bin has only right or only wrong poses.", ""]
     md += ["## Failure gallery", ""]
     for m in methods:
         md.append(f"- {m}: ![{m}](gallery/{m}.png)" if galleries[m] else f"- {m}: no failures with a pose to draw")

@@ -1,0 +1,89 @@
+"""Real-reference pairs: a REAL query view against a REAL reference view of the same object, two
+captures (two scenes) each with its mask and ground-truth pose. This is the single-reference
+setting as a user meets it: the reference is one real capture, with every sensor artefact of one.
+
+Folder layout (``data_samples/real/ycbv_pairs`` of the repository is one): one sub-folder per
+frame, laid out as a real frame folder of ``regtool.data.real_query`` (``rgb.png``, ``depth.png``,
+``scene.json`` with ``K``, ``depth_scale`` and per object ``name``, ``T_model_to_camera`` (4, 4)
+metres model -> camera, ``mask``, ``mesh`` and ``model_points`` paths), and a ``pairs.json``::
+
+    {"pairs": [{"object": "006_mustard_bottle", "query": "0001_000001", "reference": "0002_000020"}, ...]}
+
+``query`` / ``reference`` name frame sub-folders; ``object`` an object of both frames'
+``scene.json``. Ground truth: T_ref_from_query = T_ref_m2c @ inv(T_query_m2c). A ``pairs.json``
+whose entries name their views by folder (strings) is this format; a BOP pair list (written by
+``regtool render``) names them by ``{scene_id, im_id, gt_id}``.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from regtool.errors import InputError
+
+REAL_REFERENCE_PROTOCOL = "real-reference"
+
+
+def _pair_entries(folder: Path) -> list | None:
+    try:
+        entries = json.loads((folder / "pairs.json").read_text()).get("pairs")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return entries if isinstance(entries, list) else None
+
+
+def is_real_pair_list(folder) -> bool:
+    """True when ``folder/pairs.json`` lists real-reference pairs (views named by frame folder)."""
+    entries = _pair_entries(Path(folder))
+    return bool(entries) and all(isinstance(e, dict) and isinstance(e.get("query"), str)
+                                 and isinstance(e.get("reference"), str) for e in entries)
+
+
+def real_reference_pairs(folder, n_pairs: int | None = None) -> list:
+    """The Pairs of the real-reference pair list in ``folder`` (see the module docstring), the
+    first ``n_pairs`` of them (default: all). Pair ids: real-reference_QUERY_REFERENCE_OBJECT;
+    rotation_deg is the angle of the ground-truth relative rotation."""
+    from regtool.data.pair_types import Pair
+    from regtool.data.real_query import load_real_scene
+    from regtool.geometry.se3 import rotation_angle_deg
+    from regtool.observation import Observation
+
+    folder = Path(folder)
+    if not is_real_pair_list(folder):
+        raise InputError(f"real pairs: {folder / 'pairs.json'} is not a real-reference pair list "
+                         '(expected {"pairs": [{"object": NAME, "query": FRAME, "reference": FRAME}, ...]})')
+    entries = _pair_entries(folder)
+    entries = entries if n_pairs is None else entries[:int(n_pairs)]
+    frames: dict[str, dict] = {}
+
+    def view(frame: str, name: str):
+        if frame not in frames:
+            if not (folder / frame / "scene.json").is_file():
+                raise InputError(f"real pairs: frame folder {folder / frame} (named in pairs.json) has no scene.json")
+            frames[frame] = load_real_scene(folder / frame)
+        scene = frames[frame]
+        match = [o for o in scene["objects"] if o.name == name]
+        if not match:
+            raise InputError(f"real pairs: object {name!r} is not in {folder / frame / 'scene.json'} "
+                             "with its mesh file and depth inside its mask")
+        obj = match[0]
+        obs = Observation(rgb=scene["rgb"], depth=scene["depth"], K=scene["K"], mask=obj.mask,
+                          depth_scale=scene["depth_scale"])
+        return obs, obj
+
+    pairs = []
+    for e in entries:
+        name = str(e.get("object", ""))
+        query, q_obj = view(e["query"], name)
+        ref, r_obj = view(e["reference"], name)
+        pair = Pair(pair_id=f"{REAL_REFERENCE_PROTOCOL}_{e['query']}_{e['reference']}_{name}", query=query, ref=ref,
+                    T_query_m2c=q_obj.T_m2c.copy(), T_ref_m2c=r_obj.T_m2c.copy(), obj_id=name,
+                    model_points=q_obj.model_points, diameter=q_obj.diameter, symmetries=np.eye(4)[None],
+                    mesh_path=q_obj.mesh_path, protocol=REAL_REFERENCE_PROTOCOL, rotation_deg=0.0,
+                    query_visib_mask=q_obj.mask.copy(),
+                    meta={"query_frame": e["query"], "reference_frame": e["reference"]})
+        pair.rotation_deg = rotation_angle_deg(pair.T_ref_from_query)
+        pairs.append(pair)
+    return pairs
