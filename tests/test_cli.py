@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from regtool.cli import main
-from regtool.demo import format_table, register_samples, sample_dir
+from regtool.demo import format_table, register_samples, sample_dir, write_figure
 
 
 def _write_view(folder, name, obs):
@@ -135,16 +135,21 @@ def test_methods_command_lists_the_contract_methods():
 
 def test_demo_registers_the_samples_and_writes_overlays(tmp_path):
     rows = register_samples(methods=["fpfh_ransac"], out=tmp_path)
-    assert len(rows) == 6
+    assert [r["kind"] for r in rows] == ["real"] * 4 + ["rendered"] * 6     # the real pairs first
     assert all(np.isfinite(r["re_deg"]) and 0 <= r["ar"] <= 1 for r in rows)
-    assert len(list(tmp_path.glob("*_fpfh_ransac.png"))) == 6
-    assert len(list(tmp_path.glob("*_fpfh_ransac_matches.png"))) == 6
-    assert "fpfh_ransac" in format_table(rows)
+    assert len(list(tmp_path.glob("*_fpfh_ransac.png"))) == 10
+    assert len(list(tmp_path.glob("*_fpfh_ransac_matches.png"))) == 10
+    table = format_table(rows)
+    assert "| fpfh_ransac | real | 4 |" in table and "| fpfh_ransac | rendered | 6 |" in table
+    figure = write_figure(rows, tmp_path / "figure.jpg", tile_px=120, per_row=5)
+    assert cv2.imread(str(figure)).shape == (240, 600, 3)     # 10 tiles of 120 px, 5 a row
 
 
 def test_demo_command_runs_through_the_cli(tmp_path, capsys):
-    assert main(["demo", "--methods", "fpfh_ransac", "--out", str(tmp_path)]) == 0
-    assert "| fpfh_ransac | 6 |" in capsys.readouterr().out
+    assert main(["demo", "--methods", "fpfh_ransac", "--out", str(tmp_path), "--figure", str(tmp_path / "f.jpg")]) == 0
+    out = capsys.readouterr().out
+    assert "| fpfh_ransac | real | 4 |" in out and "| fpfh_ransac | rendered | 6 |" in out
+    assert (tmp_path / "f.jpg").is_file()
 
 
 def test_version_flag_prints_the_package_version(capsys):
@@ -159,8 +164,8 @@ def test_version_flag_prints_the_package_version(capsys):
 def test_demo_quick_registers_the_packaged_pairs_with_two_methods(tmp_path, capsys):
     assert main(["demo", "--quick", "--methods", "fpfh_ransac", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "| fpfh_ransac | 2 |" in out
-    assert len(list(tmp_path.glob("*_fpfh_ransac.png"))) == 2
+    assert "| fpfh_ransac | real | 1 |" in out and "| fpfh_ransac | rendered | 2 |" in out
+    assert len(list(tmp_path.glob("*_fpfh_ransac.png"))) == 3
 
 
 def test_demo_quick_defaults_to_the_model_and_fpfh_ransac():

@@ -128,5 +128,33 @@ def test_the_packaged_samples_are_data_samples_pairs():
         np.testing.assert_array_equal(pair.T_query_m2c, original.T_query_m2c)
         np.testing.assert_array_equal(pair.T_ref_m2c, original.T_ref_m2c)
         assert pair.diameter == original.diameter and pair.rotation_deg == original.rotation_deg
-    size = sum(f.stat().st_size for f in bundled_samples().rglob("*") if f.is_file())
+    size = sum(f.stat().st_size for f in bundled_samples().rglob("*") if f.is_file() and "real" not in f.parts)
     assert size < 1_200_000
+
+
+def test_the_packaged_real_pairs_are_copies_of_data_samples_real():
+    """regtool/samples/real (shipped in the wheel): frames byte-identical to data_samples/real/ycbv_pairs,
+    the same objects and poses, meshes identical to ycbv_000629's; about 3 MB."""
+    import json
+    from pathlib import Path
+
+    from regtool.data.pairs import load_pairs
+    from regtool.demo import real_samples
+
+    checkout = Path(__file__).resolve().parents[1] / "data_samples" / "real"
+    packaged = real_samples()
+    files = [f for f in packaged.rglob("*") if f.is_file() and f.suffix in (".png", ".ply", ".xyz")]
+    assert len(files) == 15          # 3 frames: rgb, depth, 1-2 masks; 2 meshes, 2 point sets
+    for f in files:
+        rel = f.relative_to(packaged)
+        original = checkout / ("ycbv_000629" if rel.parts[0] == "models" else "ycbv_pairs") / rel
+        assert f.read_bytes() == original.read_bytes(), rel
+    for frame in ("0001_000001", "0002_000020", "0050_000001"):
+        mine = json.loads((packaged / frame / "scene.json").read_text())
+        theirs = {o["name"]: o for o in json.loads((checkout / "ycbv_pairs" / frame / "scene.json").read_text())["objects"]}
+        assert mine["K"] == json.loads((checkout / "ycbv_pairs" / frame / "scene.json").read_text())["K"]
+        for o in mine["objects"]:
+            assert o["T_model_to_camera"] == theirs[o["name"]]["T_model_to_camera"]
+    pairs = load_pairs(packaged)
+    assert [round(p.rotation_deg) for p in pairs] == [48, 48, 146, 180]
+    assert sum(f.stat().st_size for f in packaged.rglob("*") if f.is_file()) < 3_300_000
