@@ -8,14 +8,21 @@ nav:
   - User guide:
     - Getting started: index.md
     - Your own camera data: camera_data.md
+    - Capturing a reference: capturing_references.md
+    - Choosing a method: choosing_a_method.md
     - Methods and their options: methods.md
     - The verifier and res.confidence: verifier.md
+    - When the confidence is low: low_confidence.md
+    - Troubleshooting: troubleshooting.md
+    - Running on a GPU: gpu.md
     - Real queries: real_queries.md
     - Benchmarks and BOP datasets: benchmarks.md
     - Training: training.md
     - The registration pipeline: pipeline.md
     - Adding a backend: adding_a_backend.md
     - API reference: reference.md
+    - Glossary: glossary.md
+    - Citing regtool: citation.md
   - Design notes:
     - How the defaults were chosen: design/choosing_defaults.md
 plugins:
