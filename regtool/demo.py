@@ -113,6 +113,7 @@ def register_samples(data=None, methods=DEFAULT_METHODS, refine=None, out="regto
             plt.close(fig)
             rows.append({"pair": pair.pair_id, "method": method, "re_deg": err["re_deg"], "T_est": T_est,
                          "pair_obj": pair, "kind": _kind(pair), "gap_deg": pair.rotation_deg,
+                         "right": bool(err["mssd"] < 0.1 * pair.diameter),
                          "te_mm": 1000 * err["te_m"], "ar": ar, "seconds": seconds, "load_s": load,
                          "confidence": res.confidence})
     return rows
@@ -140,7 +141,8 @@ def format_table(rows: list[dict]) -> str:
 def write_figure(rows: list[dict], path, tile_px: int = 240, per_row: int = 5) -> Path:
     """One image of the first method's rows: per pair the query crop with the object's outline
     under the ground truth (green) and the estimate (magenta), captioned with the viewpoint gap,
-    the rotation error and ``res.confidence``. Tiles are ``tile_px`` square, ``per_row`` a row."""
+    right or wrong (MSSD < 0.1 d, symmetries counted), the rotation error (deg, symmetries not
+    counted) and ``res.confidence``. Tiles are ``tile_px`` square, ``per_row`` a row."""
     import cv2
 
     from regtool.eval.gallery import overlay_image
@@ -156,7 +158,8 @@ def write_figure(rows: list[dict], path, tile_px: int = 240, per_row: int = 5) -
         y0, x0 = (tile_px - 40 - crop.shape[0]) // 2, (tile_px - crop.shape[1]) // 2
         tile[y0:y0 + crop.shape[0], x0:x0 + crop.shape[1]] = crop
         for k, text in enumerate((f"{r['kind']}, {r['gap_deg']:.0f} deg apart",
-                                  f"err {r['re_deg']:.0f} deg, conf {r['confidence']:.2f}")):
+                                  f"{'right' if r['right'] else 'wrong'}, {r['re_deg']:.0f} deg off, "
+                                  f"conf {r['confidence']:.2f}")):
             cv2.putText(tile, text, (6, tile_px - 24 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1,
                         cv2.LINE_AA)
         tiles.append(tile)
