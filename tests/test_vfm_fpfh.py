@@ -178,3 +178,16 @@ def test_mutual_matching_keeps_only_pairs_that_choose_each_other():
     assert np.allclose(scores, [0.9, 0.7])
     corr_nn, _ = match_similarity(sim, "nn")
     assert sorted(corr_nn.tolist()) == [[0, 0], [1, 0], [2, 2]]
+
+
+def test_an_unavailable_or_unknown_device_is_an_input_error():
+    import torch
+
+    from regtool.backends.registry import get_backend
+    from regtool.errors import InputError
+
+    with pytest.raises(InputError, match="device"):
+        get_backend("vfm_fpfh", {"device": "tpu"})
+    if not torch.cuda.is_available():
+        with pytest.raises(InputError, match="no CUDA device"):
+            get_backend("vfm_fpfh", {"device": "cuda"})

@@ -124,6 +124,9 @@ class VfmFpfhOptions:
         check_thread_count(self.num_threads, "num_threads")
         if self.crop_background not in ("zero", "keep"):
             raise InputError(f"crop_background: expected 'zero' or 'keep', got {self.crop_background!r}")
+        from regtool.backends.cvsi import resolve_device
+
+        resolve_device(self.device)       # "cpu" / "cuda[:N]", an InputError when CUDA is missing
         stages = self.stage_list()
         if not stages or any(s not in EFFNET_STAGES for s in stages) or len(set(stages)) != len(stages):
             raise InputError(f"stages: expected distinct comma-separated names from {list(EFFNET_STAGES)}, "
