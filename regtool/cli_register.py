@@ -62,10 +62,12 @@ def add_register_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--viz", default=None, help="write an overlay PNG of the reference mask on the query")
 
 
-def parse_method_options(text: str | None, names: list[str], flag: str = "--options") -> dict:
+def parse_method_options(text: str | None, names: list[str], flag: str = "--options",
+                         methods_flag: str = "--method") -> dict:
     """``{"method": {"option": value}}`` JSON -> {name: dict of options} for every name of
     ``names`` (an empty dict for a method the JSON leaves out). An InputError for invalid JSON,
-    another shape, or a method that is not among ``names``."""
+    another shape, or a method that is not among ``names`` (the methods ``methods_flag`` runs).
+    ``regtool register`` and ``regtool bench`` both parse their ``--options`` here."""
     options = {name: {} for name in names}
     if not text:
         return options
@@ -77,7 +79,7 @@ def parse_method_options(text: str | None, names: list[str], flag: str = "--opti
         raise InputError(f'{flag}: expected {{"method": {{"option": value}}}}, got {text!r}')
     unknown = sorted(set(given) - set(names))
     if unknown:
-        raise InputError(f"{flag}: options for {unknown}, which --method does not run ({names})")
+        raise InputError(f"{flag}: options for {unknown}, which {methods_flag} does not run ({names})")
     for name, opts in given.items():
         options[name].update(opts)
     return options

@@ -27,10 +27,22 @@ def test_data_is_required_unless_merging(tmp_path):
         cli.run(parse(["--out", str(tmp_path)]))
 
 
-def test_bad_options_json_is_an_input_error(tmp_path):
-    args = parse(["--data", "x", "--methods", "test_centroid", "--options", "{oops", "--out", str(tmp_path)])
-    with pytest.raises(regtool.InputError, match="--options"):
+@pytest.mark.parametrize("text,message", [
+    ("{oops", "--options: not valid JSON"),
+    ('{"test_centroid": 3}', '--options: expected {"method"'),
+    ('{"ppf": {"voxel_rel": 0.04}}', "which --methods does not run"),
+])
+def test_bad_options_are_an_input_error(tmp_path, text, message):
+    args = parse(["--data", "x", "--methods", "test_centroid", "--options", text, "--out", str(tmp_path)])
+    with pytest.raises(regtool.InputError, match=message):
         cli.run(args)
+
+
+def test_options_reach_the_spec_as_given(tmp_path):
+    args = parse(["--data", "x", "--methods", "test_centroid,fpfh_ransac",
+                  "--options", '{"fpfh_ransac": {"voxel_rel": 0.04}}', "--out", str(tmp_path)])
+    assert cli._spec_from_args(args).options == {"fpfh_ransac": {"voxel_rel": 0.04}}
+    assert cli._spec_from_args(parse(["--data", "x", "--out", str(tmp_path)])).options == {}
 
 
 def test_merge_through_the_regtool_command_builds_the_report(tmp_path):

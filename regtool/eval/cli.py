@@ -44,6 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _spec_from_args(args):
     import regtool
+    from regtool.cli_register import parse_method_options
     from regtool.refine import REFINE_METHODS
     from regtool.eval.bench import BenchSpec
 
@@ -57,14 +58,9 @@ def _spec_from_args(args):
         raise InputError(f"--refine: expected one of {list(REFINE_METHODS)}, got {args.refine!r}")
     if args.pairs is not None and args.pairs < 1:
         raise InputError(f"--pairs: expected a positive number, got {args.pairs}")
-    options = {}
-    if args.options:
-        try:
-            options = json.loads(args.options)
-        except json.JSONDecodeError as exc:
-            raise InputError(f"--options: not valid JSON ({exc})") from exc
-        if not isinstance(options, dict) or not all(isinstance(v, dict) for v in options.values()):
-            raise InputError('--options: expected {"method": {"option": value}}')
+    # the methods given options only, so that a run's settings (checked on resuming) stay as given
+    options = {name: opts for name, opts in parse_method_options(args.options, methods, methods_flag="--methods").items()
+               if opts}
     return BenchSpec(methods=methods, data=str(args.data), n_pairs=args.pairs, refine=args.refine,
                      seed=args.seed, gallery_size=args.gallery, options=options)
 
