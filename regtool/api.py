@@ -11,10 +11,11 @@ from regtool.backends.registry import available_backends, get_backend, get_backe
 from regtool.errors import InputError
 from regtool.geometry.se3 import check_transform, invert_transform
 from regtool.observation import Observation
+from regtool.pipeline.reference_set import register_with_set
 from regtool.pipeline.run import finish_result, recipe_for, run_list, run_method
 from regtool.pipeline.selection import SelectionStage, Verification
 from regtool.preprocess import PreprocessOptions, prepare_view, view_from_point_cloud
-from regtool.reference import Reference, prepare_reference
+from regtool.reference import Reference, ReferenceSet, prepare_reference
 from regtool.refine import REFINE_METHODS, RefineOptions
 from regtool.result import RegistrationResult
 
@@ -69,7 +70,11 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
 
     query, ref: Observations (or open3d PointClouds for geometry-only methods), each with the
     object's mask; ``ref`` may be a ``regtool.Reference`` (``prepare_reference``: the reference's
-    work is cached for later queries, same result). method: one of ``methods()``, or a list of
+    work is cached for later queries, same result) or a ReferenceSet (``prepare_reference([r1, r2,
+    ...], poses=[T1, T2, ...])``: several references of one object with their object-to-camera
+    poses; every reference proposes, every candidate is scored against every reference, and
+    ``res.object_pose`` is the query's object pose in the set's frame, ``res.transformation``
+    relative to reference ``res.info["reference_index"]``; see ``regtool.pipeline.reference_set``). method: one of ``methods()``, or a list of
     them: each proposes its pose, the best 5 distinct are refined and the verifier's best wins
     (``res.method`` names it; ``res.info["candidates"]`` holds every member's score). refine: None
     or one of ``regtool.refine.REFINE_METHODS``: "icp" (point-to-point, also named
@@ -98,6 +103,8 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
     candidates; a failed backend: failure.
     """
     t_start = perf_counter()
+    if isinstance(ref, (list, tuple)):
+        raise InputError("ref: several references go through regtool.prepare_reference(refs, poses=[...]) first")
     if not isinstance(seed, numbers.Integral) or isinstance(seed, bool) or seed < 0:
         raise InputError(f"seed: expected a non-negative integer, got {seed!r}")
     if refine is not None and refine not in REFINE_METHODS:
@@ -121,20 +128,29 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
             backends.setdefault(member, get_backend(member, {}))
     verification = _verification(verification_options, [backends[n] for n in names])
     t_load = perf_counter() - t0
-    t0 = perf_counter()
     classes = [get_backend_class(name) for name in names]
     if preprocess is None:
         preprocess = _preprocess_defaults(classes)
-    query_view, ref_view = _prepare(query, ref, any(cls.needs_image for cls in classes),
-                                    names[0] if len(names) == 1 else str(names), preprocess)
-    t_pre = perf_counter() - t0
+    needs_image = any(cls.needs_image for cls in classes)
+    method_label = names[0] if len(names) == 1 else str(names)
     if threshold is not None and not (isinstance(threshold, numbers.Real) and np.isfinite(threshold) and threshold > 0):
         raise InputError(f"threshold: expected a positive distance in metres, got {threshold!r}")
 
-    stage = SelectionStage(query_view, ref_view, verification)
-    runs = [run_method(name, backends[name], backends, stage, query_view, ref_view, int(seed)) for name in names]
-    run = runs[0] if len(runs) == 1 else run_list(names, runs, stage)
-    result = finish_result(run, stage, query_view, ref_view, threshold, refine, refine_options, {"preprocess": t_pre})
+
+    def register_one(reference):
+        """-> (the RegistrationResult against one reference, its SelectionStage)."""
+        t0 = perf_counter()
+        query_view, ref_view = _prepare(query, reference, needs_image, method_label, preprocess)
+        stage = SelectionStage(query_view, ref_view, verification)
+        runs = [run_method(name, backends[name], backends, stage, query_view, ref_view, int(seed)) for name in names]
+        run = runs[0] if len(runs) == 1 else run_list(names, runs, stage)
+        return finish_result(run, stage, query_view, ref_view, threshold, refine, refine_options,
+                             {"preprocess": perf_counter() - t0}), stage
+
+    if isinstance(ref, ReferenceSet):
+        result = register_with_set(ref, register_one, refine, refine_options)
+    else:
+        result, _ = register_one(ref)
     result.timings["total"] = perf_counter() - t_start - t_load
     result.timings["load"] = t_load
     return result

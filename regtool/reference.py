@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import threading
 
+import numpy as np
+
 from regtool.errors import InputError
 from regtool.preprocess import view_cache
 
@@ -94,10 +96,81 @@ def is_cached_view(view) -> bool:
     return getattr(view, _REFERENCE_VIEW_ATTR, False)
 
 
-def prepare_reference(ref) -> Reference:
+class ReferenceSet:
+    """Several references of ONE object, each with its object-to-camera pose in one common
+    object frame (from a dataset's ground truth, a turntable, or chained registrations).
+
+    references: [Reference]; poses: [(4, 4) float64 metres, T_obj_to_cam of reference k].
+    ``register(query, reference_set)`` lets every reference propose, scores every candidate
+    against every reference and returns the query's object pose (``res.object_pose``) and the
+    relative pose to the reference it is expressed against (``res.info["reference_index"]``).
+    ``add_capture`` poses one more capture against the set and adds it when sure enough.
+    """
+
+    def __init__(self, references: list, poses: list):
+        from regtool.geometry.se3 import check_transform
+
+        if len(references) != len(poses):
+            raise InputError(f"poses: expected one pose per reference ({len(references)}), got {len(poses)}")
+        self.references = [r if isinstance(r, Reference) else Reference(r) for r in references]
+        if any(r.is_point_cloud for r in self.references):
+            raise InputError("ref: a reference set takes RGB-D Observations (its candidates are verified "
+                             "by render-and-compare), not point clouds")
+        self.poses = [check_transform(T, f"poses[{k}]") for k, T in enumerate(poses)]
+
+    def __len__(self) -> int:
+        return len(self.references)
+
+    def add_capture(self, observation, min_confidence: float = 0.5, **register_options):
+        """Pose ``observation`` (a capture of the same object, with its mask) against this set and
+        add it, with the pose found, when ``res.confidence >= min_confidence``. -> the
+        RegistrationResult; ``res.info["added"]`` says whether the capture joined the set (its
+        pose is ``res.object_pose``). register_options: as ``regtool.register``."""
+        from regtool.api import register
+
+        if not (isinstance(min_confidence, (int, float)) and 0.0 <= min_confidence <= 1.0):
+            raise InputError(f"min_confidence: expected a probability in [0, 1], got {min_confidence!r}")
+        result = register(observation, self, **register_options)
+        added = result.object_pose is not None and result.confidence >= min_confidence
+        if added:
+            self.references.append(Reference(observation))
+            self.poses.append(np.asarray(result.object_pose, dtype=np.float64).copy())
+        result.info["added"] = bool(added)
+        return result
+
+    def __repr__(self) -> str:
+        return f"ReferenceSet({len(self)} references)"
+
+
+def prepare_reference(ref, poses=None):
     """A reference Observation (or open3d PointCloud) -> a ``Reference`` that caches, per
     backend, the work that depends on the reference alone. Nothing is computed until a
-    ``register`` call needs it; pass it to ``register`` / ``register_many`` as ``ref``."""
+    ``register`` call needs it; pass it to ``register`` / ``register_many`` as ``ref``.
+
+    Several references of one object: ``prepare_reference([r1, r2, ...], poses=[T1, T2, ...])``
+    -> a ``ReferenceSet``; T_k (4, 4) metres is reference k's object-to-camera pose in one common
+    object frame (for an object without a model, e.g. the first reference's camera frame:
+    T_1 = identity). One reference with ``poses=[T]`` gives a set of one, whose results carry the
+    query's object pose too."""
+    if isinstance(ref, ReferenceSet):
+        if poses is not None:
+            raise InputError("poses: the ReferenceSet already has its poses")
+        return ref
+    if isinstance(ref, (list, tuple)):
+        if not ref:
+            raise InputError("ref: expected at least one reference, got an empty list")
+        if poses is None:
+            if len(ref) == 1:
+                return prepare_reference(ref[0])
+            raise InputError("poses: several references need one object-to-camera pose each, in one common "
+                             "object frame (poses=[T_obj_to_cam_1, ...])")
+        if not isinstance(poses, (list, tuple)):
+            raise InputError(f"poses: expected a list of (4, 4) poses, got {type(poses).__name__}")
+        return ReferenceSet(list(ref), list(poses))
+    if poses is not None:
+        if not isinstance(poses, (list, tuple)) or len(poses) != 1:
+            raise InputError("poses: one reference takes a list of one pose, poses=[T_obj_to_cam]")
+        return ReferenceSet([ref], list(poses))
     if isinstance(ref, Reference):
         return ref
     return Reference(ref)

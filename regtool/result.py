@@ -14,7 +14,11 @@ class RegistrationResult:
     both (N, 3) float64 metres; confidence in [0, 1]: the verifier's calibrated probability that
     the pose is right (MSSD < 0.1 x diameter; the backend's own score for point-cloud input);
     timings seconds per stage ("total" included); info backend details (``info["failure"]`` says
-    why when it failed; ``info["verification"]`` the verifier's terms of the returned pose)."""
+    why when it failed; ``info["verification"]`` the verifier's terms of the returned pose);
+    object_pose (4, 4) float64 metres: the query's object-to-camera pose in a reference set's
+    object frame (None unless registered against a ``ReferenceSet``: ``prepare_reference(refs,
+    poses=...)``; ``info["reference_index"]`` then names the reference ``transformation`` is
+    relative to)."""
 
     transformation: np.ndarray
     method: str
@@ -26,6 +30,7 @@ class RegistrationResult:
     confidence: float = 0.0
     timings: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
+    object_pose: np.ndarray | None = None
 
     @property
     def failed(self) -> bool:
@@ -37,7 +42,8 @@ class RegistrationResult:
         return {"method": self.method, "transformation": self.transformation.tolist(),
                 "fitness": float(self.fitness), "inlier_rmse": float(self.inlier_rmse),
                 "confidence": float(self.confidence), "num_correspondences": int(len(self.correspondences)),
-                "timings": {k: float(v) for k, v in self.timings.items()}, "info": info}
+                "timings": {k: float(v) for k, v in self.timings.items()}, "info": info,
+                "object_pose": None if self.object_pose is None else np.asarray(self.object_pose).tolist()}
 
 
 def _is_plain(value) -> bool:

@@ -183,6 +183,18 @@ def _pair_fields(pair, index: int) -> dict:
     }
 
 
+def reference_of(pair):
+    """What a pair is registered against: its reference Observation, or, for a reference-set pair
+    (``pair.meta["references"]``: [(Observation, T_m2c)], ``regtool.data.reference_sets``), the
+    ReferenceSet of them with their ground-truth poses (the model frame is the set's frame)."""
+    references = (getattr(pair, "meta", None) or {}).get("references")
+    if not references:
+        return pair.ref
+    from regtool.reference import prepare_reference
+
+    return prepare_reference([obs for obs, _ in references], poses=[T for _, T in references])
+
+
 def evaluate_pair(pair, index: int, method: str, spec: BenchSpec, meshes: MeshCache,
                   gt_depths: dict) -> dict:
     """Register one pair with one method and score it: a JSON-ready record. Never raises."""
@@ -195,7 +207,8 @@ def evaluate_pair(pair, index: int, method: str, spec: BenchSpec, meshes: MeshCa
     from regtool.eval.peak_memory import peak_rss_during
 
     try:   # seconds: timings["total"], the pair's time (loading is timings["load"], apart)
-        res, peak = peak_rss_during(lambda: regtool.register(pair.query, pair.ref, method=method, refine=spec.refine,
+        ref = reference_of(pair)
+        res, peak = peak_rss_during(lambda: regtool.register(pair.query, ref, method=method, refine=spec.refine,
                                                              seed=spec.register_seed, **spec.options.get(method, {})))
         record["peak_rss_mb"] = peak / 2 ** 20
     except Exception as exc:  # a bad pair is a recorded failure, the run goes on
@@ -209,7 +222,11 @@ def evaluate_pair(pair, index: int, method: str, spec: BenchSpec, meshes: MeshCa
                   timings={k: float(v) for k, v in res.timings.items()},
                   seconds=None if total is None else float(total))
     try:
-        T_est = invert_transform(res.transformation) @ np.asarray(pair.T_ref_m2c, dtype=float)
+        if res.object_pose is not None:       # a reference set: the pose in its (the model's) frame
+            T_est = np.asarray(res.object_pose, dtype=float)
+            record["reference_index"] = int(res.info["reference_index"])
+        else:
+            T_est = invert_transform(res.transformation) @ np.asarray(pair.T_ref_m2c, dtype=float)
         record["T_est"] = T_est.tolist()
         mesh = meshes.get(getattr(pair, "mesh_path", None))
         record["has_mesh"] = mesh is not None
@@ -233,11 +250,18 @@ def _load_pairs(data, n_pairs: int | None, seed: int) -> list:
     if not isinstance(data, (str, os.PathLike)):        # already pairs: any indexable sequence
         return data[:n_pairs] if n_pairs else data
     from regtool.data.pairs import load_pairs
+    from regtool.data.reference_sets import parse_source, reference_set_pairs
+
+    def load(source):
+        K = parse_source(source)
+        if K is not None:      # rendered on the fly, as a protocol name is (default 20 pairs)
+            return reference_set_pairs(K, 20 if n_pairs is None else int(n_pairs), seed=seed)
+        return load_pairs(source, n_pairs=n_pairs, seed=seed)
 
     if isinstance(data, str) and "," in data:
-        return [p for source in data.split(",") if source for p in load_pairs(source, n_pairs=n_pairs, seed=seed)]
+        return [p for source in data.split(",") if source for p in load(source)]
 
-    return load_pairs(data, n_pairs=n_pairs, seed=seed)
+    return load(data)
 
 
 def _check_spec(meta_path: Path, spec: BenchSpec, n_total: int):

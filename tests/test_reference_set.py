@@ -1,0 +1,119 @@
+"""Several references of one object (regtool.prepare_reference(refs, poses=...)): the set's
+selection on hand-made per-reference results, the API's checks, and the registration of a real
+query against two real references."""
+import numpy as np
+import pytest
+
+import regtool
+from regtool.errors import InputError
+from regtool.geometry import invert_transform
+from regtool.geometry.se3 import rotation_angle_deg
+from regtool.pipeline.reference_set import register_with_set
+from regtool.reference import ReferenceSet
+from regtool.result import RegistrationResult
+from tests._real_data import real_data
+
+
+def _pose(angle_deg, axis=(0.0, 0.0, 1.0), t=(0.0, 0.0, 0.6)):
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(np.radians(angle_deg) * np.asarray(axis) / np.linalg.norm(axis)).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+class _Stage:
+    """A stand-in SelectionStage of reference j: a relative pose scores ``p`` when it maps the
+    query onto this reference as the ground truth does (this reference 'sees' it), else 0.05."""
+
+    def __init__(self, T_true_rel, p, fooled_by=None, p_fooled=0.0):
+        self.T_true_rel, self.p = T_true_rel, p
+        self.fooled_by, self.p_fooled = fooled_by, p_fooled      # one wrong pose it likes
+        self.query_view = self.ref_view = None
+
+    def _prob(self, T):
+        if self.fooled_by is not None and np.allclose(T, self.fooled_by, atol=1e-9):
+            return self.p_fooled
+        right = rotation_angle_deg(T[:3, :3] @ self.T_true_rel[:3, :3].T) < 1.0
+        return self.p if right else 0.05
+
+    def score(self, Ts):
+        return {"probability": np.array([self._prob(T) for T in Ts])}
+
+    def verify(self, T, consensus=None, method=None):
+        return self._prob(T), {"stand_in": True}
+
+
+@pytest.fixture
+def no_fit(monkeypatch):
+    monkeypatch.setattr("regtool.pipeline.reference_set.evaluate_fit", lambda *a: (0.5, 0.001))
+
+
+def _result(T, candidates=()):
+    return RegistrationResult(transformation=T, method="m", confidence=0.3,
+                              info={"fitness_threshold": 0.01, "selection_poses": [c.tolist() for c in candidates]})
+
+
+def test_a_candidate_two_references_agree_with_beats_one_that_only_its_own_reference_likes(no_fit):
+    T_obj_q = _pose(30)                                   # the query's true object pose
+    poses = [_pose(0), _pose(100, (0, 1, 0)), _pose(200, (1, 0, 0))]
+    true_rel = [P @ invert_transform(T_obj_q) for P in poses]
+    wrong = _pose(170) @ true_rel[0]                      # reference 0's own pick is wrong ...
+    stages = [_Stage(true_rel[0], 0.7, fooled_by=wrong, p_fooled=0.8), _Stage(true_rel[1], 0.6),
+              _Stage(true_rel[2], 0.5)]
+    results = [_result(wrong, [true_rel[0]]), _result(true_rel[1]), _result(_pose(90) @ true_rel[2])]
+    reference_set = type("Set", (), {"poses": poses, "references": [0, 1, 2]})()
+    calls = iter(zip(results, stages))
+    res = register_with_set(reference_set, lambda reference: next(calls))
+    # the right pose: 0.7 (ref 0's candidate), 0.6 (ref 1's pick), 0.5 -> noisy-or 0.94 > 0.8 + 0.05 + 0.05
+    np.testing.assert_allclose(res.object_pose, T_obj_q, atol=1e-9)
+    assert res.info["reference_index"] == 0 and res.confidence == pytest.approx(0.7)
+    np.testing.assert_allclose(res.transformation, true_rel[0], atol=1e-9)
+    np.testing.assert_allclose(res.info["reference_probabilities"], [0.7, 0.6, 0.5])
+    assert res.info["set_candidates"] == 4 and [r["confidence"] for r in res.info["per_reference"]] == [0.3] * 3
+
+
+def test_a_set_of_one_returns_the_single_reference_result_with_the_object_pose(no_fit):
+    T = _pose(40)
+    P = _pose(10, (1, 0, 0))
+    reference_set = type("Set", (), {"poses": [P], "references": [0]})()
+    single = _result(T)
+    res = register_with_set(reference_set, lambda reference: (single, None))
+    assert res is single and res.info["reference_index"] == 0
+    np.testing.assert_allclose(res.object_pose, invert_transform(T) @ P)
+
+
+def _real_pairs():
+    from regtool.data.pairs import load_pairs
+
+    return load_pairs(real_data("ycbv_pairs"))
+
+
+def test_prepare_reference_checks_the_set():
+    pairs = _real_pairs()
+    r1, r2 = pairs[4].ref, pairs[6].ref
+    P1, P2 = pairs[4].T_ref_m2c, pairs[6].T_ref_m2c
+    assert isinstance(regtool.prepare_reference([r1, r2], poses=[P1, P2]), ReferenceSet)
+    assert isinstance(regtool.prepare_reference([r1]), regtool.Reference)       # one, no poses: today's
+    assert len(regtool.prepare_reference(r1, poses=[P1])) == 1
+    bad = P2.copy()
+    bad[0, 0] = np.nan
+    for kwargs, match in (({"ref": [r1, r2]}, "poses"), ({"ref": [r1, r2], "poses": [P1]}, "one pose per reference"),
+                          ({"ref": [r1, r2], "poses": [P1, bad]}, r"poses\[1\]"), ({"ref": []}, "empty"),
+                          ({"ref": r1, "poses": [P1, P2]}, "list of one pose")):
+        with pytest.raises(InputError, match=match):
+            regtool.prepare_reference(**kwargs)
+    with pytest.raises(InputError, match="prepare_reference"):
+        regtool.register(pairs[4].query, [r1, r2])
+
+
+def test_a_real_query_against_two_real_references_gives_a_consistent_object_pose():
+    pairs = _real_pairs()
+    query, P = pairs[4].query, [pairs[4].T_ref_m2c, pairs[6].T_ref_m2c]    # the mustard bottle, 48 and 146 deg away
+    refs = regtool.prepare_reference([pairs[4].ref, pairs[6].ref], poses=P)
+    res = regtool.register(query, refs, method="fpfh_ransac", seed=0)
+    k = res.info["reference_index"]
+    assert k in (0, 1) and len(res.info["reference_probabilities"]) == 2 and 0 <= res.confidence <= 1
+    np.testing.assert_allclose(res.object_pose, invert_transform(res.transformation) @ P[k], atol=1e-9)
+    assert res.to_dict()["object_pose"] is not None
