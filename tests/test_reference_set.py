@@ -117,3 +117,16 @@ def test_a_real_query_against_two_real_references_gives_a_consistent_object_pose
     assert k in (0, 1) and len(res.info["reference_probabilities"]) == 2 and 0 <= res.confidence <= 1
     np.testing.assert_allclose(res.object_pose, invert_transform(res.transformation) @ P[k], atol=1e-9)
     assert res.to_dict()["object_pose"] is not None
+
+
+def test_a_new_capture_joins_the_set_only_above_the_confidence_asked():
+    pairs = _real_pairs()
+    pair = pairs[4]                                    # query 0001_000001, reference 0002_000020
+    refs = regtool.prepare_reference(pair.ref, poses=[pair.T_ref_m2c])
+    refused = refs.add_capture(pair.query, min_confidence=1.0, method="fpfh_ransac")
+    assert refused.info["added"] is False and len(refs) == 1
+    added = refs.add_capture(pair.query, min_confidence=0.0, method="fpfh_ransac")
+    assert added.info["added"] is True and len(refs) == 2
+    np.testing.assert_array_equal(refs.poses[1], added.object_pose)
+    with pytest.raises(InputError, match="min_confidence"):
+        refs.add_capture(pair.query, min_confidence=2.0)
