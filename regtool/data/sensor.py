@@ -10,6 +10,8 @@ flying pixels and dropouts 2 px wide at discontinuities, projector shadows (miss
 background side of an occluding edge, along the baseline), holes on dark or specular (saturated)
 texture, disparity quantisation (depth steps growing with z^2) and a 1-2 px misregistration of
 depth against RGB (the mask, drawn on the RGB, then bleeds onto background depth).
+``SensorConfig.real_capture()`` adds, on top, what changes from one capture to the next: a depth
+offset and scale error of the whole image and a smooth depth distortion field.
 """
 from __future__ import annotations
 
@@ -42,6 +44,7 @@ class SensorConfig:
     # real-like effects (SensorConfig.real_like); all off by default
     noise_correlation_px: float = 0.0            # Gaussian blur sigma of the axial noise field
     edge_band_px: int = 1                        # flying pixels / edge dropouts this far from an edge
+    flying_band_px: int = 0                      # flying pixels only this close to an edge (0: edge_band_px)
     shadows: bool = False
     shadow_width_px: tuple[int, int] = (1, 5)    # projector shadow band, along +u (the baseline)
     shadow_jump_m: float = 0.01                  # depth step that casts a shadow
@@ -53,6 +56,12 @@ class SensorConfig:
     focal_baseline_px_m: float = 43.5            # f (580 px) x baseline (0.075 m), Kinect v1
     disparity_step_px: float = 0.125             # 1/8 px sub-pixel disparity
     misregistration_px: tuple[int, int] = (0, 0)  # |shift| of depth against RGB, pixels
+    # per-capture effects (SensorConfig.real_capture); all off by default. One draw per image:
+    # what makes two captures of one object disagree with each other, not just with the mesh.
+    depth_bias_mm: float = 0.0                   # std of a depth offset of the whole image, mm
+    depth_scale_std: float = 0.0                 # std of a relative depth scale error, z -> z (1 + e)
+    warp_mm: tuple[float, float] = (0.0, 0.0)    # std of a smooth depth distortion field, mm, drawn in this range
+    warp_cell_frac: float = 0.2                  # the field's correlation length / image width
 
     @classmethod
     def real_like(cls) -> "SensorConfig":
@@ -64,6 +73,25 @@ class SensorConfig:
                    edge_dropout_prob=0.9, shadows=True, texture_holes=True, texture_hole_prob=0.2,
                    dark_threshold=20.0, disparity_quantization=True, misregistration_px=(1, 3), max_holes=4,
                    dropout_prob=0.005)
+
+    @classmethod
+    def real_capture(cls) -> "SensorConfig":
+        """``real_like()`` plus what differs from one real capture to the next (measured on the
+        YCB-Video frames of data_samples/real against their ground-truth renders,
+        examples/real_sensor_study.py, docs/benchmarks.md): a per-capture depth offset and scale
+        error and a smooth depth distortion (residuals correlated over tens of pixels); the fine
+        noise lowered and flying pixels kept to 2 px from an edge (real residuals are smooth 3 px
+        inside the rim), dropouts 5 px deep, a 1-2 px misregistration."""
+        cfg = cls.real_like()
+        cfg.noise_scale = (0.4, 0.9)
+        cfg.edge_band_px = 5
+        cfg.flying_band_px = 2
+        cfg.flying_prob = 0.5
+        cfg.misregistration_px = (1, 2)
+        cfg.depth_bias_mm = 2.0
+        cfg.depth_scale_std = 0.002
+        cfg.warp_mm = (1.0, 3.0)
+        return cfg
 
     @classmethod
     def clean(cls) -> "SensorConfig":
@@ -163,6 +191,33 @@ def quantize_disparity(depth_m: np.ndarray, focal_baseline_px_m: float, step_px:
     return out
 
 
+def per_capture_distortion(depth_m: np.ndarray, rng: np.random.Generator, cfg: SensorConfig) -> np.ndarray:
+    """(H, W) float32 metres (0 = missing) -> the same image with the per-capture effects of
+    ``cfg``: z (1 + e) + b + w(u, v), e ~ N(0, depth_scale_std), b ~ N(0, depth_bias_mm) (both
+    clipped at 3 std) and w a smooth random field (bicubic over a grid of cells warp_cell_frac x
+    the image width) of std drawn in warp_mm. Draws nothing for an effect that is off."""
+    d = depth_m
+    valid = d > 0
+    H, W = d.shape
+    if cfg.depth_scale_std > 0:
+        e = float(np.clip(rng.normal(0.0, cfg.depth_scale_std), -3 * cfg.depth_scale_std, 3 * cfg.depth_scale_std))
+        d = d * np.float32(1.0 + e)
+    if cfg.depth_bias_mm > 0:
+        b = float(np.clip(rng.normal(0.0, cfg.depth_bias_mm), -3 * cfg.depth_bias_mm, 3 * cfg.depth_bias_mm))
+        d = d + np.float32(b / 1000.0)
+    if cfg.warp_mm[1] > 0:
+        cell = max(cfg.warp_cell_frac * W, 2.0)
+        grid = rng.standard_normal((int(np.ceil(H / cell)) + 2, int(np.ceil(W / cell)) + 2)).astype(np.float32)
+        field = cv2.resize(grid, (W, H), interpolation=cv2.INTER_CUBIC)
+        field *= np.float32(rng.uniform(*cfg.warp_mm) / 1000.0 / max(float(field.std()), 1e-6))
+        d = d + field
+    return np.where(valid, np.maximum(d, 0), 0).astype(np.float32)
+
+
+def _has_per_capture(cfg: SensorConfig) -> bool:
+    return cfg.depth_bias_mm > 0 or cfg.depth_scale_std > 0 or cfg.warp_mm[1] > 0
+
+
 def apply_depth_effects(depth_m: np.ndarray, rng: np.random.Generator, cfg: SensorConfig,
                         rgb: np.ndarray | None = None) -> np.ndarray:
     """(H, W) float metres -> (H, W) float32 metres with the enabled effects (0 = missing).
@@ -183,14 +238,20 @@ def apply_depth_effects(depth_m: np.ndarray, rng: np.random.Generator, cfg: Sens
         edges, hi, lo = _edges_and_range(d, kernel=k)
         edge_idx = np.flatnonzero(edges)  # sparse: draw random numbers for these only
         u = rng.uniform(size=len(edge_idx))
+        near = None   # edge pixels close enough for flying pixels (None: all of them)
+        if cfg.flying_pixels and 0 < cfg.flying_band_px < cfg.edge_band_px:
+            kf = np.ones((2 * cfg.flying_band_px + 1,) * 2, np.uint8)
+            near = _edges_and_range(d, kernel=kf)[0].reshape(-1)[edge_idx]
         if cfg.flying_pixels:
             hi, lo = hi.reshape(-1), lo.reshape(-1)
-            fly = edge_idx[u < cfg.flying_prob]
+            fly = edge_idx[(u < cfg.flying_prob) if near is None else (u < cfg.flying_prob) & near]
             alpha = rng.uniform(size=len(fly)).astype(np.float32)
             flat[fly] = lo[fly] + alpha * (hi[fly] - lo[fly])
         if cfg.edge_dropout:
             start = cfg.flying_prob if cfg.flying_pixels else 0.0
             drop = (u >= start) & (u < start + (1 - start) * cfg.edge_dropout_prob)
+            if near is not None:   # beyond the flying band: dropouts alone
+                drop = np.where(near, drop, u < cfg.edge_dropout_prob)
             flat[edge_idx[drop]] = 0
     if cfg.axial_noise:
         scale = rng.uniform(*cfg.noise_scale)
@@ -199,6 +260,9 @@ def apply_depth_effects(depth_m: np.ndarray, rng: np.random.Generator, cfg: Sens
             s = float(cfg.noise_correlation_px)
             noise = cv2.GaussianBlur(noise, (0, 0), s) * np.float32(2.0 * np.sqrt(np.pi) * s)
         d = (d + scale * axial_sigma_m(d) * noise) * (d > 0)
+        flat = d.reshape(-1)
+    if _has_per_capture(cfg):
+        d = per_capture_distortion(d, rng, cfg)
         flat = d.reshape(-1)
     if cfg.disparity_quantization:
         d = quantize_disparity(d, cfg.focal_baseline_px_m, cfg.disparity_step_px).astype(np.float32)
