@@ -17,17 +17,38 @@ from regtool.geometry import invert_transform
 from regtool.observation import Observation
 
 
+MASK_KINDS = ("gt", "dilate", "mild", "bleed")
+SENSOR_KINDS = ("default", "real-like", "real-capture")
+TURN_KINDS = ("random", "resting", "mixed")
+
+
 @dataclass
 class Protocol:
+    """How a protocol's pairs are drawn. Angles in degrees (symmetry-reduced relative rotation),
+    pixel sizes in pixels.
+
+    query_mask / ref_mask: the mask each view is given ("gt": the visible mask; "dilate",
+    "mild", "bleed": ``regtool.data.pairs.perturb_mask``). query_sensor / ref_sensor: "default"
+    (the caller's SensorConfig), "real-like" (``SensorConfig.real_like()``) or "real-capture"
+    (``SensorConfig.real_capture()``: real-like plus per-capture depth bias, scale and warp).
+    turn: "random" (random-axis relative rotation), "resting" (the object rests on the table
+    plane on one of its stable faces in both views and turns about the plane's normal, each
+    camera at its own elevation) or "mixed" (the two in equal share over the pair indices).
+    The defaults (gt reference mask, caller's reference sensor, random turns) are the behaviour
+    of the protocols that predate these fields, so their pairs do not change."""
+
     name: str
     angle_range: tuple[float, float] = (0.0, 90.0)
-    query_mask: str = "gt"          # "gt" | "dilate" | "mild" | "bleed"
+    query_mask: str = "gt"          # one of MASK_KINDS
     fixed_reference: bool = False
     n_distractors: tuple[int, int] = (0, 3)
     touching_prob: float = 0.6
     dilation_fraction: tuple[float, float] = (0.05, 0.25)
-    query_sensor: str = "default"   # "default" (the caller's SensorConfig) | "real-like"
+    query_sensor: str = "default"   # one of SENSOR_KINDS
     bleed_px: tuple[int, int] = (1, 3)   # "bleed": dilation radius drawn in this range, pixels
+    ref_mask: str = "gt"            # one of MASK_KINDS, the reference's
+    ref_sensor: str = "default"     # one of SENSOR_KINDS, the reference's
+    turn: str = "random"            # one of TURN_KINDS
 
 
 PROTOCOLS = {
@@ -36,9 +57,12 @@ PROTOCOLS = {
     "mild": Protocol("mild", query_mask="mild"),
     "first-frame": Protocol("first-frame", fixed_reference=True),
     "real-like": Protocol("real-like", query_mask="bleed", query_sensor="real-like"),
+    "real-reference": Protocol("real-reference", (0.0, 180.0), query_mask="bleed", query_sensor="real-capture",
+                               ref_mask="bleed", ref_sensor="real-capture", turn="mixed"),
 }
 # seeds of each protocol's pairs; fixed so that a new protocol never renumbers the others
-_PROTOCOL_CODES = {"challenging": 0, "first-frame": 1, "mild": 2, "view-pairs": 3, "real-like": 4}
+_PROTOCOL_CODES = {"challenging": 0, "first-frame": 1, "mild": 2, "view-pairs": 3, "real-like": 4,
+                   "real-reference": 5}
 BIN_DEG = 10.0
 
 

@@ -16,6 +16,13 @@ uniformly over 10-degree bins):
                  edge bands, projector shadows, texture holes, disparity steps, 1-2 px
                  depth-to-RGB misregistration) with its mask bleeding 1-3 px onto the background;
                  the reference through the default sensor (a rendered reference, as in practice)
+  "real-reference": 0-180 deg, BOTH views through SensorConfig.real_capture() (real-like plus a
+                 per-capture depth offset, scale error and smooth distortion) with masks bleeding
+                 1-3 px, as two real captures are; half the pairs (alternating over the indices,
+                 pair.meta["turn"]) a random-axis turn, half an object resting on the table on a
+                 stable face in both views, turned about the table's normal between the captures,
+                 each camera at its own elevation (meta "up_model", "query_table_normal",
+                 "ref_table_normal")
 """
 from __future__ import annotations
 
@@ -24,10 +31,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from regtool.data.asset import MeshAsset
 from regtool.data.pair_types import (  # noqa: F401  (re-exported: the pair API lives here)
-    _PROTOCOL_CODES, BIN_DEG, PROTOCOLS, Pair, Protocol, get_protocol, mesh_file)
+    _PROTOCOL_CODES, BIN_DEG, MASK_KINDS, PROTOCOLS, SENSOR_KINDS, TURN_KINDS, Pair, Protocol, get_protocol,
+    mesh_file)
 from regtool.data.masks import challenging_dilation, dilate, mild_mask_noise
 from regtool.data.render import RenderedView
 from regtool.data.scene import SceneConfig
@@ -70,24 +79,172 @@ def sample_rotation_pair(rng: np.random.Generator, symmetries: np.ndarray,
     return R_a, best[1], best[2]
 
 
+def _frame_with_z(n: np.ndarray) -> np.ndarray:
+    """(3,) unit vector -> a (3, 3) rotation whose third column is n."""
+    n = np.asarray(n, np.float64) / np.linalg.norm(n)
+    helper = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
+    x = np.cross(helper, n)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(n, x), n], axis=1)
+
+
+_RESTING_CACHE: dict = {}
+
+
+def resting_up_axes(asset: MeshAsset) -> tuple[np.ndarray, np.ndarray]:
+    """The asset's stable resting faces -> (up axes (F, 3) unit, model frame; probabilities (F,)).
+
+    A face is a plane of the convex hull (coplanar hull triangles merged) over which the hull's
+    volume centroid projects inside the face; its up axis is minus its outward normal (what
+    points away from the table when the object lies on it) and its probability is proportional
+    to its area. Without a stable face (a degenerate hull) every face counts. Memoised per
+    vertex array."""
+    import zlib
+
+    key = (asset.obj_id, zlib.crc32(np.ascontiguousarray(asset.vertices).tobytes()), len(asset.vertices))
+    if key not in _RESTING_CACHE:
+        if len(_RESTING_CACHE) > 256:
+            _RESTING_CACHE.clear()
+        _RESTING_CACHE[key] = _resting_up_axes(asset)
+    return _RESTING_CACHE[key]
+
+
+def _resting_up_axes(asset: MeshAsset) -> tuple[np.ndarray, np.ndarray]:
+    from scipy.spatial import ConvexHull
+
+    pts = asset.vertices[asset.hull_vertex_ids]
+    hull = ConvexHull(pts)
+    tri = pts[hull.simplices]                                     # (T, 3, 3)
+    inner = pts.mean(axis=0)
+    vols = np.abs(np.einsum("ij,ij->i", tri[:, 0] - inner, np.cross(tri[:, 1] - inner, tri[:, 2] - inner))) / 6
+    centroid = ((tri.sum(axis=1) + inner) / 4 * vols[:, None]).sum(axis=0) / max(vols.sum(), 1e-18)
+    normals = hull.equations[:, :3]
+    areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    keys = np.round(hull.equations / np.array([0.02, 0.02, 0.02, 0.002 * asset.diameter])).astype(np.int64)
+    _, face = np.unique(keys, axis=0, return_inverse=True)
+    face = face.reshape(-1)
+    ups, weights = [], []
+    for f in range(face.max() + 1):
+        ids = np.flatnonzero(face == f)
+        n = normals[ids].sum(axis=0)
+        n /= np.linalg.norm(n)
+        c = centroid - n * ((centroid - tri[ids, 0]) @ n).mean()    # the centroid projected on the face
+        stable = False
+        for a, b, cc in tri[ids]:                                   # inside one of its triangles?
+            m = np.stack([b - a, cc - a], axis=1)
+            uv = np.linalg.lstsq(m, c - a, rcond=None)[0]
+            if uv.min() >= -1e-6 and uv.sum() <= 1 + 1e-6:
+                stable = True
+                break
+        ups.append(-n)
+        weights.append(areas[ids].sum() * (1.0 if stable else 0.0))
+    ups, weights = np.array(ups), np.array(weights)
+    if weights.sum() <= 0:
+        weights = np.array([areas[face == f].sum() for f in range(face.max() + 1)])
+    return ups, weights / weights.sum()
+
+
+def _reduced_angles_deg(R_a: np.ndarray, R_bs: np.ndarray, symmetries: np.ndarray) -> np.ndarray:
+    """symmetry_reduced_angle_deg of R_a against each of R_bs (K, 3, 3) -> (K,) degrees."""
+    M = np.einsum("ji,kjl->kil", R_a, R_bs)              # R_a^T R_b
+    tr = np.einsum("kij,sij->ks", M, np.asarray(symmetries)[:, :3, :3])
+    return np.degrees(np.arccos(np.clip((tr.max(axis=1) - 1) / 2, -1, 1)))
+
+
+def sample_resting_pair(rng: np.random.Generator, asset: MeshAsset, symmetries: np.ndarray,
+                        scene_cfg: SceneConfig, angle_range=(0.0, 180.0), max_tries: int = 40,
+                        n_yaw: int = 72) -> dict:
+    """Two captures of an object resting on a table: one stable face down in both views (the
+    same model-frame up axis), turned about the table's normal between the captures, each
+    camera at its own elevation (``sample_table_normal``). A 10-degree bin inside angle_range is
+    drawn uniformly (as ``sample_rotation_pair`` does), then faces, table normals and the first
+    yaw are drawn until a second yaw puts the symmetry-reduced relative angle in that bin (the
+    closest one after max_tries).
+
+    -> {"R_a", "R_b": (3, 3) model-to-camera rotations; "n_a", "n_b": (3,) unit table normals
+    in each camera frame (pointing up); "up": (3,) unit up axis, model frame; "angle": degrees},
+    with R_a^T n_a = R_b^T n_b = up."""
+    from regtool.data.scene import sample_table_normal
+
+    lo, hi = angle_range
+    edges = np.arange(lo, hi, BIN_DEG)
+    b_lo = float(rng.choice(edges))
+    b_hi = min(b_lo + BIN_DEG, hi)
+    ups, p = resting_up_axes(asset)
+    best = None
+    for _ in range(max_tries):
+        up = ups[int(rng.choice(len(ups), p=p))]
+        n_a, n_b = sample_table_normal(rng, scene_cfg), sample_table_normal(rng, scene_cfg)
+        R_table_from_model = _frame_with_z(up).T                   # up -> +z of the table frame
+        yaw_a = rng.uniform(0, 2 * np.pi)
+        yaws = yaw_a + (np.arange(n_yaw) + rng.uniform()) * (2 * np.pi / n_yaw)
+        Rz = Rotation.from_rotvec(np.outer(np.r_[yaw_a, yaws], [0, 0, 1.0])).as_matrix()
+        R_a = _frame_with_z(n_a) @ Rz[0] @ R_table_from_model
+        R_bs = _frame_with_z(n_b) @ Rz[1:] @ R_table_from_model
+        angles = _reduced_angles_deg(R_a, R_bs, symmetries)
+        inside = np.flatnonzero((angles >= b_lo) & (angles <= b_hi))
+        if len(inside):
+            k = int(inside[int(rng.integers(len(inside)))])
+            return {"R_a": R_a, "R_b": R_bs[k], "n_a": n_a, "n_b": n_b, "up": up, "angle": float(angles[k])}
+        gap = np.minimum(np.abs(angles - b_lo), np.abs(angles - b_hi))
+        k = int(np.argmin(gap))
+        if best is None or gap[k] < best[0]:
+            best = (gap[k], {"R_a": R_a, "R_b": R_bs[k], "n_a": n_a, "n_b": n_b, "up": up, "angle": float(angles[k])})
+    return best[1]
+
+
+def turn_kind(protocol: Protocol, index: int, n_targets: int) -> str:
+    """"random" or "resting": the protocol's turn, a "mixed" one alternating over the indices so
+    that every object gets both kinds in equal share (index // n_targets + index % n_targets even:
+    random)."""
+    if protocol.turn != "mixed":
+        return protocol.turn
+    return "resting" if (index // max(n_targets, 1) + index % max(n_targets, 1)) % 2 else "random"
+
+
 # --------------------------------------------------------------------------- views
-def perturb_query_mask(mask_visib: np.ndarray, protocol: Protocol, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
-    if protocol.query_mask == "dilate":
+def perturb_mask(mask_visib: np.ndarray, kind: str, protocol: Protocol,
+                 rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    """(H, W) bool visible mask -> (the mask a view is given (H, W) bool, meta): kind "gt" (a copy),
+    "dilate" (radius protocol.dilation_fraction x sqrt(area)), "mild" (segmenter-like noise) or
+    "bleed" (dilated by protocol.bleed_px pixels, as a mask drawn on a misregistered colour image)."""
+    if kind == "dilate":
         mask, radius = challenging_dilation(mask_visib, rng, protocol.dilation_fraction)
         return mask, {"dilation_radius_px": radius}
-    if protocol.query_mask == "mild":
+    if kind == "mild":
         return mild_mask_noise(mask_visib, rng), {}
-    if protocol.query_mask == "bleed":
+    if kind == "bleed":
         radius = int(rng.integers(protocol.bleed_px[0], protocol.bleed_px[1] + 1))
         return dilate(mask_visib, radius), {"bleed_px": radius}
+    if kind != "gt":
+        raise InputError(f"protocol {protocol.name!r}: mask kind expected one of {MASK_KINDS}, got {kind!r}")
     return mask_visib.copy(), {}
+
+
+def perturb_query_mask(mask_visib: np.ndarray, protocol: Protocol, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    """The query's mask under protocol.query_mask (``perturb_mask``)."""
+    return perturb_mask(mask_visib, protocol.query_mask, protocol, rng)
+
+
+def protocol_sensor(kind: str, sensor_cfg: SensorConfig) -> SensorConfig:
+    """A Protocol sensor kind -> SensorConfig: "default" is the caller's ``sensor_cfg``."""
+    if kind == "real-like":
+        return SensorConfig.real_like()
+    if kind == "real-capture":
+        return SensorConfig.real_capture()
+    if kind != "default":
+        raise InputError(f"protocol sensor: expected one of {SENSOR_KINDS}, got {kind!r}")
+    return sensor_cfg
 
 
 def query_sensor(protocol: Protocol, sensor_cfg: SensorConfig) -> SensorConfig:
     """The query's sensor: SensorConfig.real_like() for a real-like protocol, else ``sensor_cfg``."""
-    if protocol.query_sensor == "real-like":
-        return SensorConfig.real_like()
-    return sensor_cfg
+    return protocol_sensor(protocol.query_sensor, sensor_cfg)
+
+
+def ref_sensor(protocol: Protocol, sensor_cfg: SensorConfig) -> SensorConfig:
+    """The reference's sensor (protocol.ref_sensor; "default": ``sensor_cfg``)."""
+    return protocol_sensor(protocol.ref_sensor, sensor_cfg)
 
 
 def make_pair(pair_id: str, asset: MeshAsset, q_view: RenderedView, r_view: RenderedView,
@@ -99,7 +256,10 @@ def make_pair(pair_id: str, asset: MeshAsset, q_view: RenderedView, r_view: Rend
     symmetries = asset_symmetries(asset) if symmetries is None else symmetries
     q_mask, meta = perturb_query_mask(q_view.mask_visib, protocol, rng)
     query = observe(q_view, rng, query_sensor(protocol, sensor_cfg), q_mask)
-    ref = observe(r_view, rng if ref_rng is None else ref_rng, sensor_cfg, r_view.mask_visib)
+    r_rng = rng if ref_rng is None else ref_rng
+    r_mask, r_meta = perturb_mask(r_view.mask_visib, protocol.ref_mask, protocol, r_rng)  # "gt": draws nothing
+    meta.update({f"ref_{k}": v for k, v in r_meta.items()})
+    ref = observe(r_view, r_rng, ref_sensor(protocol, sensor_cfg), r_mask)
     meta.update(query_visib_fract=q_view.visib_fract, ref_visib_fract=r_view.visib_fract,
                 query_mask_amodal=q_view.mask_amodal, ref_mask_amodal=r_view.mask_amodal)
     return Pair(pair_id=pair_id, query=query, ref=ref, T_query_m2c=q_view.T_m2c.copy(),
@@ -156,7 +316,20 @@ def render_pair(index: int, protocol: str | Protocol, targets: list[MeshAsset],
     sensor_cfg = sensor_cfg or SensorConfig()
     syms = asset_symmetries(asset)
     rng = np.random.default_rng([int(seed), _protocol_code(proto.name), int(index)])
-    if proto.fixed_reference:
+    turn = turn_kind(proto, index, len(targets))
+    turn_meta = {}
+    if turn == "resting":
+        if proto.fixed_reference:
+            raise InputError(f"protocol {proto.name!r}: resting turns need a reference of their own (fixed_reference)")
+        rest = sample_resting_pair(rng, asset, syms, scene_cfg, proto.angle_range)
+        r_view = render_target_view(asset, rest["R_b"], rng, distractors, scene_cfg, min_visib, min_pixels,
+                                    table_normal=rest["n_b"])
+        q_view = render_target_view(asset, rest["R_a"], rng, distractors, scene_cfg, min_visib, min_pixels,
+                                    table_normal=rest["n_a"])
+        turn_meta = {"up_model": [float(x) for x in rest["up"]],
+                     "query_table_normal": [float(x) for x in rest["n_a"]],
+                     "ref_table_normal": [float(x) for x in rest["n_b"]]}
+    elif proto.fixed_reference:
         ref_rng = np.random.default_rng([int(seed), _protocol_code(proto.name), 1_000_000 + index % len(targets)])
         R_ref = random_rotation(ref_rng)
         r_view = render_target_view(asset, R_ref, ref_rng, distractors, scene_cfg, min_visib, min_pixels)
@@ -164,9 +337,13 @@ def render_pair(index: int, protocol: str | Protocol, targets: list[MeshAsset],
     else:
         R_q, R_ref, _ = sample_rotation_pair(rng, syms, proto.angle_range)
         r_view = render_target_view(asset, R_ref, rng, distractors, scene_cfg, min_visib, min_pixels)
-    q_view = render_target_view(asset, R_q, rng, distractors, scene_cfg, min_visib, min_pixels)
-    return make_pair(f"{proto.name}_{seed}_{index:06d}", asset, q_view, r_view, proto, rng, sensor_cfg,
+    if turn != "resting":
+        q_view = render_target_view(asset, R_q, rng, distractors, scene_cfg, min_visib, min_pixels)
+    pair = make_pair(f"{proto.name}_{seed}_{index:06d}", asset, q_view, r_view, proto, rng, sensor_cfg,
                      symmetries=syms, mesh_path=mesh_file(asset) if write_meshes else None, ref_rng=ref_rng)
+    if proto.turn != "random":   # the protocols of random turns only keep their meta as it was
+        pair.meta.update(turn=turn, **turn_meta)
+    return pair
 
 
 def generate_pairs(protocol: str, n_pairs: int, seed: int = 0, split: str = "val", n_objects: int = 10,

@@ -106,11 +106,17 @@ def scaled_asset(asset: MeshAsset, factor: float) -> MeshAsset:
     return out
 
 
-def _table_normal(rng, cfg) -> np.ndarray:
+def sample_table_normal(rng: np.random.Generator, cfg: SceneConfig) -> np.ndarray:
+    """(3,) unit normal of the table plane in the camera frame, pointing up (away from the table,
+    towards the camera's side): the camera looks down at an elevation drawn in cfg.elevation_deg,
+    rolled by up to 15 deg."""
     e = np.radians(rng.uniform(*cfg.elevation_deg))
     n = np.array([0.0, -np.cos(e), -np.sin(e)])
     roll = Rotation.from_rotvec([0, 0, np.radians(rng.uniform(-15, 15))]).as_matrix()
     return roll @ n
+
+
+_table_normal = sample_table_normal
 
 
 def _rest_on_plane(asset: MeshAsset, T: np.ndarray, normal, offset) -> np.ndarray:
@@ -144,18 +150,25 @@ def _slide_to_contact(target_scene, d_asset: MeshAsset, T_d: np.ndarray, directi
 
 
 def build_scene(rng: np.random.Generator, target: MeshAsset, R_m2c: np.ndarray,
-                distractor_pool: list[MeshAsset], cfg: SceneConfig) -> SceneSpec:
-    """Random scene with ``target`` at model-to-camera rotation R_m2c (objects[0] is the target)."""
+                distractor_pool: list[MeshAsset], cfg: SceneConfig,
+                table_normal: np.ndarray | None = None) -> SceneSpec:
+    """Random scene with ``target`` at model-to-camera rotation R_m2c (objects[0] is the target).
+    table_normal: (3,) unit camera-frame normal of the table plane (pointing up) to use instead
+    of a random one (the target then rests on the plane as R_m2c puts it)."""
     K, w, h = sample_camera(rng, cfg)
     T_target = place_target(rng, target, R_m2c, K, w, h, cfg)
     objects = [SceneObject(target, T_target)]
     plane = None
     if cfg.table:
-        for _ in range(10):
-            normal = _table_normal(rng, cfg)
+        if table_normal is not None:
+            normal = np.asarray(table_normal, np.float64) / np.linalg.norm(table_normal)
             offset = float((target.transformed_vertices(T_target) @ normal).min())
-            if offset < -0.1:
-                break
+        else:
+            for _ in range(10):
+                normal = _table_normal(rng, cfg)
+                offset = float((target.transformed_vertices(T_target) @ normal).min())
+                if offset < -0.1:
+                    break
         plane = Plane(normal=normal, offset=offset,
                       texture=make_texture(rng, str(rng.choice(["noise", "stripes", "checkers", "plain", "blobs"])), 64),
                       tile_m=float(rng.uniform(0.08, 0.6)))

@@ -13,12 +13,14 @@ from regtool.observation import Observation
 
 def render_target_view(asset: MeshAsset, R_m2c: np.ndarray, rng: np.random.Generator,
                        distractor_pool: list[MeshAsset], scene_cfg: SceneConfig,
-                       min_visib: float = 0.5, min_pixels: int = 300, max_tries: int = 12) -> RenderedView:
+                       min_visib: float = 0.5, min_pixels: int = 300, max_tries: int = 12,
+                       table_normal: np.ndarray | None = None) -> RenderedView:
     """Render the target at rotation R_m2c in a random scene, retrying scenes until the target's
-    visible fraction >= min_visib and it covers >= min_pixels pixels."""
+    visible fraction >= min_visib and it covers >= min_pixels pixels. table_normal: (3,) unit
+    camera-frame normal of the table plane (``build_scene``), None for a random one."""
     best = None
     for _ in range(max_tries):
-        view = build_scene(rng, asset, R_m2c, distractor_pool, scene_cfg).render()
+        view = build_scene(rng, asset, R_m2c, distractor_pool, scene_cfg, table_normal).render()
         n = int(view.mask_visib.sum())
         if view.visib_fract >= min_visib and n >= min_pixels:
             return view
