@@ -3,6 +3,8 @@ simulated sensor (``SensorConfig``) does to the same render.
 
     python examples/real_sensor_study.py --frames data_samples/real/ycbv_000629,data_samples/real/ycbv_000001 \
         --out reports/sensor_study [--config real_like] [--sim-seeds 8] [--figure docs/figures/sensor_residuals.png]
+    python examples/real_sensor_study.py --config real_capture --sim-seeds 4 --out reports/sensor_study_pairs \
+        --frames "$(ls -d data_samples/real/ycbv_000629 data_samples/real/ycbv_000001 data_samples/real/ycbv_pairs/*/ | paste -sd,)"
 
 For every object of a real frame with a mesh, the frame's meshes are rendered at their
 ground-truth poses (z-buffered together, so objects occlude each other as in the image) and the
@@ -15,11 +17,17 @@ outside it, then ``apply_depth_effects`` with the chosen config; the mean over -
   bias_mm                          median of real - render over valid I pixels
   outliers_interior                fraction of valid I pixels off the render by > 2 cm
   flying_rim                       fraction of valid E pixels off the render by > 1 cm
-  corr_1px / corr_3px              correlation of the I residual with itself 1 / 3 px to the right
+  corr_1px / corr_3px / corr_10px  correlation of the I residual with itself 1 / 3 / 10 px to the right
+                                   (near 1 at 10 px: a smooth, per-capture distortion of the depth)
   missing_at_1..4px                fraction of silhouette pixels 1, 2, 3, 4 px from its border without depth
   shift_px                         max(|du|, |dv|) of the integer shift (du, dv) of the depth image,
                                    |du|, |dv| <= 4, that brings it closest to the render (mean
                                    truncated residual): depth-to-colour misalignment plus pose error
+
+The frames' folders are those ``regtool.data.real_query.load_real_scene`` reads (a ``mesh`` path
+in scene.json, as data_samples/real/ycbv_pairs has, or models/NAME.ply). Below the per-object
+rows, a summary gives per depth kind the mean of each measure and the spread (std) of bias_mm over
+the objects: the spread is what one capture's depth offset adds against another's.
 
 Writes OUT/sensor_study.md (one table) and, with --figure, a PNG of the residual images.
 """
@@ -87,7 +95,7 @@ def residual_stats(depth: np.ndarray, render: np.ndarray, silhouette: np.ndarray
             "sigma_mm": float(1482.6 * np.median(np.abs(ri - np.median(ri)))), "bias_mm": float(1000 * np.median(ri)),
             "outliers_interior": float((np.abs(ri) > 0.02).mean()),
             "flying_rim": float((np.abs(good_rim) > 0.01).mean()) if len(good_rim) else float("nan"),
-            "corr_1px": corr(1), "corr_3px": corr(3), "shift_px": float(max(abs(shift[0]), abs(shift[1])))}
+            "corr_1px": corr(1), "corr_3px": corr(3), "corr_10px": corr(10), "shift_px": float(max(abs(shift[0]), abs(shift[1])))}
 
 
 def simulated_depth(frame: dict, render: np.ndarray, silhouette: np.ndarray, cfg: SensorConfig,
@@ -116,18 +124,26 @@ def study(frames: list[str], cfg: SensorConfig, sim_seeds: int) -> list[dict]:
 
 
 COLUMNS = ("missing_interior", "missing_at_1px", "missing_at_2px", "missing_at_3px", "missing_at_4px",
-           "sigma_mm", "bias_mm", "outliers_interior", "flying_rim", "corr_3px", "shift_px")
+           "sigma_mm", "bias_mm", "outliers_interior", "flying_rim", "corr_3px", "corr_10px", "shift_px")
+
+
+def _cells(values) -> str:
+    return " | ".join(f"{v:.3f}" if abs(v) < 10 else f"{v:.1f}" for v in values)
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| object | depth | " + " | ".join(COLUMNS) + " |", "|---|---|" + "---|" * len(COLUMNS)]
+    lines = ["| frame | object | depth | " + " | ".join(COLUMNS) + " |", "|---|---|---|" + "---|" * len(COLUMNS)]
     for row in rows:
         for kind in ("real", "simulated"):
-            cells = []
-            for c in COLUMNS:
-                v = row[kind][c]
-                cells.append(f"{v:.3f}" if abs(v) < 10 else f"{v:.1f}")
-            lines.append(f"| {row['object']} | {kind} | " + " | ".join(cells) + " |")
+            lines.append(f"| {row['frame']} | {row['object']} | {kind} | " + _cells(row[kind][c] for c in COLUMNS) + " |")
+    if len(rows) > 1:
+        for kind in ("real", "simulated"):
+            means = [float(np.nanmean([r[kind][c] for r in rows])) for c in COLUMNS]
+            lines.append(f"| mean | {len(rows)} objects | {kind} | " + _cells(means) + " |")
+        for kind in ("real", "simulated"):
+            spread = float(np.std([r[kind]["bias_mm"] for r in rows]))
+            cells = [f"{spread:.2f}" if c == "bias_mm" else "" for c in COLUMNS]
+            lines.append(f"| std of bias_mm | {len(rows)} objects | {kind} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -163,11 +179,14 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", required=True, help="comma-separated real frame folders (scene.json + meshes)")
     parser.add_argument("--out", required=True)
-    parser.add_argument("--config", default="real_like", help="SensorConfig constructor: real_like or default")
+    parser.add_argument("--config", default="real_like", choices=["real_like", "real_capture", "default"],
+                        help="SensorConfig constructor: real_like (the real-like protocol's query), real_capture "
+                             "(both views of the real-reference protocol) or default")
     parser.add_argument("--sim-seeds", type=int, default=8)
     parser.add_argument("--figure", default=None, help="PNG path for the residual images")
     args = parser.parse_args(argv)
-    cfg = SensorConfig.real_like() if args.config == "real_like" else SensorConfig()
+    cfg = {"real_like": SensorConfig.real_like, "real_capture": SensorConfig.real_capture,
+           "default": SensorConfig}[args.config]()
     rows = study([f for f in args.frames.split(",") if f], cfg, args.sim_seeds)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
