@@ -86,3 +86,17 @@ def test_bench_reads_the_folder_and_reports_the_gap_bins(folder, tmp_path):
     summary = json.loads((tmp_path / "bench" / "summary.json").read_text())
     bins = summary["accuracy"]["fpfh_ransac"]["gap_bins"]
     assert [(b["lo_deg"], b["n"]) for b in bins] == [(0.0, 2), (120.0, 4)]     # 2 mustard 48 deg, 4 boxes 180 deg
+
+
+def test_an_entry_with_several_references_becomes_a_reference_set_pair():
+    from regtool.eval.bench import reference_of
+    from regtool.reference import ReferenceSet
+
+    pairs = load_pairs(str(real_data("ycbv_sets")))
+    assert len(pairs) == 6 and all(len(p.meta["references"]) == 2 for p in pairs)
+    for pair in pairs:
+        assert pair.rotation_deg == pytest.approx(min(pair.meta["gaps_deg"]))
+        k = pair.meta["nearest_reference"]
+        np.testing.assert_array_equal(pair.meta["references"][k][1], pair.T_ref_m2c)
+    assert sorted(round(g) for g in pairs[0].meta["gaps_deg"]) == [48, 146]
+    assert isinstance(reference_of(pairs[0]), ReferenceSet)

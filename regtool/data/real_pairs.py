@@ -9,10 +9,13 @@ metres model -> camera, ``mask``, ``mesh`` and ``model_points`` paths), and a ``
 
     {"pairs": [{"object": "006_mustard_bottle", "query": "0001_000001", "reference": "0002_000020"}, ...]}
 
-``query`` / ``reference`` name frame sub-folders; ``object`` an object of both frames'
-``scene.json``. Ground truth: T_ref_from_query = T_ref_m2c @ inv(T_query_m2c). A ``pairs.json``
-whose entries name their views by folder (strings) is this format; a BOP pair list (written by
-``regtool render``) names them by ``{scene_id, im_id, gt_id}``.
+``query`` / ``reference`` name frame sub-folders (a relative path such as ``../other/0001_000001``
+works too); ``object`` an object of both frames' ``scene.json``. Ground truth: T_ref_from_query =
+T_ref_m2c @ inv(T_query_m2c). An entry may name several references, ``"references": [FRAME, ...]``,
+for ``regtool.prepare_reference(refs, poses=...)``: its Pair's ``meta["references"]`` holds them all
+as [(Observation, T_m2c)], ``ref`` the nearest one and ``rotation_deg`` the gap to it. A
+``pairs.json`` whose entries name their views by folder (strings) is this format; a BOP pair list
+(written by ``regtool render``) names them by ``{scene_id, im_id, gt_id}``.
 """
 from __future__ import annotations
 
@@ -37,8 +40,15 @@ def _pair_entries(folder: Path) -> list | None:
 def is_real_pair_list(folder) -> bool:
     """True when ``folder/pairs.json`` lists real-reference pairs (views named by frame folder)."""
     entries = _pair_entries(Path(folder))
-    return bool(entries) and all(isinstance(e, dict) and isinstance(e.get("query"), str)
-                                 and isinstance(e.get("reference"), str) for e in entries)
+    return bool(entries) and all(isinstance(e, dict) and isinstance(e.get("query"), str) and _reference_frames(e)
+                                 for e in entries)
+
+
+def _reference_frames(entry: dict) -> list[str]:
+    """The reference frame folders an entry names ("reference" or "references"); [] when malformed."""
+    refs = entry.get("references", [entry.get("reference")])
+    ok = isinstance(refs, list) and refs and all(isinstance(r, str) for r in refs)
+    return list(refs) if ok else []
 
 
 def real_reference_pairs(folder, n_pairs: int | None = None) -> list:
@@ -77,13 +87,19 @@ def real_reference_pairs(folder, n_pairs: int | None = None) -> list:
     for e in entries:
         name = str(e.get("object", ""))
         query, q_obj = view(e["query"], name)
-        ref, r_obj = view(e["reference"], name)
-        pair = Pair(pair_id=f"{REAL_REFERENCE_PROTOCOL}_{e['query']}_{e['reference']}_{name}", query=query, ref=ref,
-                    T_query_m2c=q_obj.T_m2c.copy(), T_ref_m2c=r_obj.T_m2c.copy(), obj_id=name,
-                    model_points=q_obj.model_points, diameter=q_obj.diameter, symmetries=np.eye(4)[None],
-                    mesh_path=q_obj.mesh_path, protocol=REAL_REFERENCE_PROTOCOL, rotation_deg=0.0,
-                    query_visib_mask=q_obj.mask.copy(),
-                    meta={"query_frame": e["query"], "reference_frame": e["reference"]})
-        pair.rotation_deg = rotation_angle_deg(pair.T_ref_from_query)
-        pairs.append(pair)
+        ref_frames = _reference_frames(e)
+        refs = [view(frame, name) for frame in ref_frames]
+        gaps = [rotation_angle_deg(r_obj.T_m2c[:3, :3] @ q_obj.T_m2c[:3, :3].T) for _, r_obj in refs]
+        k = int(np.argmin(gaps))
+        ref, r_obj = refs[k]
+        label = ref_frames[0] if "reference" in e else "+".join(Path(f).name for f in ref_frames)
+        meta = {"query_frame": e["query"], "reference_frame": ref_frames[k]}
+        if "references" in e:
+            meta.update(references=[(obs, obj.T_m2c.copy()) for obs, obj in refs], nearest_reference=k,
+                        gaps_deg=[float(g) for g in gaps])
+        pairs.append(Pair(pair_id=f"{REAL_REFERENCE_PROTOCOL}_{Path(e['query']).name}_{label}_{name}", query=query, ref=ref,
+                          T_query_m2c=q_obj.T_m2c.copy(), T_ref_m2c=r_obj.T_m2c.copy(), obj_id=name,
+                          model_points=q_obj.model_points, diameter=q_obj.diameter, symmetries=np.eye(4)[None],
+                          mesh_path=q_obj.mesh_path, protocol=REAL_REFERENCE_PROTOCOL, rotation_deg=float(gaps[k]),
+                          query_visib_mask=q_obj.mask.copy(), meta=meta))
     return pairs
