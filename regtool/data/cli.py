@@ -1,6 +1,6 @@
 """`regtool render`: render a fixed pair set to BOP format + pairs.json (resumable).
 
-    regtool render --out DIR --pairs N --protocol {view-pairs,challenging,first-frame,mild}
+    regtool render --out DIR --pairs N --protocol {view-pairs,challenging,first-frame,mild,real-like,real-reference}
                    --seed S [--meshes DIR] [--split val|train] [--objects K] [--width W --height H]
                    [--workers N] [--rgb-format png|jpg]
 
