@@ -11,7 +11,9 @@ list is its members' picks, refined and picked like any candidates.
 from __future__ import annotations
 
 import copy
-from concurrent.futures import ThreadPoolExecutor
+import threading
+from concurrent.futures import ThreadPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass
 from time import perf_counter
 
@@ -117,7 +119,7 @@ def _run_learned(name, backend, recipe: Recipe, backends: dict, stage: Selection
     pool_backends = {n: backends[n] for n in recipe.pool}
     workers = min(recipe.workers or available_cores(), max(1, len(pool_backends)))
     t_start = perf_counter()
-    with ThreadPoolExecutor(max_workers=workers) as executor, torch_threads(recipe.num_threads):
+    with _pool_executor(workers) as executor, torch_threads(recipe.num_threads):
         early = recipe.stop_above is not None and bool(pool_backends)
         futures = {} if early else _start_pool(executor, pool_backends, query_view, ref_view, seed)
         learned = backend.propose(query_view, ref_view, seed)
@@ -158,6 +160,48 @@ def _run_learned(name, backend, recipe: Recipe, backends: dict, stage: Selection
         out.info.update(pool_run=not stopped, p_learned=p_learned)
     out.timings["model_and_pool"] = perf_counter() - t_start
     return MethodRun(name, out, True, selection.consensus, dict(out.timings))
+
+
+# The pool members run on threads kept for the process (one set per worker count): starting
+# threads anew for every call cost 0.06 s per thread on a loaded 2-core machine (cProfile of the
+# default on the data_samples pairs). False: a new ThreadPoolExecutor per call (for timing only).
+KEEP_POOL_THREADS = True
+_EXECUTORS: dict = {}
+_EXECUTORS_LOCK = threading.Lock()
+
+
+@contextmanager
+def _pool_executor(workers: int):
+    """An executor of ``workers`` threads for one call's pool members: the process's kept one
+    (KEEP_POOL_THREADS), else a new one shut down on exit. As a ``with ThreadPoolExecutor`` block,
+    the block ends only when every task it submitted has ended (an error path included); calls
+    sharing the kept threads only queue."""
+    if not KEEP_POOL_THREADS:
+        with ThreadPoolExecutor(max_workers=workers) as executor:
+            yield executor
+        return
+    with _EXECUTORS_LOCK:
+        executor = _EXECUTORS.get(workers)
+        if executor is None:
+            executor = _EXECUTORS[workers] = ThreadPoolExecutor(max_workers=workers,
+                                                                thread_name_prefix="regtool-pool")
+    submitted = _Submitted(executor)
+    try:
+        yield submitted
+    finally:
+        wait(submitted.futures)
+
+
+class _Submitted:
+    """``submit`` onto a kept executor, remembering the futures (``_pool_executor`` waits for them)."""
+
+    def __init__(self, executor):
+        self.executor, self.futures = executor, []
+
+    def submit(self, fn, *args, **kwargs):
+        future = self.executor.submit(fn, *args, **kwargs)
+        self.futures.append(future)
+        return future
 
 
 def _start_pool(executor, pool_backends: dict, query_view, ref_view, seed: int) -> dict:

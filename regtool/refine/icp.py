@@ -124,26 +124,50 @@ def _estimation(method: str, kernel):
     return reg.TransformationEstimationForGeneralizedICP(1e-3, kernel)
 
 
-def _level_clouds(query_pcd, ref_pcd, voxel: float, radius: float, source_normals: bool = True):
+# Each view keeps its levels' clouds (``regtool.preprocess.view_cached``): the selection stage
+# refines candidates in several calls on one pair, and a Reference's view serves every query.
+# False: every call voxelises and estimates normals again (the same clouds; for timing only).
+CACHE_LEVEL_CLOUDS = True
+
+
+def _level_cloud(view, pcd, voxel: float, radius: float, normals: bool):
+    """One view's cloud at ``voxel`` m (metres, its camera frame), with normals within ``radius`` m
+    when ``normals``; at voxel / 4 where ``voxel`` leaves fewer than MIN_REFINE_POINTS; None where
+    that is still too few. Built once per (view, voxel, radius, normals) and kept on the view
+    (read-only: ICP never modifies it). ``pcd``: () -> the view's full Open3D cloud."""
+    from regtool.geometry.sampling import voxel_downsample
+    from regtool.preprocess import view_cached
+
+    def build():
+        full = pcd()
+        down = downsample_with_normals(full, voxel, radius) if normals else voxel_downsample(full, voxel)
+        if len(down.points) < MIN_REFINE_POINTS:
+            down = downsample_with_normals(full, voxel / 4.0, radius) if normals else voxel_downsample(full, voxel / 4.0)
+        return down if len(down.points) >= MIN_REFINE_POINTS else None
+
+    if not CACHE_LEVEL_CLOUDS:
+        return build()
+    return view_cached(view, ("refine_level_cloud", float(voxel), float(radius), bool(normals)), build)
+
+
+def _level_clouds(query_view, ref_view, query_pcd, ref_pcd, voxel: float, radius: float,
+                  source_normals: bool = True):
     """Both clouds at ``voxel`` with normals (the query's only when ``source_normals``: point-to-
     point and point-to-plane ICP read the target's alone); None where a cloud has too few points
-    even raw."""
-    from regtool.geometry.sampling import voxel_downsample
-
+    even raw. query_pcd, ref_pcd: () -> the views' full Open3D clouds."""
     pair = []
-    for pcd, normals in ((query_pcd, source_normals), (ref_pcd, True)):
-        down = downsample_with_normals(pcd, voxel, radius) if normals else voxel_downsample(pcd, voxel)
-        if len(down.points) < MIN_REFINE_POINTS:
-            down = downsample_with_normals(pcd, voxel / 4.0, radius) if normals else voxel_downsample(pcd, voxel / 4.0)
-        if len(down.points) < MIN_REFINE_POINTS:
+    for view, pcd, normals in ((query_view, query_pcd, source_normals), (ref_view, ref_pcd, True)):
+        down = _level_cloud(view, pcd, voxel, radius, normals)
+        if down is None:
             return None
         pair.append(down)
     return pair
 
 
-def _is_degenerate(pcd) -> bool:
-    """True when the points span less than a plane's worth of directions (a line or a point)."""
-    pts = np.asarray(pcd.points)
+def _is_degenerate(points) -> bool:
+    """points (N, 3) (or an Open3D PointCloud) -> True when they span less than a plane's worth of
+    directions (a line or a point)."""
+    pts = np.asarray(getattr(points, "points", points), dtype=np.float64)
     sv = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
     return bool(sv[0] <= 0 or sv[1] < 1e-6 * sv[0])
 
@@ -192,17 +216,17 @@ def refine_poses(query_view, ref_view, T_inits, method: str = "point_to_plane",
         levels = tuple((v * extent, d * extent) for v, d in opts.levels)
     base["scale"] = {"extent": extent, "source": "metric" if opts.levels_m is not None else "relative",
                      "normal_radius": float(radius)}
-    query_pcd, ref_pcd = query_view.point_cloud(), ref_view.point_cloud()
-    if len(query_pcd.points) < MIN_REFINE_POINTS or len(ref_pcd.points) < MIN_REFINE_POINTS \
-            or _is_degenerate(query_pcd) or _is_degenerate(ref_pcd):
+    if len(query_view.points) < MIN_REFINE_POINTS or len(ref_view.points) < MIN_REFINE_POINTS \
+            or _is_degenerate(query_view.points) or _is_degenerate(ref_view.points):
         info = {**base, "levels": [], "note": "clouds too small or degenerate for ICP; pose returned unchanged",
                 "fitness": 0.0, "inlier_rmse": 0.0, "skipped": True}
         return T_inits.copy(), [dict(info) for _ in T_inits]
 
+    query_pcd, ref_pcd = _once(query_view.point_cloud), _once(ref_view.point_cloud)
     level_clouds = {}    # levels at one voxel share their clouds
     for voxel, _ in levels:
         if voxel not in level_clouds:
-            level_clouds[voxel] = _level_clouds(query_pcd, ref_pcd, voxel, radius,
+            level_clouds[voxel] = _level_clouds(query_view, ref_view, query_pcd, ref_pcd, voxel, radius,
                                                 source_normals=method in ("colored_icp", "gicp"))
     criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
         opts.relative_fitness, opts.relative_rmse, int(opts.max_iterations))
@@ -213,6 +237,17 @@ def refine_poses(query_view, ref_view, T_inits, method: str = "point_to_plane",
             refined.append(T)
             infos.append(info)
     return np.stack(refined), infos
+
+
+def _once(make):
+    """() -> make(), called at most once (the full cloud, only where a level cloud is built)."""
+    kept = []
+
+    def get():
+        if not kept:
+            kept.append(make())
+        return kept[0]
+    return get
 
 
 def _refine_one(method: str, T_init: np.ndarray, level_clouds: dict, levels, opts: RefineOptions, base: dict,

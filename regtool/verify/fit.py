@@ -26,13 +26,10 @@ class FitScorer:
     """
 
     def __init__(self, query_view, ref_view, threshold: float, max_points: int | None = None):
-        from scipy.spatial import cKDTree
-
         voxel = FITNESS_VOXEL_REL * ref_view.extent
-        query_all = np.asarray(query_view.point_cloud().voxel_down_sample(voxel).points)
-        ref_all = np.asarray(ref_view.point_cloud().voxel_down_sample(voxel).points)
+        query_all, self.query_tree = voxelised_with_tree(query_view, voxel)
+        ref_all, self.tree = voxelised_with_tree(ref_view, voxel)
         self.src, self.dst = even_subset(query_all, max_points), even_subset(ref_all, max_points)
-        self.tree, self.query_tree = cKDTree(ref_all), cKDTree(query_all)
         self.threshold = float(threshold)
 
     def fitness_many(self, Ts: np.ndarray) -> np.ndarray:
@@ -67,6 +64,28 @@ class FitScorer:
         if not inl.any():
             return 0.0, 0.0
         return float(inl.mean()), float(np.sqrt(np.mean(dist[inl] ** 2)))
+
+
+# Each view keeps its voxelised cloud and k-d tree (``regtool.preprocess.view_cached``): the
+# verifier's scorer and res.fitness's are built on the same clouds, and a Reference's view serves
+# every query. False: built again for each FitScorer (the same values; for timing only).
+CACHE_VOXEL_TREES = True
+
+
+def voxelised_with_tree(view, voxel: float):
+    """A view's points voxel-grid averaged at ``voxel`` m -> ((N, 3) float64 metres, its camera
+    frame; their scipy cKDTree), kept on the view; read-only."""
+    from scipy.spatial import cKDTree
+
+    def build():
+        points = np.asarray(view.point_cloud().voxel_down_sample(voxel).points)
+        return points, cKDTree(points)
+
+    if not CACHE_VOXEL_TREES:
+        return build()
+    from regtool.preprocess import view_cached
+
+    return view_cached(view, ("fit_voxel_tree", float(voxel)), build)
 
 
 def even_subset(points: np.ndarray, max_points: int | None) -> np.ndarray:
