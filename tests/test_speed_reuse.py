@@ -1,0 +1,68 @@
+"""What the speed work of issue 38 reuses gives the values it gave when rebuilt each call: the
+refinement's level clouds and the fit k-d trees kept on each view, the pool threads kept for the
+process. Values only; timing is measured by examples/profile_register.py, never asserted here."""
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from regtool.geometry.se3 import make_transform, random_rotation
+from regtool.pipeline import run
+from regtool.preprocess import view_cache, view_from_point_cloud
+from regtool.refine import icp, refine_poses
+from regtool.verify import fit
+from tests._classical_shapes import asymmetric_mesh, moved_pair
+
+
+def _views(seed: int = 7):
+    rng = np.random.default_rng(seed)
+    T = make_transform(random_rotation(rng, 10.0, 10.0), np.array([0.004, -0.003, 0.002]))
+    q, r = moved_pair(asymmetric_mesh(), T, rng, n=1500)
+    starts = np.stack([T, make_transform(random_rotation(rng, 5.0, 5.0), np.zeros(3)) @ T])
+    return view_from_point_cloud(q, "query"), view_from_point_cloud(r, "ref"), starts
+
+
+@pytest.mark.parametrize("method", ["point_to_plane", "gicp"])
+def test_refinement_on_kept_level_clouds_equals_rebuilt_ones(method, monkeypatch):
+    qv, rv, starts = _views()
+    kept_first, _ = refine_poses(qv, rv, starts, method)
+    keys = [k for k in view_cache(rv).keys() if k[0] == "refine_level_cloud"]
+    assert keys and any(k[0] == "refine_level_cloud" for k in view_cache(qv).keys())
+    kept_again, _ = refine_poses(qv, rv, starts, method)          # from the clouds kept on the views
+    monkeypatch.setattr(icp, "CACHE_LEVEL_CLOUDS", False)
+    qv2, rv2, _ = _views()
+    rebuilt, _ = refine_poses(qv2, rv2, starts, method)
+    assert not view_cache(rv2).keys()
+    np.testing.assert_array_equal(kept_first, kept_again)
+    np.testing.assert_array_equal(kept_first, rebuilt)
+
+
+def test_fit_scores_on_kept_trees_equal_rebuilt_ones(monkeypatch):
+    qv, rv, starts = _views(3)
+    kept = fit.FitScorer(qv, rv, 0.002)
+    again = fit.FitScorer(qv, rv, 0.004)            # another threshold: the same clouds and trees
+    assert again.tree is kept.tree and again.query_tree is kept.query_tree
+    monkeypatch.setattr(fit, "CACHE_VOXEL_TREES", False)
+    rebuilt = fit.FitScorer(qv, rv, 0.002)
+    assert rebuilt.tree is not kept.tree
+    for a, b in ((kept.fitness_many(starts), rebuilt.fitness_many(starts)),
+                 (kept.coverage_many(starts), rebuilt.coverage_many(starts)),
+                 (kept(starts[0]), rebuilt(starts[0]))):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_kept_pool_threads_are_reused_and_each_call_waits_for_its_own_tasks():
+    done = []
+    with run._pool_executor(2) as first:
+        first.submit(lambda: (threading.Event().wait(0.05), done.append("a")))
+    assert done == ["a"]             # the block ended only once its task had
+    with run._pool_executor(2) as second:
+        names = [second.submit(lambda: threading.current_thread().name).result() for _ in range(2)]
+    assert first.executor is second.executor and all(n.startswith("regtool-pool") for n in names)
+    with pytest.raises(ZeroDivisionError):      # an error in the block still waits for the tasks
+        with run._pool_executor(2) as third:
+            third.submit(lambda: (threading.Event().wait(0.05), done.append("b")))
+            1 / 0
+    assert done == ["a", "b"]
