@@ -57,7 +57,27 @@ def test_reference_recovers_moderate_view_changes_of_a_rendered_shape(method, ro
     assert ok >= 4, (method, ok)
 
 
+# ICP must move the RANSAC pose it starts from (info["T_ransac"]) towards the ground truth. Measured
+# over 120 pairs (rng 4 and 40, 20-degree view changes, 1 and 2 threads): ICP moved the pose on
+# 120 (by 0.6 deg / 0.24 mm at least), came closer in both rotation and displacement on 114
+# (95%), and took the median error from 5.0 deg / 3.2 mm to 0.35 deg / 0.46 mm (one pair went
+# from 20 to 96 deg). So: moved on 7 of 8, closer on 5 of 8 (resampled from the 120: fails about
+# 4e-4), and the medians at least halved.
 def test_reference_icp_variant_moves_the_ransac_pose_and_reports_icp_fitness():
-    (q, r), _ = _views(np.random.default_rng(4), 20.0)
-    res = regtool.register(q, r, method="open3d_reference_icp")
-    assert "icp" in res.timings and 0.0 <= res.info["icp_fitness"] <= 1.0
+    rng = np.random.default_rng(4)
+    rows = []
+    for seed in range(8):
+        (q, r), T_gt = _views(rng, 20.0)
+        res = regtool.register(q, r, method="open3d_reference_icp", seed=seed)
+        assert "icp" in res.timings and 0.0 <= res.info["icp_fitness"] <= 1.0
+        T_ransac = np.array(res.info["T_ransac"])
+        pts = prepare_view(q).points
+        rows.append((*pose_errors(T_ransac, T_gt, pts), *pose_errors(res.transformation, T_gt, pts),
+                     *pose_errors(res.transformation, T_ransac, pts)))
+    ransac_rot, ransac_disp, icp_rot, icp_disp, step_rot, step_disp = np.array(rows).T
+    moved = (step_rot > 0.1) | (step_disp > 1e-4)
+    closer = (icp_rot < ransac_rot) & (icp_disp < ransac_disp)
+    assert moved.sum() >= 7 and closer.sum() >= 5, rows
+    assert np.median(icp_rot) < 0.5 * np.median(ransac_rot) and np.median(icp_disp) < 0.5 * np.median(ransac_disp), rows
+    plain = regtool.register(q, r, method="open3d_reference")
+    assert "T_ransac" not in plain.info and "icp" not in plain.timings

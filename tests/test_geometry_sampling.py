@@ -29,7 +29,38 @@ def test_farthest_point_sampling_takes_one_point_from_each_far_apart_cluster():
     idx = farthest_point_indices(points, 5, seed=1)
     assert sorted(labels[idx].tolist()) == [0, 1, 2, 3, 4]
     assert np.array_equal(idx, farthest_point_indices(points, 5, seed=1))
-    assert np.allclose(points[idx], points[idx])  # indices address the input points
+
+
+def _greedy_farthest_points(points: np.ndarray, first: int, n: int) -> list:
+    """Farthest point sampling written out: from ``first``, add the point farthest from those taken."""
+    taken, dist = [first], np.linalg.norm(points - points[first], axis=1)
+    for _ in range(n - 1):
+        taken.append(int(np.argmax(dist)))
+        dist = np.minimum(dist, np.linalg.norm(points - points[taken[-1]], axis=1))
+    return taken
+
+
+def test_farthest_point_indices_are_the_greedy_farthest_points_of_the_input():
+    """The returned indices address the INPUT points: they are the set that greedy farthest point
+    sampling (written out here) takes from one of them, not merely valid indices."""
+    rng = np.random.default_rng(2)
+    points = rng.uniform(-0.1, 0.1, size=(300, 3))
+    for seed in range(3):
+        idx = farthest_point_indices(points, 25, seed=seed)
+        assert idx.dtype == np.int64 and len(np.unique(idx)) == 25
+        greedy_sets = [sorted(_greedy_farthest_points(points, int(first), 25)) for first in idx]
+        assert sorted(idx.tolist()) in greedy_sets, seed
+    # a hand-worked line: from 0, the far end 10, then 5 (halfway), then 2 or 8 (both 2 from the taken)
+    line = np.array([[x, 0.0, 0.0] for x in (0.0, 1.0, 2.0, 5.0, 8.0, 9.0, 10.0)])
+    start = next(s for s in range(100) if farthest_point_indices(line, 1, seed=s).tolist() == [0])
+    assert sorted(farthest_point_indices(line, 3, seed=start).tolist()) == [0, 3, 6]
+    assert sorted(farthest_point_indices(line, 4, seed=start).tolist()) in ([0, 2, 3, 6], [0, 3, 4, 6])
+    # distances alone decide: the input moved rigidly gives the same indices
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_rotvec([0.3, -1.1, 0.4]).as_matrix()
+    idx = farthest_point_indices(points, 25, seed=0)
+    assert np.array_equal(farthest_point_indices(points @ R.T + [0.5, -0.2, 0.9], 25, seed=0), idx)
 
 
 def test_voxel_downsample_averages_the_points_of_each_cell():

@@ -47,12 +47,19 @@ LAYERS = [
     ("regtool.pipeline",),
     ("regtool.api",),
     ("regtool.eval", "regtool.train", "regtool.data", "regtool.viz", "regtool.cli", "regtool.cli_register",
-     "regtool.demo", "regtool.__main__", "regtool"),
+     "regtool.demo", "regtool.__main__"),
 ]
+# The package itself (regtool/__init__.py) sits on the top layer by its exact name only: as a
+# prefix in LAYERS it would give every regtool.* module a layer, and a new module of no listed
+# package could not trip the "not in a layer" assert.
+PACKAGE = "regtool"
 
 
 def _layer(module: str) -> int | None:
-    """The layer of a dotted module name (its longest matching prefix), None if unlisted."""
+    """The layer of a dotted module name (its longest matching prefix in LAYERS; the bare package
+    name is the top layer), None if unlisted."""
+    if module == PACKAGE:
+        return len(LAYERS) - 1
     best = None
     for i, group in enumerate(LAYERS):
         for prefix in group:
@@ -72,15 +79,27 @@ def _regtool_imports(path: Path) -> set[str]:
     return {n for n in _imported_modules(path) if n == "regtool" or n.startswith("regtool.")}
 
 
+def test_a_module_of_no_listed_package_has_no_layer():
+    """What makes the "not in a layer" assert below able to trip: only listed prefixes match."""
+    assert _layer("regtool") == len(LAYERS) - 1
+    assert _layer("regtool.geometry.se3") == 0 and _layer("regtool.backends.fpfh") == 3
+    assert _layer("regtool.api") == 5 and _layer("regtool.apis") is None
+    for unlisted in ("regtool.new_module", "regtool.tools.helper", "regtool_extra", "numpy"):
+        assert _layer(unlisted) is None, unlisted
+
+
 def test_every_module_imports_only_its_own_layer_or_lower_ones():
-    upward = []
+    unlisted, upward = [], []
     for name, path in _modules():
         mine = _layer(name)
-        assert mine is not None, f"{name}: not in a layer of LAYERS"
+        if mine is None:
+            unlisted.append(name)
+            continue
         for imported in _regtool_imports(path):
             theirs = _layer(imported)
             if theirs is not None and theirs > mine:
                 upward.append(f"{name} imports {imported}")
+    assert unlisted == [], "modules in no layer of LAYERS: add each to the layer DESIGN.md gives it"
     assert upward == []
 
 

@@ -197,21 +197,28 @@ def test_the_room_pair_is_scene_sized_and_its_views_differ(room_pair):
     assert rotation_error_deg(T_true, np.eye(4)) > 15.0 and np.linalg.norm(T_true[:3, 3]) > 0.3
 
 
-def _successes(query, ref, T_true, seeds, method="fpfh_ransac", **options) -> list:
-    """The seeds whose pose is within 2 deg and 5 cm of T_true, with a metric 2.5 cm voxel."""
+def _successes(query, ref, T_true, seeds, method="fpfh_ransac", results=None, **options) -> list:
+    """The seeds whose pose is within 2 deg and 5 cm of T_true, with a metric 2.5 cm voxel
+    (``results``, a dict, receives each seed's RegistrationResult)."""
     good = []
     for seed in seeds:
-        rot_deg, trans_m = _errors(regtool.register(query, ref, method=method, voxel=0.025, seed=seed, **options),
-                                   T_true)
+        res = regtool.register(query, ref, method=method, voxel=0.025, seed=seed, **options)
+        if results is not None:
+            results[seed] = res
+        rot_deg, trans_m = _errors(res, T_true)
         if rot_deg < 2.0 and trans_m < 0.05:
             good.append(seed)
     return good
 
 
+# Measured on the room pair (seeds 0-59, 1 and 2 threads): 60 of 60 within 2 deg / 5 cm, the worst
+# at 0.6 deg / 2.7 cm; the slow tests below ask 15 of 16 on two rooms. So 4 of 6 seeds: even a 5%
+# miss rate would fail it about 0.2% of the time.
 def test_fpfh_ransac_registers_a_room_with_a_metric_voxel(room_pair):
     query, ref, T_true = room_pair
-    assert len(_successes(query, ref, T_true, range(4))) == 4
-    res = regtool.register(query, ref, method="fpfh_ransac", voxel=0.025)
+    results = {}
+    assert len(_successes(query, ref, T_true, range(6), results=results)) >= 4
+    res = results[0]
     assert res.info["scale"] == {"extent": pytest.approx(res.info["ref_extent"]), "source": "metric",
                                  "voxel": 0.025, "sources": {"voxel": "metric"}}
     assert res.info["mutual_filter"] is True          # "auto": a scene-sized cloud matches mutually

@@ -23,20 +23,26 @@ def _colour(view, T_to_model):
     return view
 
 
+# Measured over 30 pairs (rng 1000-1029): every variant ended within 1 deg and 2 mm on all 30
+# (worst: icp and point_to_point 0.93 deg / 0.4 mm, point_to_plane 0.2 deg, colored_icp 0.14 deg,
+# gicp 0.37 deg), fitness 0.68 at least. So 4 of 5 pairs.
 @pytest.mark.parametrize("method", REFINE_METHODS)
 def test_every_icp_variant_converges_from_a_10_degree_1_cm_perturbation(method):
-    rng = np.random.default_rng(1)
     mesh = asymmetric_mesh()
-    T = make_transform(random_rotation(rng, 10.0, 10.0), [0.006, -0.005, 0.006])
-    q, r = moved_pair(mesh, T, rng, n=1500)
-    qv, rv = view_from_point_cloud(q, "query"), view_from_point_cloud(r, "ref")
-    _colour(qv, T)
-    _colour(rv, np.eye(4))
-    T_est, info = refine_pose(qv, rv, np.eye(4), method=method)
-    rot, disp = pose_errors(T_est, T, qv.points)
-    assert rot < 1.0 and disp < 0.002, (method, rot, disp, info)
-    assert info["method"] == method and "note" not in info
-    assert 0.5 < info["fitness"] <= 1.0
+    errors = []
+    for i in range(5):
+        rng = np.random.default_rng(1000 + i)
+        shift = rng.normal(size=3)
+        T = make_transform(random_rotation(rng, 10.0, 10.0), 0.01 * shift / np.linalg.norm(shift))
+        q, r = moved_pair(mesh, T, rng, n=1500)
+        qv, rv = view_from_point_cloud(q, "query"), view_from_point_cloud(r, "ref")
+        _colour(qv, T)
+        _colour(rv, np.eye(4))
+        T_est, info = refine_pose(qv, rv, np.eye(4), method=method)
+        assert info["method"] == method and "note" not in info
+        assert 0.5 < info["fitness"] <= 1.0
+        errors.append(pose_errors(T_est, T, qv.points))
+    assert sum(rot < 1.0 and disp < 0.002 for rot, disp in errors) >= 4, (method, errors)
 
 
 def test_colored_icp_without_colours_falls_back_to_point_to_plane_and_says_so():
@@ -165,17 +171,34 @@ def test_open3d_threads_sets_the_limit_inside_and_restores_it():
     assert o3d.utility.get_max_threads() == before
 
 
+# A coarse backend: fpfh_ransac at twice its voxel with its own candidate polish off. Measured over
+# 90 pairs (rng 100-129 and 200-259, 40 deg / 2 cm, seeds 0-59, 1 and 2 threads): alone it ends
+# under 1 deg on 3 (median 4.0 deg); with refine="point_to_plane" on 85 (median 0.09 deg). Of the
+# other 5, two were RANSAC flips (173 and 179 deg off) that ICP cannot mend and three kept their
+# 2.5-3.7 deg pose (the verifier rated the ICP pose lower). On the 88 pairs whose coarse pose was
+# under 30 deg, the refined one was never more than 0.1 deg worse. So, over 8 pairs: at least 5
+# under 1 deg (binomial at 85/90: fails about 6e-4), the coarse backend alone at most 3, and all but
+# one of the pairs under 30 deg no worse.
+COARSE = {"method": "fpfh_ransac", "voxel_rel": 0.08, "local_refine_top": 0}
+
+
 def test_register_refine_option_improves_a_coarse_backend():
-    rng = np.random.default_rng(5)
     mesh = asymmetric_mesh()
-    T = make_transform(random_rotation(rng, 40.0, 40.0), [0.01, 0.02, 0.0])
-    q, r = moved_pair(mesh, T, rng, n=1500)
-    coarse = regtool.register(q, r, method="fpfh_ransac")
-    fine = regtool.register(q, r, method="fpfh_ransac", refine="point_to_plane")
-    pts = np.asarray(q.points)
-    assert pose_errors(fine.transformation, T, pts)[0] < 1.0
-    assert pose_errors(fine.transformation, T, pts)[0] <= pose_errors(coarse.transformation, T, pts)[0] + 0.1
-    assert fine.info["refine"]["method"] == "point_to_plane" and "refine" in fine.timings
+    rows = []
+    for i in range(8):
+        rng = np.random.default_rng(100 + i)
+        T = make_transform(random_rotation(rng, 40.0, 40.0), rng.normal(size=3) * 0.02 / np.sqrt(3))
+        q, r = moved_pair(mesh, T, rng, n=1500)
+        coarse = regtool.register(q, r, seed=i, **COARSE)
+        fine = regtool.register(q, r, seed=i, refine="point_to_plane", **COARSE)
+        assert fine.info["refine"]["method"] == "point_to_plane" and "refine" in fine.timings
+        pts = np.asarray(q.points)
+        rows.append((pose_errors(coarse.transformation, T, pts)[0], pose_errors(fine.transformation, T, pts)[0]))
+    coarse_deg, fine_deg = np.array(rows).T
+    assert (coarse_deg < 1.0).sum() <= 3, rows            # the backend alone is coarse here
+    assert (fine_deg < 1.0).sum() >= 5, rows
+    near = coarse_deg < 30.0
+    assert near.sum() >= 6 and (fine_deg[near] <= coarse_deg[near] + 0.1).sum() >= near.sum() - 1, rows
 
 
 def test_refine_rejects_unknown_methods_kernels_and_bad_initial_poses():

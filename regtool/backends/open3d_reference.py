@@ -13,7 +13,8 @@ This is the fifteen-line script a new user writes from Open3D's tutorial, kept e
    point-to-point estimation, 3-point samples, edge-length (0.9) and distance checkers,
    100000 iterations, confidence 0.999;
 6. ``open3d_reference_icp`` only: ``registration_icp`` point-to-plane at 1 voxel on the
-   downsampled clouds, Open3D's default criteria (30 iterations) and L2 loss.
+   downsampled clouds, Open3D's default criteria (30 iterations) and L2 loss; ``info["T_ransac"]``
+   keeps the RANSAC pose it started from.
 
 NOT deterministic: Open3D's RANSAC is multi-threaded, so even with ``o3d.utility.random.seed``
 the pose can differ from run to run. Use it as a yardstick, not as a method to ship.
@@ -129,6 +130,7 @@ class Open3dReference(Backend):
                 "num_inliers": int(len(corr)), "fitness_voxel": float(final.fitness),
                 "deterministic": False}
         if icp_result is not None:
+            info["T_ransac"] = np.asarray(ransac.transformation, dtype=np.float64).tolist()   # where ICP started
             info["icp_fitness"] = float(icp_result.fitness)
             info["icp_inlier_rmse"] = float(icp_result.inlier_rmse)
         return BackendOutput(T, np.asarray(query_down.points), np.asarray(ref_down.points), corr,
