@@ -1,4 +1,4 @@
-"""The public registration API: register(), methods(), absolute_pose()."""
+"""The public registration API: register(), methods(), absolute_pose(); add_capture() for reference sets."""
 from __future__ import annotations
 
 import numbers
@@ -166,6 +166,25 @@ def register_many(queries, ref, **kwargs) -> list:
         raise InputError(f"queries: expected a list of Observations, got {type(queries).__name__}")
     reference = prepare_reference(ref)
     return [register(query, reference, **kwargs) for query in queries]
+
+
+def add_capture(reference_set: ReferenceSet, observation, min_confidence: float = 0.5, **register_options):
+    """Pose ``observation`` (one more capture of the set's object, with its mask) against the
+    ReferenceSet and add it, with the pose found, where ``res.confidence >= min_confidence``: a
+    set built from captures without ground truth. -> the RegistrationResult; ``res.info["added"]``
+    says whether the capture joined the set, ``res.object_pose`` is its pose. register_options:
+    as ``register``."""
+    if not isinstance(reference_set, ReferenceSet):
+        raise InputError(f"reference_set: expected a ReferenceSet (prepare_reference(refs, poses=...)), "
+                         f"got {type(reference_set).__name__}")
+    if not (isinstance(min_confidence, numbers.Real) and 0.0 <= min_confidence <= 1.0):
+        raise InputError(f"min_confidence: expected a probability in [0, 1], got {min_confidence!r}")
+    result = register(observation, reference_set, **register_options)
+    added = result.object_pose is not None and result.confidence >= min_confidence
+    if added:
+        reference_set.add(observation, result.object_pose)
+    result.info["added"] = bool(added)
+    return result
 
 
 def _verification(options: dict, backends: list) -> Verification:

@@ -104,7 +104,7 @@ class ReferenceSet:
     ``register(query, reference_set)`` lets every reference propose, scores every candidate
     against every reference and returns the query's object pose (``res.object_pose``) and the
     relative pose to the reference it is expressed against (``res.info["reference_index"]``).
-    ``add_capture`` poses one more capture against the set and adds it when sure enough.
+    ``regtool.api.add_capture`` poses one more capture against the set and adds it when sure enough.
     """
 
     def __init__(self, references: list, poses: list):
@@ -121,22 +121,16 @@ class ReferenceSet:
     def __len__(self) -> int:
         return len(self.references)
 
-    def add_capture(self, observation, min_confidence: float = 0.5, **register_options):
-        """Pose ``observation`` (a capture of the same object, with its mask) against this set and
-        add it, with the pose found, when ``res.confidence >= min_confidence``. -> the
-        RegistrationResult; ``res.info["added"]`` says whether the capture joined the set (its
-        pose is ``res.object_pose``). register_options: as ``regtool.register``."""
-        from regtool.api import register
+    def add(self, observation, pose) -> None:
+        """Append a reference (an Observation of the same object) with its (4, 4) object-to-camera
+        pose in the set's frame (``regtool.api.add_capture`` finds that pose by registration)."""
+        from regtool.geometry.se3 import check_transform
 
-        if not (isinstance(min_confidence, (int, float)) and 0.0 <= min_confidence <= 1.0):
-            raise InputError(f"min_confidence: expected a probability in [0, 1], got {min_confidence!r}")
-        result = register(observation, self, **register_options)
-        added = result.object_pose is not None and result.confidence >= min_confidence
-        if added:
-            self.references.append(Reference(observation))
-            self.poses.append(np.asarray(result.object_pose, dtype=np.float64).copy())
-        result.info["added"] = bool(added)
-        return result
+        reference = observation if isinstance(observation, Reference) else Reference(observation)
+        if reference.is_point_cloud:
+            raise InputError("ref: a reference set takes RGB-D Observations, not point clouds")
+        self.poses.append(check_transform(pose, "pose"))
+        self.references.append(reference)
 
     def __repr__(self) -> str:
         return f"ReferenceSet({len(self)} references)"

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 import regtool
+from regtool.api import add_capture
 from regtool.errors import InputError
 from regtool.geometry import invert_transform
 from regtool.geometry.se3 import rotation_angle_deg
@@ -123,10 +124,12 @@ def test_a_new_capture_joins_the_set_only_above_the_confidence_asked():
     pairs = _real_pairs()
     pair = pairs[4]                                    # query 0001_000001, reference 0002_000020
     refs = regtool.prepare_reference(pair.ref, poses=[pair.T_ref_m2c])
-    refused = refs.add_capture(pair.query, min_confidence=1.0, method="fpfh_ransac")
+    refused = add_capture(refs, pair.query, min_confidence=1.0, method="fpfh_ransac")
     assert refused.info["added"] is False and len(refs) == 1
-    added = refs.add_capture(pair.query, min_confidence=0.0, method="fpfh_ransac")
+    added = add_capture(refs, pair.query, min_confidence=0.0, method="fpfh_ransac")
     assert added.info["added"] is True and len(refs) == 2
     np.testing.assert_array_equal(refs.poses[1], added.object_pose)
     with pytest.raises(InputError, match="min_confidence"):
-        refs.add_capture(pair.query, min_confidence=2.0)
+        add_capture(refs, pair.query, min_confidence=2.0)
+    with pytest.raises(InputError, match="ReferenceSet"):
+        add_capture(pair.ref, pair.query)
