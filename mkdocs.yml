@@ -15,6 +15,7 @@ nav:
     - When the confidence is low: low_confidence.md
     - Troubleshooting: troubleshooting.md
     - Running on a GPU: gpu.md
+    - Speed of the default call: speed.md
     - Real queries: real_queries.md
     - Benchmarks and BOP datasets: benchmarks.md
     - Training: training.md

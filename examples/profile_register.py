@@ -11,8 +11,8 @@ folder; ``--pairs N`` pairs of each (``--protocol`` is the older name of one ``-
 
 Rows: every method of ``--methods`` (default: the default ``cvsi``, its learned-only
 ``cvsi pool=None``, the pool members and ``open3d_reference_icp``, the plain Open3D FPFH + RANSAC
-+ ICP yardstick), and with ``--before`` the default with the speed changes of issue 38 switched
-off (``cvsi before-38``: the same poses, bit for bit, in the time they took before). For every pair,
++ ICP yardstick), and with ``--before`` the default with the reuse of docs/speed.md switched off
+(``cvsi reuse-off``: the same poses, bit for bit, in the time they took before that reuse). For every pair,
 every row runs once on the same (query, reference) one after the other, so a machine whose load
 drifts (other jobs) slows every row alike; the medians are then comparable within one run only.
 The first call of each method (model loading, imports, warm-up) runs on the first pair before any
@@ -47,7 +47,7 @@ import numpy as np
 
 BASELINE = "open3d_reference_icp"
 DEFAULT_METHODS = f"cvsi,cvsi pool=None,vfm_fpfh,ppf,{BASELINE}"
-BEFORE = "cvsi before-38"
+BEFORE = "cvsi reuse-off"
 
 
 def _ar(errors: list[dict], pairs) -> float:
@@ -59,12 +59,12 @@ def _ar(errors: list[dict], pairs) -> float:
 
 
 def _row(spec: str, options: dict) -> tuple[str, dict]:
-    """A row name -> (method, its register options): "cvsi", "cvsi before-38", or a method with
+    """A row name -> (method, its register options): "cvsi", "cvsi reuse-off", or a method with
     options as key=value words, each value JSON or None ("cvsi pool=None", "cvsi num_threads=2")."""
     method, *words = spec.split()
     opts = dict(options.get(method, {}))
     for word in words:
-        if word == "before-38":
+        if word == "reuse-off":
             continue
         key, eq, value = word.partition("=")
         if not eq:
@@ -74,8 +74,8 @@ def _row(spec: str, options: dict) -> tuple[str, dict]:
 
 
 @contextlib.contextmanager
-def before_38(active: bool):
-    """Inside the block (when ``active``) the reuse that issue 38 added is off: pool threads
+def reuse_off(active: bool):
+    """Inside the block (when ``active``) the reuse that docs/speed.md describes is off: pool threads
     started per call, refinement clouds and fit k-d trees built per call (the same poses, bit
     for bit)."""
     if not active:
@@ -194,7 +194,7 @@ def main(argv=None) -> int:
                     help=f"rows, comma-separated: method names with key=value options, e.g. 'cvsi pool=None', "
                          f"'cvsi num_threads=2' (default {DEFAULT_METHODS})")
     ap.add_argument("--before", action="store_true",
-                    help=f"add the row {BEFORE!r}: the default with issue 38's reuse switched off")
+                    help=f"add the row {BEFORE!r}: the default with the reuse of docs/speed.md switched off")
     ap.add_argument("--reference-once", action="store_true",
                     help="also time each row against a prepared regtool.Reference (cache warm)")
     ap.add_argument("--options", default="{}", help='JSON {method: {option: value}}')
@@ -223,7 +223,7 @@ def main(argv=None) -> int:
     for row in rows:       # model loading, imports, warm-up: once, apart
         method, opts = row_opts[row]
         t0 = perf_counter()
-        with before_38(row == BEFORE):
+        with reuse_off(row == BEFORE):
             res = regtool.register(pairs[0].query, pairs[0].ref, method=method, **opts)
         first_call[row] = {"seconds": perf_counter() - t0, "load": res.timings.get("load")}
     records = {r: [] for r in runs}
@@ -232,7 +232,7 @@ def main(argv=None) -> int:
         for run in runs:
             row, at_ref = run.removesuffix("@ref"), run.endswith("@ref")
             method, opts = row_opts[row]
-            with before_38(row == BEFORE):
+            with reuse_off(row == BEFORE):
                 ref = pair.ref
                 if at_ref:
                     ref = prepared[row]        # one Reference per row: no row warms another's cache

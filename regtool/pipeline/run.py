@@ -162,9 +162,10 @@ def _run_learned(name, backend, recipe: Recipe, backends: dict, stage: Selection
     return MethodRun(name, out, True, selection.consensus, dict(out.timings))
 
 
-# The pool members run on threads kept for the process (one set per worker count): starting
-# threads anew for every call cost 0.06 s per thread on a loaded 2-core machine (cProfile of the
-# default on the data_samples pairs). False: a new ThreadPoolExecutor per call (for timing only).
+# The pool members run on threads kept for the process (one set per worker count) instead of
+# threads started for every call: under cProfile on a loaded 2-core machine each start waited
+# 0.06 s for the new thread to run; outside the profiler the gain is within that machine's noise
+# (docs/speed.md). False: a new ThreadPoolExecutor per call (for timing only).
 KEEP_POOL_THREADS = True
 _EXECUTORS: dict = {}
 _EXECUTORS_LOCK = threading.Lock()
