@@ -141,11 +141,12 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
         """-> (the RegistrationResult against one reference, its SelectionStage)."""
         t0 = perf_counter()
         query_view, ref_view = _prepare(query, reference, needs_image, method_label, preprocess)
+        t_pre = perf_counter() - t0
         stage = SelectionStage(query_view, ref_view, verification)
         runs = [run_method(name, backends[name], backends, stage, query_view, ref_view, int(seed)) for name in names]
         run = runs[0] if len(runs) == 1 else run_list(names, runs, stage)
         return finish_result(run, stage, query_view, ref_view, threshold, refine, refine_options,
-                             {"preprocess": perf_counter() - t0}), stage
+                             {"preprocess": t_pre}), stage
 
     if isinstance(ref, ReferenceSet):
         result = register_with_set(ref, register_one, refine, refine_options)
