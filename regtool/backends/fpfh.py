@@ -14,7 +14,7 @@ re-fitted to their inliers and re-scored by a pose scorer (``POSE_SCORERS``; def
 reference extent, normals agreeing), the best score winning; ``pose_scorer="inliers"`` keeps
 the max-inlier pose. The best ``local_refine_top`` of them are then polished by point-to-plane
 ICP on the voxelised clouds, each kept where its score rises (RANSAC's hypotheses are coarse when
-few matches are right). A verifier plugs in through ``register_pose_scorer``. ``fpfh_fgr`` hands the correspondences to Open3D's Fast Global
+few matches are right), and the pick is settled by ICP to convergence, down to 1 voxel. A verifier plugs in through ``register_pose_scorer``. ``fpfh_fgr`` hands the correspondences to Open3D's Fast Global
 Registration with its random generator seeded (FGR's sampling is sequential, hence reproducible).
 """
 from __future__ import annotations
@@ -25,12 +25,11 @@ from time import perf_counter
 import numpy as np
 
 from regtool._o3d import o3d
-from regtool._threads import open3d_threads
-from regtool.backends.fpfh_scoring import POSE_SCORERS, register_pose_scorer  # noqa: F401 (public here too)
+from regtool.backends.fpfh_scoring import (POSE_SCORERS, polish_pose, register_pose_scorer,  # noqa: F401 (public here too)
+                                           settle_scores)
 from regtool.backends.registry import Backend, BackendFailure, BackendOutput, register_backend
 from regtool.geometry.normals import downsample_with_normals
 from regtool.geometry.se3 import distinct_poses, transform_points
-from regtool.refine.icp import ICP_THREADS
 from regtool.scales import check_metric_options, resolve_lengths
 
 MIN_POINTS = 10            # fewer voxelised points than this: no features worth matching
@@ -44,6 +43,11 @@ CANDIDATE_POOL_FACTOR = 8  # RANSAC keeps this x n_candidates best hypotheses be
 # (each ICP runs over tens of thousands of points).
 SCENE_POINTS = 4000
 SCENE_POLISH_TOP = 3
+# The pick is then SETTLED: point-to-plane ICP at the RANSAC inlier distance, then at 1 voxel (plain
+# Open3D ICP's), each to convergence or SETTLE_ITERATIONS (15 at 1.5 voxels left scene poses cm short
+# of ICP's), kept where the agreement at half a voxel rises (fpfh_scoring.settle_scores: the pose
+# scorer's 1% of a scene's extent cannot tell those poses apart).
+SETTLE_ITERATIONS = 30
 
 
 @dataclass
@@ -249,18 +253,6 @@ def fit_confidence(query_down, ref_down, T: np.ndarray, threshold: float, n_inli
     return fitness * min(1.0, n_inliers / FULL_CONFIDENCE_INLIERS), fitness
 
 
-def polish_pose(query_down, ref_down, T: np.ndarray, max_distance: float, iterations: int) -> np.ndarray:
-    """Point-to-plane ICP of T (4, 4) T_ref_from_query on the voxelised clouds (normals needed),
-    pairing points within ``max_distance`` m, on one Open3D thread (same call, same bits)."""
-    reg = o3d.pipelines.registration
-    with open3d_threads(ICP_THREADS):
-        result = reg.registration_icp(query_down, ref_down, float(max_distance), np.asarray(T, dtype=np.float64),
-                                      reg.TransformationEstimationPointToPlane(),
-                                      reg.ICPConvergenceCriteria(max_iteration=int(iterations)))
-    T_new = np.asarray(result.transformation, dtype=np.float64)
-    return T_new if np.all(np.isfinite(T_new)) else np.asarray(T, dtype=np.float64)
-
-
 class _FpfhBackend(Backend):
     """Shared front end: voxelise, normals, FPFH, feature matching."""
 
@@ -397,7 +389,15 @@ class FpfhRansac(_FpfhBackend):
         counts = np.array([inl.sum() for inl in inlier_sets])
         best = int(np.lexsort((-counts, -np.round(scores, 12)))[0])
         info = {"n": int(len(fitted)), "chosen": best, "scorer": opts.pose_scorer,
-                "scores": scores.tolist(), "inliers": counts.tolist(), "polished": polished}
+                "scores": scores.tolist(), "inliers": counts.tolist(), "polished": polished, "settled": False}
+        if int(n_polish) > 0 and int(opts.local_refine_iterations) > 0:
+            T_set = polish_pose(query_down, ref_down, fitted[best], sorted({threshold, voxel}, reverse=True),
+                                SETTLE_ITERATIONS)
+            fine = settle_scores(ref, np.stack([fitted[best], T_set]), query_down=query_down, ref_down=ref_down,
+                                 voxel=voxel)
+            if fine[1] > fine[0]:
+                fitted[best], info["settled"] = T_set, True
+                inlier_sets[best] = np.sum((transform_points(T_set, src) - tgt) ** 2, axis=1) < thr2
         return fitted[best], inlier_sets[best], info
 
 

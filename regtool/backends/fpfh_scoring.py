@@ -1,5 +1,6 @@
 """Pose scorers of ``fpfh_ransac``'s candidate re-scoring: dense geometric agreement of the
-voxelised clouds (the default) and the render-and-compare verifier, selectable by name.
+voxelised clouds (the default) and the render-and-compare verifier, selectable by name; and the
+point-to-plane ICP polish of its candidates (``polish_pose``).
 
 A scorer is ``scorer(query_view, ref_view, poses (K, 4, 4) T_ref_from_query, **context) -> (K,)``
 scores, higher better, deterministic, no ground truth; context: query_down, ref_down (the
@@ -8,6 +9,10 @@ voxelised clouds with normals towards their cameras), voxel (m).
 from __future__ import annotations
 
 import numpy as np
+
+from regtool._o3d import o3d
+from regtool._threads import open3d_threads
+from regtool.refine.icp import ICP_THREADS
 
 
 class GeometricAgreement:
@@ -77,6 +82,20 @@ def geometric_scores(query_view, ref_view, poses: np.ndarray, *, query_down, ref
     return terms["fitness"] + terms["coverage"]
 
 
+SETTLE_THRESHOLD_VOXELS = 0.5   # the settle's agreement distance, x voxel (capped at SCORE_THRESHOLD_REL)
+
+
+def settle_scores(ref_view, poses: np.ndarray, *, query_down, ref_down, voxel: float) -> np.ndarray:
+    """fitness + coverage of ``GeometricAgreement`` at min(SCORE_THRESHOLD_REL x the reference extent,
+    SETTLE_THRESHOLD_VOXELS x voxel): what decides whether fpfh_ransac's settled pick replaces it.
+    On a scene 1% of the extent is 2 voxels or more and scores a pose 1 cm off as high as the one
+    ICP settles at; on objects (voxel 4% of the extent) it is the default scorer's own distance."""
+    threshold = min(SCORE_THRESHOLD_REL * ref_view.extent, SETTLE_THRESHOLD_VOXELS * voxel)
+    terms = GeometricAgreement(query_down, ref_down, threshold, search_radius=voxel,
+                               normal_cos=SCORE_NORMAL_COS).terms(poses)
+    return terms["fitness"] + terms["coverage"]
+
+
 def verifier_scores(query_view, ref_view, poses: np.ndarray, **_context) -> np.ndarray:
     """Pose scorer "verify": the render-and-compare verifier's selection scores
     (``regtool.verify.score_poses``) of poses (K, 4, 4) T_ref_from_query."""
@@ -97,3 +116,22 @@ def register_pose_scorer(name: str, scorer) -> None:
     if not callable(scorer):
         raise TypeError(f"scorer: expected a callable, got {type(scorer).__name__}")
     POSE_SCORERS[str(name)] = scorer
+
+
+def polish_pose(query_down, ref_down, T: np.ndarray, distances, iterations: int) -> np.ndarray:
+    """Point-to-plane ICP of T (4, 4) T_ref_from_query on the voxelised clouds (normals needed):
+    one stage per correspondence distance (m) in ``distances`` (a number or a sequence, in order),
+    each up to ``iterations`` iterations or Open3D's convergence (fitness and RMSE changing by
+    less than 1e-6), on one Open3D thread (same call, same bits). A stage that pairs fewer than
+    3 points or returns a non-finite pose leaves the pose as it was."""
+    reg = o3d.pipelines.registration
+    T = np.asarray(T, dtype=np.float64).copy()
+    with open3d_threads(ICP_THREADS):
+        for distance in np.atleast_1d(np.asarray(distances, dtype=np.float64)):
+            result = reg.registration_icp(query_down, ref_down, float(distance), T,
+                                          reg.TransformationEstimationPointToPlane(),
+                                          reg.ICPConvergenceCriteria(max_iteration=int(iterations)))
+            T_new = np.asarray(result.transformation, dtype=np.float64)
+            if np.all(np.isfinite(T_new)) and len(result.correspondence_set) >= 3:
+                T = T_new.copy()
+    return T
