@@ -51,3 +51,24 @@ def test_bench_sources_name_a_set_size():
     assert parse_source("ref-set-4") == 4 and parse_source("view-pairs") is None
     with pytest.raises(InputError, match="ref-set"):
         parse_source("ref-set-3")
+
+
+def test_the_study_plots_ar_per_gap_bin_from_bench_reports(tmp_path):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "examples" / "reference_set_study.py"
+    spec = importlib.util.spec_from_file_location("reference_set_study", script)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    folders = []
+    for K in (1, 2):
+        folder = tmp_path / f"k{K}"
+        folder.mkdir()
+        bins = [{"lo_deg": 0.0, "hi_deg": 60.0, "n": 3, "AR": 0.9}, {"lo_deg": 120.0, "hi_deg": 180.0, "n": 2, "AR": 0.2 * K}]
+        (folder / "summary.json").write_text(json.dumps({"groups": [f"ref-set-{K}"],
+                                                         "accuracy": {"cvsi": {"gap_bins": bins}}}))
+        folders.append(str(folder))
+    out = study.plot(folders, str(tmp_path / "fig.png"))
+    assert out.is_file() and out.stat().st_size > 1000
