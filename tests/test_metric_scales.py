@@ -9,6 +9,7 @@ from regtool import InputError
 from regtool._o3d import o3d
 from regtool.geometry import invert_transform, rotation_error_deg, translation_error
 from regtool.scales import LARGE_EXTENT_M, resolve_lengths
+from tests._scene_pair import look_at
 
 
 class _Opts:
@@ -113,18 +114,6 @@ def test_a_metric_median_gate_cuts_the_query_where_the_relative_one_would_not():
 
 
 # ------------------------------------------------------------------ scene-sized pair
-def _look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """(4, 4) T_world_from_cam of an OpenCV camera (x right, y down, z forward) at eye looking at target."""
-    z = np.asarray(target, float) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-    T[:3, 3] = eye
-    return T
-
-
 def _room_scene(seed: int = 5, size=(3.2, 2.8), n_boxes: int = 9, corridor: bool = False):
     """A size[0] x size[1] m room (floor, two walls; a corridor: the floor between two long walls)
     with ``n_boxes`` boxes of random sizes standing on the floor: a RaycastingScene."""
@@ -174,8 +163,8 @@ def scene_pair(name: str):
     """Two views of SCENES[name]: (query PointCloud, ref PointCloud, T_ref_from_query (4, 4))."""
     scene_kwargs, (ref_eye, ref_target), (query_eye, query_target) = SCENES[name]
     scene, rng = _room_scene(**scene_kwargs), np.random.default_rng(0)
-    T_w_ref = _look_at(np.array(ref_eye, float), ref_target)
-    T_w_query = _look_at(np.array(query_eye, float), query_target)
+    T_w_ref = look_at(np.array(ref_eye, float), ref_target)
+    T_w_query = look_at(np.array(query_eye, float), query_target)
     as_cloud = lambda p: o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
     query = as_cloud(_depth_camera_cloud(scene, T_w_query, rng))
     ref = as_cloud(_depth_camera_cloud(scene, T_w_ref, rng))
