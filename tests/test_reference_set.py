@@ -133,3 +133,20 @@ def test_a_new_capture_joins_the_set_only_above_the_confidence_asked():
         add_capture(refs, pair.query, min_confidence=2.0)
     with pytest.raises(InputError, match="ReferenceSet"):
         add_capture(pair.ref, pair.query)
+
+
+def test_a_failed_reference_does_not_compete_and_all_failed_is_a_failure(no_fit):
+    T_obj_q = _pose(30)
+    poses = [_pose(0), _pose(120, (0, 1, 0))]
+    true_rel = [P @ invert_transform(T_obj_q) for P in poses]
+    failed = RegistrationResult(transformation=_pose(90) @ true_rel[0], method="m", confidence=0.0,
+                                info={"fitness_threshold": 0.01, "failure": "no pose"})
+    stages = [_Stage(true_rel[0], 0.1, fooled_by=failed.transformation, p_fooled=0.99), _Stage(true_rel[1], 0.6)]
+    reference_set = type("Set", (), {"poses": poses, "references": [0, 1]})()
+    calls = iter(zip([failed, _result(true_rel[1])], stages))
+    res = register_with_set(reference_set, lambda reference: next(calls))
+    np.testing.assert_allclose(res.object_pose, T_obj_q, atol=1e-9)
+    assert not res.failed and res.info["reference_index"] == 1
+    both = iter(zip([failed, failed], stages))
+    res = register_with_set(reference_set, lambda reference: next(both))
+    assert res.failed and res.info["reference_probabilities"] == [0.0, 0.0]

@@ -19,6 +19,7 @@ from time import perf_counter
 import numpy as np
 
 from regtool.geometry.se3 import invert_transform
+from regtool.result import RegistrationResult
 from regtool.verify import evaluate_fit
 
 
@@ -62,15 +63,15 @@ def register_with_set(reference_set, register_one, refine: str | None = None, re
     per_reference = [{"method": r.method, "confidence": float(r.confidence),
                       **({"selected": r.info["selected"]} if "selected" in r.info else {}),
                       **({"failure": r.info["failure"]} if "failure" in r.info else {})} for r in results]
-    if len(results) == 1:
+    if len(results) == 1 or all(r.failed for r in results):    # nothing to choose between
         result = results[0]
         result.object_pose = invert_transform(result.transformation) @ poses[0]
-        result.info.update(reference_index=0, reference_probabilities=[float(result.confidence)],
-                           per_reference=per_reference, set_candidates=1)
+        result.info.update(reference_index=0, reference_probabilities=[float(r.confidence) for r in results],
+                           per_reference=per_reference, set_candidates=len(results))
         return result
     t0 = perf_counter()
     object_poses, origin = set_candidates(results, poses)
-    ok = np.array([not results[k].failed for k in origin])
+    ok = np.array([not results[k].failed for k in origin])     # a failed reference's pose does not compete
     P = probabilities_per_reference(object_poses, stages, poses)
     combined = np.where(ok, 1.0 - np.prod(1.0 - np.clip(P, 0.0, 1.0), axis=1), -1.0)
     pick = int(np.argmax(combined))
@@ -89,14 +90,12 @@ def register_with_set(reference_set, register_one, refine: str | None = None, re
     stage, template = stages[j], results[j]
     T = poses[j] @ invert_transform(T_obj_q)
     fitness, rmse = evaluate_fit(stage.query_view, stage.ref_view, T, float(template.info["fitness_threshold"]))
-    info = dict(template.info)
+    info = {k: v for k, v in template.info.items() if k != "failure"}    # the pose is a working reference's
     info.update(verification=verified[j][1], reference_index=j, reference_probabilities=[float(p) for p in final],
                 per_reference=per_reference, set_candidates=int(len(object_poses)),
                 set_pick_from_reference=int(origin[pick]))
     timings = {**template.timings, **{f"reference_{k}": s for k, s in enumerate(seconds)},
                "set_selection": perf_counter() - t0}
-    from regtool.result import RegistrationResult
-
     return RegistrationResult(transformation=T, method=template.method, fitness=fitness, inlier_rmse=rmse,
                               correspondences=template.correspondences, query_points=template.query_points,
                               ref_points=template.ref_points,
