@@ -137,21 +137,24 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
         raise InputError(f"threshold: expected a positive distance in metres, got {threshold!r}")
 
 
-    def register_one(reference):
-        """-> (the RegistrationResult against one reference, its SelectionStage)."""
+    def stage_for(reference):
+        """-> (the SelectionStage of the query against one reference, the preparation's seconds)."""
         t0 = perf_counter()
         query_view, ref_view = _prepare(query, reference, needs_image, method_label, preprocess)
         t_pre = perf_counter() - t0
-        stage = SelectionStage(query_view, ref_view, verification)
-        runs = [run_method(name, backends[name], backends, stage, query_view, ref_view, int(seed)) for name in names]
+        return SelectionStage(query_view, ref_view, verification), t_pre
+
+    def run_on(stage, t_pre):
+        """-> the RegistrationResult of the method(s) on one stage's pair of views."""
+        q_view, r_view = stage.query_view, stage.ref_view
+        runs = [run_method(name, backends[name], backends, stage, q_view, r_view, int(seed)) for name in names]
         run = runs[0] if len(runs) == 1 else run_list(names, runs, stage)
-        return finish_result(run, stage, query_view, ref_view, threshold, refine, refine_options,
-                             {"preprocess": t_pre}), stage
+        return finish_result(run, stage, q_view, r_view, threshold, refine, refine_options, {"preprocess": t_pre})
 
     if isinstance(ref, ReferenceSet):
-        result = register_with_set(ref, register_one, refine, refine_options)
+        result = register_with_set(ref, stage_for, run_on, refine, refine_options)
     else:
-        result, _ = register_one(ref)
+        result = run_on(*stage_for(ref))
     result.timings["total"] = perf_counter() - t_start - t_load
     result.timings["load"] = t_load
     return result

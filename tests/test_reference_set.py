@@ -51,6 +51,26 @@ def no_fit(monkeypatch):
     monkeypatch.setattr("regtool.pipeline.reference_set.evaluate_fit", lambda *a: (0.5, 0.001))
 
 
+def _set(poses, stop_above=None):
+    """A stand-in ReferenceSet: reference k is the index k."""
+    return type("Set", (), {"poses": poses, "references": list(range(len(poses))), "stop_above": stop_above,
+                            "__len__": lambda self: len(poses)})()
+
+
+def _fake_runs(results, stages):
+    """(stage_for, run_on) handing out the given per-reference results and stages; run_on records
+    which references ran in run_on.ran."""
+    def stage_for(k):
+        return stages[k], k
+
+    def run_on(stage, k):
+        run_on.ran.append(k)
+        return results[k]
+
+    run_on.ran = []
+    return stage_for, run_on
+
+
 def _result(T, candidates=()):
     return RegistrationResult(transformation=T, method="m", confidence=0.3,
                               info={"fitness_threshold": 0.01, "selection_poses": [c.tolist() for c in candidates]})
@@ -64,9 +84,7 @@ def test_a_candidate_two_references_agree_with_beats_one_that_only_its_own_refer
     stages = [_Stage(true_rel[0], 0.7, fooled_by=wrong, p_fooled=0.8), _Stage(true_rel[1], 0.6),
               _Stage(true_rel[2], 0.5)]
     results = [_result(wrong, [true_rel[0]]), _result(true_rel[1]), _result(_pose(90) @ true_rel[2])]
-    reference_set = type("Set", (), {"poses": poses, "references": [0, 1, 2]})()
-    calls = iter(zip(results, stages))
-    res = register_with_set(reference_set, lambda reference: next(calls))
+    res = register_with_set(_set(poses), *_fake_runs(results, stages))
     # the right pose: 0.7 (ref 0's candidate), 0.6 (ref 1's pick), 0.5 -> noisy-or 0.94 > 0.8 + 0.05 + 0.05
     np.testing.assert_allclose(res.object_pose, T_obj_q, atol=1e-9)
     assert res.info["reference_index"] == 0 and res.confidence == pytest.approx(0.7)
@@ -78,9 +96,8 @@ def test_a_candidate_two_references_agree_with_beats_one_that_only_its_own_refer
 def test_a_set_of_one_returns_the_single_reference_result_with_the_object_pose(no_fit):
     T = _pose(40)
     P = _pose(10, (1, 0, 0))
-    reference_set = type("Set", (), {"poses": [P], "references": [0]})()
     single = _result(T)
-    res = register_with_set(reference_set, lambda reference: (single, None))
+    res = register_with_set(_set([P]), *_fake_runs([single], [None]))
     assert res is single and res.info["reference_index"] == 0
     np.testing.assert_allclose(res.object_pose, invert_transform(T) @ P)
 
@@ -142,11 +159,25 @@ def test_a_failed_reference_does_not_compete_and_all_failed_is_a_failure(no_fit)
     failed = RegistrationResult(transformation=_pose(90) @ true_rel[0], method="m", confidence=0.0,
                                 info={"fitness_threshold": 0.01, "failure": "no pose"})
     stages = [_Stage(true_rel[0], 0.1, fooled_by=failed.transformation, p_fooled=0.99), _Stage(true_rel[1], 0.6)]
-    reference_set = type("Set", (), {"poses": poses, "references": [0, 1]})()
-    calls = iter(zip([failed, _result(true_rel[1])], stages))
-    res = register_with_set(reference_set, lambda reference: next(calls))
+    res = register_with_set(_set(poses), *_fake_runs([failed, _result(true_rel[1])], stages))
     np.testing.assert_allclose(res.object_pose, T_obj_q, atol=1e-9)
     assert not res.failed and res.info["reference_index"] == 1
-    both = iter(zip([failed, failed], stages))
-    res = register_with_set(reference_set, lambda reference: next(both))
+    res = register_with_set(_set(poses), *_fake_runs([failed, failed], stages))
     assert res.failed and res.info["reference_probabilities"] == [0.0, 0.0]
+
+
+def test_with_stop_above_the_references_after_a_confident_candidate_are_skipped_but_still_score(no_fit):
+    T_obj_q = _pose(30)
+    poses = [_pose(0), _pose(100, (0, 1, 0)), _pose(200, (1, 0, 0))]
+    true_rel = [P @ invert_transform(T_obj_q) for P in poses]
+    stages = [_Stage(true_rel[0], 0.7), _Stage(true_rel[1], 0.6), _Stage(true_rel[2], 0.5)]
+    results = [_result(true_rel[0]), _result(true_rel[1]), _result(true_rel[2])]
+    stage_for, run_on = _fake_runs(results, stages)
+    res = register_with_set(_set(poses, stop_above=0.8), stage_for, run_on)
+    assert run_on.ran == [0] and res.info["references_run"] == 1          # 1 - 0.3 * 0.4 * 0.5 = 0.94
+    assert [r.get("skipped", False) for r in res.info["per_reference"]] == [False, True, True]
+    np.testing.assert_allclose(res.info["reference_probabilities"], [0.7, 0.6, 0.5])
+    np.testing.assert_allclose(res.object_pose, T_obj_q, atol=1e-9)
+    stage_for, run_on = _fake_runs(results, stages)
+    register_with_set(_set(poses, stop_above=0.99), stage_for, run_on)
+    assert run_on.ran == [0, 1, 2]

@@ -23,16 +23,26 @@ from regtool.result import RegistrationResult
 from regtool.verify import evaluate_fit
 
 
-def set_candidates(results: list, poses: list) -> tuple[np.ndarray, np.ndarray]:
-    """Per-reference results and their object-to-camera poses P_k (4, 4) -> (object poses in the
-    query camera (C, 4, 4), the reference each came from (C,)): each result's returned pose first,
-    then the candidates its selection scored (``info["selection_poses"]``)."""
+def set_candidates(results: dict, poses: list) -> tuple[np.ndarray, np.ndarray]:
+    """{reference index k: its RegistrationResult} and every reference's object-to-camera pose P_k
+    (4, 4) -> (object poses in the query camera (C, 4, 4), the reference each came from (C,)): each
+    result's returned pose first, then the candidates its selection scored
+    (``info["selection_poses"]``)."""
     cands, origin = [], []
-    for k, (res, P) in enumerate(zip(results, poses)):
+    for k, res in results.items():
         for T in [res.transformation] + [np.asarray(t) for t in res.info.get("selection_poses", [])]:
-            cands.append(invert_transform(np.asarray(T, dtype=np.float64)) @ P)
+            cands.append(invert_transform(np.asarray(T, dtype=np.float64)) @ poses[k])
             origin.append(k)
     return np.stack(cands), np.asarray(origin)
+
+
+def _set_scores(results: dict, stages: list, poses: list):
+    """-> (candidate object poses (C, 4, 4), origin (C,), per-reference probabilities (C, K), the
+    noisy-or set score (C,), -1 where the candidate's reference failed)."""
+    object_poses, origin = set_candidates(results, poses)
+    ok = np.array([not results[k].failed for k in origin])
+    P = probabilities_per_reference(object_poses, stages, poses)
+    return object_poses, origin, P, np.where(ok, 1.0 - np.prod(1.0 - np.clip(P, 0.0, 1.0), axis=1), -1.0)
 
 
 def probabilities_per_reference(object_poses: np.ndarray, stages: list, poses: list) -> np.ndarray:
@@ -45,58 +55,69 @@ def probabilities_per_reference(object_poses: np.ndarray, stages: list, poses: l
     return out
 
 
-def register_with_set(reference_set, register_one, refine: str | None = None, refine_options: dict | None = None):
-    """The query against every reference of ``reference_set`` (``register_one(reference) ->
-    (RegistrationResult, SelectionStage)``, one reference's registration) -> one
-    RegistrationResult: ``transformation`` relative to reference ``info["reference_index"]``,
-    ``object_pose`` the query's object-to-camera pose in the set's frame; info also holds
-    reference_probabilities (K,) of the returned pose, per_reference (each reference's own pick)
-    and set_candidates (how many poses competed)."""
-    poses = reference_set.poses
-    results, stages, seconds = [], [], []
-    for reference in reference_set.references:
+def register_with_set(reference_set, stage_for, run_on, refine: str | None = None,
+                      refine_options: dict | None = None) -> RegistrationResult:
+    """The query against the references of ``reference_set`` -> one RegistrationResult:
+    ``transformation`` relative to reference ``info["reference_index"]``, ``object_pose`` the
+    query's object-to-camera pose in the set's frame; info also holds reference_probabilities (K,)
+    of the returned pose, per_reference (each reference's own pick, or skipped), references_run and
+    set_candidates (how many poses competed).
+
+    stage_for(reference) -> (SelectionStage, preparation seconds), cheap, done for every
+    reference; run_on(stage, seconds) -> the method's RegistrationResult on that stage (the model
+    and pool: the expensive part). References run in set order; with ``reference_set.stop_above``
+    the rest are skipped as soon as a candidate's set score (scored against EVERY reference) reaches it."""
+    poses, K = reference_set.poses, len(reference_set)
+    stop_above = getattr(reference_set, "stop_above", None)
+    prepared = [stage_for(reference) for reference in reference_set.references]
+    stages = [stage for stage, _ in prepared]
+    results, seconds = {}, {}
+    t_select = 0.0
+    for k in range(K):
         t0 = perf_counter()
-        res, stage = register_one(reference)
-        results.append(res)
-        stages.append(stage)
-        seconds.append(perf_counter() - t0)
-    per_reference = [{"method": r.method, "confidence": float(r.confidence),
-                      **({"selected": r.info["selected"]} if "selected" in r.info else {}),
-                      **({"failure": r.info["failure"]} if "failure" in r.info else {})} for r in results]
-    if len(results) == 1 or all(r.failed for r in results):    # nothing to choose between
+        results[k] = run_on(*prepared[k])
+        seconds[f"reference_{k}"] = perf_counter() - t0
+        if stop_above is not None and k < K - 1 and not all(r.failed for r in results.values()):
+            t0 = perf_counter()
+            stop = _set_scores(results, stages, poses)[3].max() >= stop_above
+            t_select += perf_counter() - t0
+            if stop:
+                break
+    per_reference = [{"method": results[k].method, "confidence": float(results[k].confidence),
+                      **({"selected": results[k].info["selected"]} if "selected" in results[k].info else {}),
+                      **({"failure": results[k].info["failure"]} if "failure" in results[k].info else {})}
+                     if k in results else {"skipped": True} for k in range(K)]
+    if K == 1 or all(r.failed for r in results.values()):    # nothing to choose between
         result = results[0]
         result.object_pose = invert_transform(result.transformation) @ poses[0]
-        result.info.update(reference_index=0, reference_probabilities=[float(r.confidence) for r in results],
-                           per_reference=per_reference, set_candidates=len(results))
+        result.info.update(reference_index=0, reference_probabilities=[float(r.confidence) for r in results.values()],
+                           per_reference=per_reference, set_candidates=len(results), references_run=len(results))
         return result
     t0 = perf_counter()
-    object_poses, origin = set_candidates(results, poses)
-    ok = np.array([not results[k].failed for k in origin])     # a failed reference's pose does not compete
-    P = probabilities_per_reference(object_poses, stages, poses)
-    combined = np.where(ok, 1.0 - np.prod(1.0 - np.clip(P, 0.0, 1.0), axis=1), -1.0)
+    object_poses, origin, P, combined = _set_scores(results, stages, poses)
     pick = int(np.argmax(combined))
     T_obj_q = object_poses[pick]
+    method = results[int(origin[pick])].method
     if refine is not None:      # the pick's refinement, against the reference that believes it most
         j = int(np.argmax(P[pick]))
-        returned_by_j = pick == int(np.flatnonzero(origin == j)[0])    # already refined by register_one
+        returned_by_j = j in results and pick == int(np.flatnonzero(origin == j)[0])   # already refined
         if not returned_by_j:
             options = {k: v for k, v in (refine_options or {}).items() if k != "verify"}
             T, _ = stages[j].refine_checked(poses[j] @ invert_transform(T_obj_q), refine, **options)
             T_obj_q = invert_transform(T) @ poses[j]
-    verified = [stage.verify(P_j @ invert_transform(T_obj_q), None, r.method)
-                for stage, P_j, r in zip(stages, poses, results)]
+    verified = [stage.verify(P_j @ invert_transform(T_obj_q), None, method) for stage, P_j in zip(stages, poses)]
     final = np.array([p for p, _ in verified])
     j = int(np.argmax(final))
-    stage, template = stages[j], results[j]
+    stage = stages[j]
+    template = results.get(j, results[int(origin[pick])])
     T = poses[j] @ invert_transform(T_obj_q)
     fitness, rmse = evaluate_fit(stage.query_view, stage.ref_view, T, float(template.info["fitness_threshold"]))
     info = {k: v for k, v in template.info.items() if k != "failure"}    # the pose is a working reference's
     info.update(verification=verified[j][1], reference_index=j, reference_probabilities=[float(p) for p in final],
                 per_reference=per_reference, set_candidates=int(len(object_poses)),
-                set_pick_from_reference=int(origin[pick]))
-    timings = {**template.timings, **{f"reference_{k}": s for k, s in enumerate(seconds)},
-               "set_selection": perf_counter() - t0}
-    return RegistrationResult(transformation=T, method=template.method, fitness=fitness, inlier_rmse=rmse,
+                set_pick_from_reference=int(origin[pick]), references_run=len(results))
+    timings = {**template.timings, **seconds, "set_selection": t_select + perf_counter() - t0}
+    return RegistrationResult(transformation=T, method=method, fitness=fitness, inlier_rmse=rmse,
                               correspondences=template.correspondences, query_points=template.query_points,
                               ref_points=template.ref_points,
                               confidence=float(np.clip(final[j], 0.0, 1.0)),
