@@ -6,11 +6,13 @@ captures of a rendered set.
     python examples/reference_set_study.py plot --reports reports/sets_ref-set-1,reports/sets_ref-set-2,reports/sets_ref-set-4 \\
         --out docs/figures/reference_sets.png
     python examples/reference_set_study.py chain --sets 30 --seed 500
+    python examples/reference_set_study.py stop --k 4 --pairs 200 --stop-above 0.9 --baseline reports/sets_ref-set-4
 
 ``chain``: per rendered 4-reference set (validation objects, ``regtool.data.reference_sets``),
 reference 0 keeps its ground-truth pose; references 1, 2, 3 are added in turn with
 ``regtool.api.add_capture`` (``--min-confidence``); it prints the rotation (deg) and translation
-(x the diameter) error of each added pose and how many were refused.
+(x the diameter) error of each added pose and how many were refused. ``stop``: the same pairs as
+a ``regtool bench --data ref-set-K`` report, with the set's early stop, against that report.
 """
 from __future__ import annotations
 
@@ -77,6 +79,46 @@ def chain(n_sets: int, seed: int, min_confidence: float, method: str = "cvsi") -
             "median_mssd_d": float(np.median(e[:, 1])) if len(e) else None}
 
 
+def stop(K: int, n_pairs: int, seed: int, stop_above: float, baseline: str | None, method: str = "cvsi") -> dict:
+    """ref-set-K pairs registered with ``prepare_reference(..., stop_above=stop_above)`` -> the
+    share of references that ran, median seconds, AR ((MSSD+MSPD)/2) and, against a ``regtool
+    bench`` report of the same pairs without the stop (``baseline``), the paired difference."""
+    import regtool
+    from regtool.data.reference_sets import reference_set_pairs
+    from regtool.eval import recalls
+    from regtool.eval.bench import pose_errors
+
+    rows = []
+    for pair in reference_set_pairs(K, n_pairs, seed=seed):
+        refs = regtool.prepare_reference([o for o, _ in pair.meta["references"]],
+                                         poses=[T for _, T in pair.meta["references"]], stop_above=stop_above)
+        res = regtool.register(pair.query, refs, method=method, seed=0)
+        e = pose_errors(res.object_pose, pair)
+        ar = 0.5 * (recalls.ar_mssd([e["mssd"]], [pair.diameter]) + recalls.ar_mspd([e["mspd"]], [pair.query.width]))
+        rows.append({"pair_id": pair.pair_id, "ar": ar, "run": res.info["references_run"], "s": res.timings["total"],
+                     "right": e["mssd"] < 0.1 * pair.diameter})
+        print(f"{pair.pair_id}: {res.info['references_run']} of {K} references ran, AR {ar:.2f}, {res.timings['total']:.2f} s",
+              flush=True)
+    out = {"pairs": len(rows), "references_run_mean": float(np.mean([r["run"] for r in rows])),
+           "median_s": float(np.median([r["s"] for r in rows])), "ar": float(np.mean([r["ar"] for r in rows])),
+           "right": float(np.mean([r["right"] for r in rows]))}
+    if baseline:
+        base = {r["pair_id"]: r for r in json.loads((Path(baseline) / "per_pair_errors.json").read_text())
+                if r["method"] == method}
+        diff = []
+        for r in rows:
+            b = base[r["pair_id"]]
+            e = b["errors"]
+            b_ar = 0.5 * (recalls.ar_mssd([e["mssd"]], [b["diameter"]]) + recalls.ar_mspd([e["mspd"]], [b["image_width"]]))
+            diff.append(r["ar"] - b_ar)
+        diff = 100 * np.array(diff)
+        rng = np.random.default_rng(0)
+        boots = [rng.choice(diff, len(diff)).mean() for _ in range(2000)]
+        out.update(paired_ar_diff=float(diff.mean()), ci95=[float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5))],
+                   baseline_median_s=float(np.median([base[r["pair_id"]]["seconds"] for r in rows])))
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -89,9 +131,18 @@ def main(argv=None) -> int:
     c.add_argument("--seed", type=int, default=500)
     c.add_argument("--min-confidence", type=float, default=0.5)
     c.add_argument("--method", default="cvsi")
+    t = sub.add_parser("stop")
+    t.add_argument("--k", type=int, default=4)
+    t.add_argument("--pairs", type=int, default=200)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--stop-above", type=float, default=0.9)
+    t.add_argument("--baseline", default=None, help="the regtool bench report of the same pairs without the stop")
+    t.add_argument("--method", default="cvsi")
     args = parser.parse_args(argv)
     if args.command == "plot":
         print(plot(args.reports.split(","), args.out, args.method))
+    elif args.command == "stop":
+        print(json.dumps(stop(args.k, args.pairs, args.seed, args.stop_above, args.baseline, args.method), indent=1))
     else:
         print(json.dumps(chain(args.sets, args.seed, args.min_confidence, args.method), indent=1))
     return 0
