@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import threading
 
-import numpy as np
 
 from regtool.errors import InputError
 from regtool.preprocess import view_cache

@@ -65,7 +65,7 @@ def parse_source(source) -> int | None:
 
 def render_set_pair(index: int, K: int, targets: list, distractors: list, seed: int = 0):
     """The index-th K-reference pair (see the module docstring) -> a Pair."""
-    from regtool.data.pair_types import Pair, mesh_file
+    from regtool.data.pair_types import mesh_file
     from regtool.data.pairs import asset_symmetries, get_protocol, make_pair
     from regtool.data.scene import SceneConfig
     from regtool.data.sensor import SensorConfig
