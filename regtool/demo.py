@@ -120,7 +120,9 @@ def register_samples(data=None, methods=DEFAULT_METHODS, refine=None, out="regto
 
 
 def _kind(pair) -> str:
-    return "real" if pair.protocol == "real-reference" else "rendered"
+    from regtool.data.real_pairs import REAL_PAIRS_PROTOCOL
+
+    return "real" if pair.protocol == REAL_PAIRS_PROTOCOL else "rendered"
 
 
 def format_table(rows: list[dict]) -> str:

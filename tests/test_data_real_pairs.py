@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from regtool.data.pair_types import PROTOCOLS
 from regtool.data.pairs import load_pairs
-from regtool.data.real_pairs import REAL_REFERENCE_PROTOCOL, is_real_pair_list, real_reference_pairs
+from regtool.data.real_pairs import REAL_PAIRS_PROTOCOL, is_real_pair_list, real_reference_pairs
 from regtool.errors import InputError
 from regtool.geometry.se3 import transform_points
 from regtool.preprocess import backproject
@@ -30,7 +31,8 @@ def pairs(folder):
 def test_the_pair_list_is_read_with_the_listed_gaps_and_objects(folder, pairs):
     listed = json.loads((folder / "pairs.json").read_text())["pairs"]
     assert is_real_pair_list(folder) and len(pairs) == len(listed) == 16
-    assert all(p.protocol == REAL_REFERENCE_PROTOCOL for p in pairs)
+    assert all(p.protocol == REAL_PAIRS_PROTOCOL for p in pairs)
+    assert REAL_PAIRS_PROTOCOL not in PROTOCOLS      # a report never merges them with a rendered protocol
     assert [p.obj_id for p in pairs] == [e["object"] for e in listed]
     np.testing.assert_allclose([p.rotation_deg for p in pairs], [e["rotation_deg"] for e in listed], atol=0.2)
     assert len(real_reference_pairs(folder, n_pairs=3)) == 3

@@ -26,7 +26,9 @@ import numpy as np
 
 from regtool.errors import InputError
 
-REAL_REFERENCE_PROTOCOL = "real-reference"
+# The group of real pair lists in bench reports and their pair ids: not "real-reference", the
+# rendered protocol that imitates them (regtool.data.pair_types.PROTOCOLS).
+REAL_PAIRS_PROTOCOL = "real-vs-real"
 
 
 def _pair_entries(folder: Path) -> list | None:
@@ -53,7 +55,7 @@ def _reference_frames(entry: dict) -> list[str]:
 
 def real_reference_pairs(folder, n_pairs: int | None = None) -> list:
     """The Pairs of the real-reference pair list in ``folder`` (see the module docstring), the
-    first ``n_pairs`` of them (default: all). Pair ids: real-reference_QUERY_REFERENCE_OBJECT;
+    first ``n_pairs`` of them (default: all). Pair ids: real-vs-real_QUERY_REFERENCE_OBJECT;
     rotation_deg is the angle of the ground-truth relative rotation."""
     from regtool.data.pair_types import Pair
     from regtool.data.real_query import load_real_scene
@@ -97,9 +99,9 @@ def real_reference_pairs(folder, n_pairs: int | None = None) -> list:
         if "references" in e:
             meta.update(references=[(obs, obj.T_m2c.copy()) for obs, obj in refs], nearest_reference=k,
                         gaps_deg=[float(g) for g in gaps])
-        pairs.append(Pair(pair_id=f"{REAL_REFERENCE_PROTOCOL}_{Path(e['query']).name}_{label}_{name}", query=query, ref=ref,
+        pairs.append(Pair(pair_id=f"{REAL_PAIRS_PROTOCOL}_{Path(e['query']).name}_{label}_{name}", query=query, ref=ref,
                           T_query_m2c=q_obj.T_m2c.copy(), T_ref_m2c=r_obj.T_m2c.copy(), obj_id=name,
                           model_points=q_obj.model_points, diameter=q_obj.diameter, symmetries=np.eye(4)[None],
-                          mesh_path=q_obj.mesh_path, protocol=REAL_REFERENCE_PROTOCOL, rotation_deg=float(gaps[k]),
+                          mesh_path=q_obj.mesh_path, protocol=REAL_PAIRS_PROTOCOL, rotation_deg=float(gaps[k]),
                           query_visib_mask=q_obj.mask.copy(), meta=meta))
     return pairs
