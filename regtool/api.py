@@ -74,18 +74,18 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
     ...], poses=[T1, T2, ...])``: several references of one object with their object-to-camera
     poses; every reference proposes, every candidate is scored against every reference, and
     ``res.object_pose`` is the query's object pose in the set's frame, ``res.transformation``
-    relative to reference ``res.info["reference_index"]``; see ``regtool.pipeline.reference_set``). method: one of ``methods()``, or a list of
-    them: each proposes its pose, the best 5 distinct are refined and the verifier's best wins
-    (``res.method`` names it; ``res.info["candidates"]`` holds every member's score). refine: None
+    relative to reference ``res.info["reference_index"]``; see ``regtool.pipeline.reference_set``).
+    method: one of ``methods()``, or a list of them: each proposes its pose, the best 5 distinct
+    are refined and the verifier's best wins (``res.method`` names it; ``res.info["candidates"]`` holds every member's score). refine: None
     or one of ``regtool.refine.REFINE_METHODS``: "icp" (point-to-point, also named
     "point_to_point"), "point_to_plane", "colored_icp", "gicp", applied to the pick, kept where the
     verifier scores it at least as high (``refine_options={"verify": False}``: always kept). seed:
     same inputs and seed give the same result (to floating-point precision for the methods that
     end in ICP), except for ``open3d_reference`` and ``open3d_reference_icp``, the plain Open3D
     yardstick, which are not deterministic.
-    threshold: inlier distance (m) for fitness/inlier_rmse, default 0.02 x the reference extent. preprocess: dict of
-    PreprocessOptions. refine_options: dict of ``regtool.refine.RefineOptions`` for ``refine``
-    (e.g. metric ICP levels ``{"levels_m": [(0.05, 0.1), (0.025, 0.025)]}`` for scenes).
+    threshold: inlier distance (m) for fitness/inlier_rmse, default 0.02 x the reference extent.
+    preprocess: dict of PreprocessOptions. refine_options: dict of ``regtool.refine.RefineOptions``
+    for ``refine`` (e.g. metric ICP levels ``{"levels_m": [(0.05, 0.1), (0.025, 0.025)]}`` for scenes).
     verifier (a verifier JSON; None: the shipped one, or a cvsi weights name's own), score_rel
     (the verifier's depth tolerance x the reference extent, default 0.03) and score (the same in
     metres): how every method's candidates, refinement and result are verified. Other keyword
@@ -135,7 +135,6 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
     method_label = names[0] if len(names) == 1 else str(names)
     if threshold is not None and not (isinstance(threshold, numbers.Real) and np.isfinite(threshold) and threshold > 0):
         raise InputError(f"threshold: expected a positive distance in metres, got {threshold!r}")
-
 
     def stage_for(reference):
         """-> (the SelectionStage of the query against one reference, the preparation's seconds)."""

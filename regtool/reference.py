@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import threading
 
-
 from regtool.errors import InputError
 from regtool.preprocess import view_cache
 
@@ -109,32 +108,29 @@ class ReferenceSet:
     """
 
     def __init__(self, references: list, poses: list, stop_above: float | None = None):
-        from regtool.geometry.se3 import check_transform
-
         if stop_above is not None and not (isinstance(stop_above, (int, float)) and 0.0 <= stop_above <= 1.0):
             raise InputError(f"stop_above: expected None or a probability in [0, 1], got {stop_above!r}")
-        self.stop_above = stop_above
-
         if len(references) != len(poses):
             raise InputError(f"poses: expected one pose per reference ({len(references)}), got {len(poses)}")
-        self.references = [r if isinstance(r, Reference) else Reference(r) for r in references]
-        if any(r.is_point_cloud for r in self.references):
-            raise InputError("ref: a reference set takes RGB-D Observations (its candidates are verified "
-                             "by render-and-compare), not point clouds")
-        self.poses = [check_transform(T, f"poses[{k}]") for k, T in enumerate(poses)]
+        self.stop_above = stop_above
+        self.references, self.poses = [], []
+        for k, (reference, pose) in enumerate(zip(references, poses)):
+            self.add(reference, pose, name=f"poses[{k}]")
 
     def __len__(self) -> int:
         return len(self.references)
 
-    def add(self, observation, pose) -> None:
-        """Append a reference (an Observation of the same object) with its (4, 4) object-to-camera
-        pose in the set's frame (``regtool.api.add_capture`` finds that pose by registration)."""
+    def add(self, observation, pose, name: str = "pose") -> None:
+        """Append a reference (an Observation of the same object, or its Reference) with its (4, 4)
+        object-to-camera pose in the set's frame (``regtool.api.add_capture`` finds that pose by
+        registration); ``name``: the pose's name in an InputError."""
         from regtool.geometry.se3 import check_transform
 
         reference = observation if isinstance(observation, Reference) else Reference(observation)
         if reference.is_point_cloud:
-            raise InputError("ref: a reference set takes RGB-D Observations, not point clouds")
-        self.poses.append(check_transform(pose, "pose"))
+            raise InputError("ref: a reference set takes RGB-D Observations (its candidates are verified "
+                             "by render-and-compare), not point clouds")
+        self.poses.append(check_transform(pose, name))
         self.references.append(reference)
 
     def __repr__(self) -> str:
