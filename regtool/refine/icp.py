@@ -21,6 +21,7 @@ normals, at about a third of the earlier time.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -222,7 +223,7 @@ def refine_poses(query_view, ref_view, T_inits, method: str = "point_to_plane",
                 "fitness": 0.0, "inlier_rmse": 0.0, "skipped": True}
         return T_inits.copy(), [dict(info) for _ in T_inits]
 
-    query_pcd, ref_pcd = _once(query_view.point_cloud), _once(ref_view.point_cloud)
+    query_pcd, ref_pcd = functools.cache(query_view.point_cloud), functools.cache(ref_view.point_cloud)   # built on demand
     level_clouds = {}    # levels at one voxel share their clouds
     for voxel, _ in levels:
         if voxel not in level_clouds:
@@ -237,17 +238,6 @@ def refine_poses(query_view, ref_view, T_inits, method: str = "point_to_plane",
             refined.append(T)
             infos.append(info)
     return np.stack(refined), infos
-
-
-def _once(make):
-    """() -> make(), called at most once (the full cloud, only where a level cloud is built)."""
-    kept = []
-
-    def get():
-        if not kept:
-            kept.append(make())
-        return kept[0]
-    return get
 
 
 def _refine_one(method: str, T_init: np.ndarray, level_clouds: dict, levels, opts: RefineOptions, base: dict,
