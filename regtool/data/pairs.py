@@ -79,7 +79,7 @@ def sample_rotation_pair(rng: np.random.Generator, symmetries: np.ndarray,
     return R_a, best[1], best[2]
 
 
-def _frame_with_z(n: np.ndarray) -> np.ndarray:
+def frame_with_z(n: np.ndarray) -> np.ndarray:
     """(3,) unit vector -> a (3, 3) rotation whose third column is n."""
     n = np.asarray(n, np.float64) / np.linalg.norm(n)
     helper = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
@@ -175,12 +175,12 @@ def sample_resting_pair(rng: np.random.Generator, asset: MeshAsset, symmetries: 
     for _ in range(max_tries):
         up = ups[int(rng.choice(len(ups), p=p))]
         n_a, n_b = sample_table_normal(rng, scene_cfg), sample_table_normal(rng, scene_cfg)
-        R_table_from_model = _frame_with_z(up).T                   # up -> +z of the table frame
+        R_table_from_model = frame_with_z(up).T                   # up -> +z of the table frame
         yaw_a = rng.uniform(0, 2 * np.pi)
         yaws = yaw_a + (np.arange(n_yaw) + rng.uniform()) * (2 * np.pi / n_yaw)
         Rz = Rotation.from_rotvec(np.outer(np.r_[yaw_a, yaws], [0, 0, 1.0])).as_matrix()
-        R_a = _frame_with_z(n_a) @ Rz[0] @ R_table_from_model
-        R_bs = _frame_with_z(n_b) @ Rz[1:] @ R_table_from_model
+        R_a = frame_with_z(n_a) @ Rz[0] @ R_table_from_model
+        R_bs = frame_with_z(n_b) @ Rz[1:] @ R_table_from_model
         angles = _reduced_angles_deg(R_a, R_bs, symmetries)
         inside = np.flatnonzero((angles >= b_lo) & (angles <= b_hi))
         if len(inside):

@@ -39,15 +39,11 @@ def rotation_looking_from(direction: np.ndarray, roll_rad: float) -> np.ndarray:
     """(3, 3) R_m2c of a camera on the object-frame unit vector ``direction`` (from the object's
     centre to the camera) looking at the centre, rolled by ``roll_rad`` about its viewing axis:
     the camera's z axis is -direction in the object frame (row 2 of R_m2c)."""
-    z = -np.asarray(direction, dtype=np.float64)
-    z /= np.linalg.norm(z)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
+    from regtool.data.pairs import frame_with_z
+
+    x, y, z = frame_with_z(-np.asarray(direction, dtype=np.float64)).T
     c, s = np.cos(roll_rad), np.sin(roll_rad)
-    x, y = c * x + s * y, -s * x + c * y
-    return np.stack([x, y, z])
+    return np.stack([c * x + s * y, -s * x + c * y, z])
 
 
 def parse_source(source) -> int | None:
