@@ -38,8 +38,8 @@ def real_samples() -> Path:
 
 
 def demo_sources(quick: bool = False) -> list:
-    """What ``regtool demo`` registers without ``--data``: a list of ``load_pairs`` sources, or of
-    Pairs (``--quick``: the first real pair, then the packaged rendered pairs)."""
+    """What ``regtool demo`` registers without ``--data``: a list of Pairs, the packaged real pairs
+    and then the rendered ones (``--quick``: the first real pair and the packaged rendered pairs)."""
     from regtool.data.pairs import load_pairs
 
     if quick:
@@ -79,6 +79,7 @@ def register_samples(data=None, methods=DEFAULT_METHODS, refine=None, out="regto
     import regtool
     from regtool.data.pairs import load_pairs
     from regtool.eval.bench import pose_errors
+    from regtool.eval.records import SUCCESS_MSSD_FRACTION
     import cv2
 
     import matplotlib.pyplot as plt
@@ -113,7 +114,7 @@ def register_samples(data=None, methods=DEFAULT_METHODS, refine=None, out="regto
             plt.close(fig)
             rows.append({"pair": pair.pair_id, "method": method, "re_deg": err["re_deg"], "T_est": T_est,
                          "pair_obj": pair, "kind": _kind(pair), "gap_deg": pair.rotation_deg,
-                         "right": bool(err["mssd"] < 0.1 * pair.diameter),
+                         "right": bool(err["mssd"] < SUCCESS_MSSD_FRACTION * pair.diameter),
                          "te_mm": 1000 * err["te_m"], "ar": ar, "seconds": seconds, "load_s": load,
                          "confidence": res.confidence})
     return rows
