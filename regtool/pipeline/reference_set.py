@@ -23,26 +23,12 @@ from regtool.result import RegistrationResult
 from regtool.verify import evaluate_fit
 
 
-def set_candidates(results: dict, poses: list) -> tuple[np.ndarray, np.ndarray]:
-    """{reference index k: its RegistrationResult} and every reference's object-to-camera pose P_k
-    (4, 4) -> (object poses in the query camera (C, 4, 4), the reference each came from (C,)): each
-    result's returned pose first, then the candidates its selection scored
-    (``info["selection_poses"]``)."""
-    cands, origin = [], []
-    for k, res in results.items():
-        for T in [res.transformation] + [np.asarray(t) for t in res.info.get("selection_poses", [])]:
-            cands.append(invert_transform(np.asarray(T, dtype=np.float64)) @ poses[k])
-            origin.append(k)
-    return np.stack(cands), np.asarray(origin)
-
-
-def _set_scores(results: dict, stages: list, poses: list):
-    """-> (candidate object poses (C, 4, 4), origin (C,), per-reference probabilities (C, K), the
-    noisy-or set score (C,), -1 where the candidate's reference failed)."""
-    object_poses, origin = set_candidates(results, poses)
-    ok = np.array([not results[k].failed for k in origin])
-    P = probabilities_per_reference(object_poses, stages, poses)
-    return object_poses, origin, P, np.where(ok, 1.0 - np.prod(1.0 - np.clip(P, 0.0, 1.0), axis=1), -1.0)
+def candidates_of(result, pose: np.ndarray) -> np.ndarray:
+    """One reference's RegistrationResult and that reference's object-to-camera pose (4, 4) ->
+    its candidates as object poses in the query camera (C, 4, 4): the returned pose first, then
+    the candidates its selection scored (``info["selection_poses"]``)."""
+    Ts = [result.transformation] + [np.asarray(t) for t in result.info.get("selection_poses", [])]
+    return np.stack([invert_transform(np.asarray(T, dtype=np.float64)) @ pose for T in Ts])
 
 
 def probabilities_per_reference(object_poses: np.ndarray, stages: list, poses: list) -> np.ndarray:
@@ -72,17 +58,23 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     prepared = [stage_for(reference) for reference in reference_set.references]
     stages = [stage for stage, _ in prepared]
     results, seconds = {}, {}
+    scored = []     # per reference run: (its candidates (C, 4, 4), their probabilities (C, K), set scores (C,))
     t_select = 0.0
     for k in range(K):
         t0 = perf_counter()
         results[k] = run_on(*prepared[k])
         seconds[f"reference_{k}"] = perf_counter() - t0
-        if stop_above is not None and k < K - 1 and not all(r.failed for r in results.values()):
-            t0 = perf_counter()
-            stop = _set_scores(results, stages, poses)[3].max() >= stop_above
-            t_select += perf_counter() - t0
-            if stop:
-                break
+        if K == 1:
+            break
+        t0 = perf_counter()
+        candidates = candidates_of(results[k], poses[k])
+        P_k = probabilities_per_reference(candidates, stages, poses)
+        # the noisy-or set score; a failed reference's poses do not compete
+        score = np.full(len(P_k), -1.0) if results[k].failed else 1.0 - np.prod(1.0 - np.clip(P_k, 0.0, 1.0), axis=1)
+        scored.append((candidates, P_k, score))
+        t_select += perf_counter() - t0
+        if stop_above is not None and max(sc.max() for _, _, sc in scored) >= stop_above:
+            break
     per_reference = [{"method": results[k].method, "confidence": float(results[k].confidence),
                       **({"selected": results[k].info["selected"]} if "selected" in results[k].info else {}),
                       **({"failure": results[k].info["failure"]} if "failure" in results[k].info else {})}
@@ -94,7 +86,10 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
                            per_reference=per_reference, set_candidates=len(results), references_run=len(results))
         return result
     t0 = perf_counter()
-    object_poses, origin, P, combined = _set_scores(results, stages, poses)
+    object_poses = np.concatenate([c for c, _, _ in scored])
+    P = np.concatenate([p for _, p, _ in scored])
+    combined = np.concatenate([sc for _, _, sc in scored])
+    origin = np.concatenate([np.full(len(c), k) for k, (c, _, _) in enumerate(scored)])
     pick = int(np.argmax(combined))
     T_obj_q = object_poses[pick]
     method = results[int(origin[pick])].method
