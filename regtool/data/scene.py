@@ -116,9 +116,6 @@ def sample_table_normal(rng: np.random.Generator, cfg: SceneConfig) -> np.ndarra
     return roll @ n
 
 
-_table_normal = sample_table_normal
-
-
 def _rest_on_plane(asset: MeshAsset, T: np.ndarray, normal, offset) -> np.ndarray:
     verts = asset.transformed_vertices(T)
     T = T.copy()
@@ -165,7 +162,7 @@ def build_scene(rng: np.random.Generator, target: MeshAsset, R_m2c: np.ndarray,
             offset = float((target.transformed_vertices(T_target) @ normal).min())
         else:
             for _ in range(10):
-                normal = _table_normal(rng, cfg)
+                normal = sample_table_normal(rng, cfg)
                 offset = float((target.transformed_vertices(T_target) @ normal).min())
                 if offset < -0.1:
                     break
