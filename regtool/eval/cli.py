@@ -4,6 +4,7 @@
                   [--pairs N] [--seed S] [--shard K/N] --out REPORT_DIR
     regtool bench --merge --out REPORT_DIR            # report from the shards in REPORT_DIR
     regtool bench --data data_samples/real/ycbv_000629 --seeds 0,1,2 --out REPORT_DIR   # real queries, 3 method seeds
+    regtool bench --data data_samples/real/ycbv_pairs --seeds 0,1,2 --out REPORT_DIR    # real query, real reference
     torchrun --nproc_per_node 4 -m regtool bench ...  # each rank one shard, rank 0 merges
 
 A Slurm array runs ``--shard $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT`` per task, then one
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from regtool.data.pair_types import PROTOCOLS
 from regtool.errors import InputError
 
 DEFAULT_METHODS = "cvsi,fpfh_ransac,fpfh_fgr,ppf,ppf_icp"
@@ -23,8 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = __doc__.replace("``", "")
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("--data", help="a directory written by `regtool render`, a real frame folder "
-                                       "(scene.json), a protocol name (view-pairs, challenging, mild, "
-                                       "first-frame, real-like), or several separated by commas")
+                                       "(scene.json), a real-reference pair list (a pairs.json naming "
+                                       f"real frame folders), a protocol name ({', '.join(PROTOCOLS)}), "
+                                       "ref-set-1, ref-set-2 or ref-set-4, or several separated by commas")
     parser.add_argument("--methods", default=DEFAULT_METHODS, help=f"comma-separated (default {DEFAULT_METHODS})")
     parser.add_argument("--refine", default=None, help="refinement after every method, e.g. icp")
     parser.add_argument("--pairs", type=int, default=None, help="evaluate the first N pairs only")
@@ -45,8 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _spec_from_args(args):
     import regtool
     from regtool.cli_register import parse_method_options
-    from regtool.refine import REFINE_METHODS
     from regtool.eval.bench import BenchSpec
+    from regtool.refine import REFINE_METHODS
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     if not methods:
