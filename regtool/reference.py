@@ -115,21 +115,25 @@ class ReferenceSet:
         self.stop_above = stop_above
         self.references, self.poses = [], []
         for k, (reference, pose) in enumerate(zip(references, poses)):
-            self.add(reference, pose, name=f"poses[{k}]")
+            self.add(reference, pose, name=f"poses[{k}]", ref_name=f"ref[{k}]")
 
     def __len__(self) -> int:
         return len(self.references)
 
-    def add(self, observation, pose, name: str = "pose") -> None:
+    def add(self, observation, pose, name: str = "pose", ref_name: str = "ref") -> None:
         """Append a reference (an Observation of the same object, or its Reference) with its (4, 4)
         object-to-camera pose in the set's frame (``regtool.api.add_capture`` finds that pose by
-        registration); ``name``: the pose's name in an InputError."""
+        registration); ``name`` / ``ref_name``: the pose's and the reference's names in an InputError."""
         from regtool.geometry.se3 import check_transform
+        from regtool.observation import Observation
 
+        if not isinstance(observation, (Observation, Reference)) and not _is_point_cloud(observation):
+            raise InputError(f"{ref_name}: expected a regtool.Observation (or its Reference), "
+                             f"got {type(observation).__name__}")
         reference = observation if isinstance(observation, Reference) else Reference(observation)
         if reference.is_point_cloud:
-            raise InputError("ref: a reference set takes RGB-D Observations (its candidates are verified "
-                             "by render-and-compare), not point clouds")
+            raise InputError(f"{ref_name}: a reference set takes RGB-D Observations (its candidates are "
+                             "verified by render-and-compare), not point clouds")
         self.poses.append(check_transform(pose, name))
         self.references.append(reference)
 

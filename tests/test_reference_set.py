@@ -181,3 +181,43 @@ def test_with_stop_above_the_references_after_a_confident_candidate_are_skipped_
     stage_for, run_on = _fake_runs(results, stages)
     register_with_set(_set(poses, stop_above=0.99), stage_for, run_on)
     assert run_on.ran == [0, 1, 2]
+
+
+def test_a_set_of_one_view_and_its_copy_gives_its_object_pose_which_follows_the_common_frame():
+    pairs = _real_pairs()
+    pair = pairs[4]
+    P = pair.T_ref_m2c
+    single = regtool.register(pair.query, regtool.prepare_reference([pair.ref], poses=[P]), method="fpfh_ransac", seed=0)
+    twice = regtool.register(pair.query, regtool.prepare_reference([pair.ref, pair.ref], poses=[P, P]),
+                             method="fpfh_ransac", seed=0)
+    np.testing.assert_allclose(twice.object_pose, single.object_pose, atol=1e-9)
+    np.testing.assert_allclose(twice.info["reference_probabilities"], [single.confidence] * 2, atol=1e-9)
+    # the common object frame moved by M (x' = M x): every pose becomes P inv(M), the answer T inv(M)
+    M = _pose(73, (1, 2, 3), t=(0.02, -0.05, 0.1))
+    moved = regtool.register(pair.query, regtool.prepare_reference([pair.ref, pair.ref], poses=[P @ invert_transform(M)] * 2),
+                             method="fpfh_ransac", seed=0)
+    np.testing.assert_allclose(moved.object_pose, single.object_pose @ invert_transform(M), atol=1e-9)
+    np.testing.assert_allclose(moved.transformation, single.transformation, atol=1e-9)
+
+
+def test_a_bad_reference_in_a_set_is_named():
+    pairs = _real_pairs()
+    r, P = pairs[4].ref, pairs[4].T_ref_m2c
+    from regtool._o3d import o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.default_rng(0).normal(size=(100, 3))))
+    sheared = P.copy()
+    sheared[:3, :3] = sheared[:3, :3] @ np.diag([1.0, 1.2, 1.0])
+    for refs, poses, match in (([r, np.zeros((4, 4))], [P, P], r"ref\[1\]: expected a regtool.Observation"),
+                               ([r, cloud], [P, P], r"ref\[1\]: a reference set takes RGB-D"),
+                               ([r, r], [P, sheared], r"poses\[1\]")):
+        with pytest.raises(InputError, match=match):
+            regtool.prepare_reference(refs, poses=poses)
+
+    def stage_for(k):
+        if k == 1:
+            raise InputError("ref: only 3 points left after preprocessing (need 30)")
+        return None, 0.0
+
+    with pytest.raises(InputError, match=r"ref\[1\] of the reference set: ref: only 3 points"):
+        register_with_set(_set([P, P]), stage_for, lambda stage, t: None)

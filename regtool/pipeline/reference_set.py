@@ -18,6 +18,7 @@ from time import perf_counter
 
 import numpy as np
 
+from regtool.errors import InputError
 from regtool.geometry.se3 import invert_transform
 from regtool.result import RegistrationResult
 from regtool.verify import evaluate_fit
@@ -41,6 +42,14 @@ def probabilities_per_reference(object_poses: np.ndarray, stages: list, poses: l
     return out
 
 
+def _named_stage(stage_for, reference, k: int):
+    """stage_for(reference), its InputError (a view that preprocessing empties) naming ref[k]."""
+    try:
+        return stage_for(reference)
+    except InputError as exc:
+        raise InputError(f"ref[{k}] of the reference set: {exc}") from exc
+
+
 def register_with_set(reference_set, stage_for, run_on, refine: str | None = None,
                       refine_options: dict | None = None) -> RegistrationResult:
     """The query against the references of ``reference_set`` -> one RegistrationResult:
@@ -55,7 +64,7 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     the rest are skipped as soon as a candidate's set score (scored against EVERY reference) reaches it."""
     poses, K = reference_set.poses, len(reference_set)
     stop_above = getattr(reference_set, "stop_above", None)
-    prepared = [stage_for(reference) for reference in reference_set.references]
+    prepared = [_named_stage(stage_for, reference, k) for k, reference in enumerate(reference_set.references)]
     stages = [stage for stage, _ in prepared]
     results, seconds = {}, {}
     scored = []     # per reference run: (its candidates (C, 4, 4), their probabilities (C, K), set scores (C,))
