@@ -7,12 +7,19 @@ captures of a rendered set.
         --out docs/figures/reference_sets.png
     python examples/reference_set_study.py chain --sets 30 --seed 500
     python examples/reference_set_study.py stop --k 4 --pairs 200 --stop-above 0.9 --baseline reports/sets_ref-set-4
+    python examples/reference_set_study.py timing --pairs 12 --seed 5
+    python examples/reference_set_study.py skip --k 2 --pairs 80 --seed 5 --skip-far-deg 120
 
 ``chain``: per rendered 4-reference set (validation objects, ``regtool.data.reference_sets``),
 reference 0 keeps its ground-truth pose; references 1, 2, 3 are added in turn with
 ``regtool.api.add_capture`` (``--min-confidence``); it prints the rotation (deg) and translation
 (x the diameter) error of each added pose and how many were refused. ``stop``: the same pairs as
 a ``regtool bench --data ref-set-K`` report, with the set's early stop, against that report.
+``timing``: seconds per query with CACHED references on ref-set-2 pairs: the set of both, the
+nearest reference alone as a set of one and as a plain reference (each prepared once and warmed
+by one call on the query; then timed, the set twice, in one process, interleaved per pair).
+``skip``: ref-set-K pairs registered twice, interleaved, with every reference and with
+``prepare_reference(..., skip_far_deg=...)``: the paired AR difference, references run, seconds.
 """
 from __future__ import annotations
 
@@ -119,6 +126,75 @@ def stop(K: int, n_pairs: int, seed: int, stop_above: float, baseline: str | Non
     return out
 
 
+def _pair_ar(res, pair) -> tuple[float, bool]:
+    """(AR (MSSD+MSPD)/2, MSSD < 0.1 d) of a set result's object pose."""
+    from regtool.eval import recalls
+    from regtool.eval.bench import pose_errors
+
+    e = pose_errors(res.object_pose, pair)
+    ar = 0.5 * (recalls.ar_mssd([e["mssd"]], [pair.diameter]) + recalls.ar_mspd([e["mspd"]], [pair.query.width]))
+    return float(ar), bool(e["mssd"] < 0.1 * pair.diameter)
+
+
+def skip(K: int, n_pairs: int, seed: int, skip_far_deg: float, method: str = "cvsi") -> dict:
+    """ref-set-K pairs, each registered with all references and with ``skip_far_deg`` (fresh
+    references both times, interleaved) -> AR, right, references run, median seconds of both and
+    the paired AR difference (points) with its bootstrap 95% interval."""
+    import regtool
+    from regtool.data.reference_sets import reference_set_pairs
+    from regtool.eval.compare import paired_bootstrap
+
+    rows = []
+    for pair in reference_set_pairs(K, n_pairs, seed=seed):
+        row = {"pair_id": pair.pair_id, "gap_deg": float(pair.rotation_deg)}
+        for name, option in (("all", None), ("skip", skip_far_deg)):
+            refs = regtool.prepare_reference([o for o, _ in pair.meta["references"]],
+                                             poses=[T for _, T in pair.meta["references"]], skip_far_deg=option)
+            res = regtool.register(pair.query, refs, method=method, seed=0)
+            ar, right = _pair_ar(res, pair)
+            row[name] = {"ar": ar, "right": right, "run": res.info["references_run"], "s": res.timings["total"]}
+        rows.append(row)
+        print(pair.pair_id, {n: row[n] for n in ("all", "skip")}, flush=True)
+    stats = paired_bootstrap([r["all"]["ar"] for r in rows], [r["skip"]["ar"] for r in rows])
+    out = {"pairs": len(rows), "K": K, "seed": seed, "skip_far_deg": skip_far_deg,
+           "paired_ar_diff_points": 100 * stats["diff"], "ci95_points": [100 * stats["lo"], 100 * stats["hi"]]}
+    for name in ("all", "skip"):
+        out[name] = {"ar": 100 * float(np.mean([r[name]["ar"] for r in rows])),
+                     "right": float(np.mean([r[name]["right"] for r in rows])),
+                     "references_run_mean": float(np.mean([r[name]["run"] for r in rows])),
+                     "median_s": float(np.median([r[name]["s"] for r in rows]))}
+    return out
+
+
+def timing(n_pairs: int, seed: int, method: str = "cvsi") -> dict:
+    """Per ref-set-2 pair: seconds of one call with cached references for the set of two, the
+    nearest reference as a set of one, and as a plain Reference -> medians and the median per-pair
+    ratio of the set of two (the faster of its two calls) to the plain reference."""
+    from time import perf_counter
+
+    import regtool
+    from regtool.data.reference_sets import reference_set_pairs
+
+    rows = []
+    for pair in reference_set_pairs(2, n_pairs, seed=seed):
+        refs, k = pair.meta["references"], pair.meta["nearest_reference"]
+        kinds = {"set of 2": regtool.prepare_reference([o for o, _ in refs], poses=[T for _, T in refs]),
+                 "set of 1": regtool.prepare_reference([refs[k][0]], poses=[refs[k][1]]),
+                 "reference": regtool.prepare_reference(refs[k][0])}
+        for reference in kinds.values():
+            regtool.register(pair.query, reference, method=method, seed=0)        # fills the caches
+        row = {}
+        for name in ("set of 2", "set of 1", "reference", "set of 2 again"):
+            t0 = perf_counter()
+            regtool.register(pair.query, kinds[name.removesuffix(" again")], method=method, seed=0)
+            row[name] = perf_counter() - t0
+        rows.append(row)
+        print(pair.pair_id, {n: round(v, 3) for n, v in row.items()}, flush=True)
+    return {"pairs": len(rows), "median_s": {n: float(np.median([r[n] for r in rows])) for n in rows[0]},
+            "median_ratio_set_of_2_to_reference": float(np.median(
+                [min(r["set of 2"], r["set of 2 again"]) / r["reference"] for r in rows]))}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -138,9 +214,23 @@ def main(argv=None) -> int:
     t.add_argument("--stop-above", type=float, default=0.9)
     t.add_argument("--baseline", default=None, help="the regtool bench report of the same pairs without the stop")
     t.add_argument("--method", default="cvsi")
+    f = sub.add_parser("skip")
+    f.add_argument("--k", type=int, default=2)
+    f.add_argument("--pairs", type=int, default=80)
+    f.add_argument("--seed", type=int, default=5)
+    f.add_argument("--skip-far-deg", type=float, default=120.0)
+    f.add_argument("--method", default="cvsi")
+    m = sub.add_parser("timing")
+    m.add_argument("--pairs", type=int, default=12)
+    m.add_argument("--seed", type=int, default=5)
+    m.add_argument("--method", default="cvsi")
     args = parser.parse_args(argv)
     if args.command == "plot":
         print(plot(args.reports.split(","), args.out, args.method))
+    elif args.command == "skip":
+        print(json.dumps(skip(args.k, args.pairs, args.seed, args.skip_far_deg, args.method), indent=1))
+    elif args.command == "timing":
+        print(json.dumps(timing(args.pairs, args.seed, args.method), indent=1))
     elif args.command == "stop":
         print(json.dumps(stop(args.k, args.pairs, args.seed, args.stop_above, args.baseline, args.method), indent=1))
     else:

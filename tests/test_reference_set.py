@@ -221,3 +221,46 @@ def test_a_bad_reference_in_a_set_is_named():
 
     with pytest.raises(InputError, match=r"ref\[1\] of the reference set: ref: only 3 points"):
         register_with_set(_set([P, P]), stage_for, lambda stage, t: None)
+
+
+def test_viewing_gap_is_the_angle_between_the_cameras_round_the_object_centre():
+    from regtool.data.reference_sets import rotation_looking_from
+    from regtool.pipeline.reference_set import viewing_gap_deg
+
+    centre = np.array([0.01, -0.02, 0.03])
+
+    def camera(direction, distance, roll):      # object-to-camera pose of a camera on that ray
+        d = np.asarray(direction, float) / np.linalg.norm(direction)
+        T = np.eye(4)
+        T[:3, :3] = rotation_looking_from(d, roll)
+        T[:3, 3] = -T[:3, :3] @ (centre + distance * d)
+        return T
+
+    a = camera((1, 0, 0), 0.5, 0.3)
+    assert viewing_gap_deg(a, camera((0, 1, 0), 0.9, 2.0), centre) == pytest.approx(90.0, abs=1e-9)
+    assert viewing_gap_deg(a, camera((-1, 0, 0), 0.4, 1.0), centre) == pytest.approx(180.0, abs=1e-6)
+    assert viewing_gap_deg(a, camera((1, 1, 0), 0.7, 0.0), centre) == pytest.approx(45.0, abs=1e-9)
+    assert viewing_gap_deg(a, a @ _pose(30, (0, 0, 1), t=(0, 0, 0)), centre) > 0      # a turn of the object moves it
+
+
+def test_with_skip_far_a_reference_the_confident_candidate_puts_on_the_far_side_does_not_run(no_fit):
+    from types import SimpleNamespace
+
+    T_obj_q = _pose(0, t=(0, 0, 0.6))                     # the query camera on the object's -z side ...
+    poses = [_pose(20, (0, 1, 0), t=(0, 0, 0.6)), _pose(180, (0, 1, 0), t=(0, 0, 0.6))]   # ... ref 1 on +z
+    true_rel = [P @ invert_transform(T_obj_q) for P in poses]
+    for p_first, expect_run in ((0.7, [0]), (0.3, [0, 1])):      # skipped only behind a trusted candidate
+        stages = [_Stage(true_rel[0], p_first), _Stage(true_rel[1], 0.05)]
+        stages[0].ref_view = SimpleNamespace(centre=np.array([0.0, 0.0, 0.6]))
+        stage_for, run_on = _fake_runs([_result(true_rel[0]), _result(true_rel[1])], stages)
+        ref_set = _set(poses)
+        ref_set.skip_far_deg = 120.0
+        res = register_with_set(ref_set, stage_for, run_on)
+        assert run_on.ran == expect_run
+        np.testing.assert_allclose(res.object_pose, T_obj_q, atol=1e-9)
+        if expect_run == [0]:
+            assert res.info["per_reference"][1] == {"skipped": True, "far": True}
+    with pytest.raises(InputError, match="skip_far_deg"):
+        regtool.prepare_reference([_real_pairs()[4].ref] * 2, poses=[poses[0]] * 2, skip_far_deg=0)
+    with pytest.raises(InputError, match="skip_far_deg"):
+        regtool.prepare_reference(_real_pairs()[4].ref, skip_far_deg=120)

@@ -42,6 +42,31 @@ def probabilities_per_reference(object_poses: np.ndarray, stages: list, poses: l
     return out
 
 
+SKIP_FAR_MIN_SCORE = 0.5    # skip_far_deg trusts a candidate whose set score is at least this
+
+
+def viewing_gap_deg(T_obj_q: np.ndarray, P: np.ndarray, centre: np.ndarray) -> float:
+    """The angle (deg) at the object's centre ``centre`` (3,) (object frame, metres) between the
+    query camera of object pose T_obj_q and the camera of reference pose P (both (4, 4)
+    object-to-camera): how far round the object one camera is from the other."""
+    directions = []
+    for T in (T_obj_q, P):
+        camera = -T[:3, :3].T @ T[:3, 3]            # the camera's centre in the object frame
+        d = camera - centre
+        directions.append(d / max(float(np.linalg.norm(d)), 1e-12))
+    return float(np.degrees(np.arccos(np.clip(directions[0] @ directions[1], -1.0, 1.0))))
+
+
+def _far_from_query(scored: list, pose: np.ndarray, centre: np.ndarray, skip_far_deg: float | None) -> bool:
+    """Whether the best candidate so far (set score >= SKIP_FAR_MIN_SCORE) puts the query camera
+    more than ``skip_far_deg`` round the object from the camera of reference pose ``pose``."""
+    if skip_far_deg is None or not scored:
+        return False
+    candidates, _, score = max(scored, key=lambda entry: entry[2].max())
+    best = int(np.argmax(score))
+    return bool(score[best] >= SKIP_FAR_MIN_SCORE and viewing_gap_deg(candidates[best], pose, centre) > skip_far_deg)
+
+
 def _named_stage(stage_for, reference, k: int):
     """stage_for(reference), its InputError (a view that preprocessing empties) naming ref[k]."""
     try:
@@ -64,12 +89,20 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     the rest are skipped as soon as a candidate's set score (scored against EVERY reference) reaches it."""
     poses, K = reference_set.poses, len(reference_set)
     stop_above = getattr(reference_set, "stop_above", None)
+    skip_far_deg = getattr(reference_set, "skip_far_deg", None)
     prepared = [_named_stage(stage_for, reference, k) for k, reference in enumerate(reference_set.references)]
     stages = [stage for stage, _ in prepared]
-    results, seconds = {}, {}
+    centre = None           # the object's centre in its frame (any frame), from the first reference's view
+    if skip_far_deg is not None:
+        to_object = invert_transform(poses[0])
+        centre = to_object[:3, :3] @ stages[0].ref_view.centre + to_object[:3, 3]
+    results, seconds, far = {}, {}, []
     scored = []     # per reference run: (its candidates (C, 4, 4), their probabilities (C, K), set scores (C,))
     t_select = 0.0
     for k in range(K):
+        if _far_from_query(scored, poses[k], centre, skip_far_deg):
+            far.append(k)
+            continue
         t0 = perf_counter()
         results[k] = run_on(*prepared[k])
         seconds[f"reference_{k}"] = perf_counter() - t0
@@ -87,7 +120,7 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     per_reference = [{"method": results[k].method, "confidence": float(results[k].confidence),
                       **({"selected": results[k].info["selected"]} if "selected" in results[k].info else {}),
                       **({"failure": results[k].info["failure"]} if "failure" in results[k].info else {})}
-                     if k in results else {"skipped": True} for k in range(K)]
+                     if k in results else {"skipped": True, **({"far": True} if k in far else {})} for k in range(K)]
     if K == 1 or all(r.failed for r in results.values()):    # nothing to choose between
         result = results[0]
         result.object_pose = invert_transform(result.transformation) @ poses[0]
