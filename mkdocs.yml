@@ -26,6 +26,7 @@ nav:
     - Citing regtool: citation.md
   - Design notes:
     - How the defaults were chosen: design/choosing_defaults.md
+    - The paper's model on real depth: design/full_model_real_depth.md
 plugins:
   - search
   - mkdocstrings:
