@@ -2,8 +2,11 @@
 
     python examples/decide_weights.py --out reports/decision \
         --baseline b0=regtool/weights/cvsi_default.pt,regtool/weights/verifier.json \
-        --candidate full=regtool/weights/cvsi_full.pt,regtool/weights/verifier_full.json \
+        --candidate full=full.pt,training_checkpoints/full_B3_sep_l01_verifier.json \
         --data reports/decision/data/vp reports/decision/data/ch reports/decision/data/rl
+
+(``full.pt``: ``regtool train --export-weights training_checkpoints/full_B3_sep_l01_ckpt_last.pt
+full.pt``, the paper's model, which no longer ships; any NAME=WEIGHTS.pt,VERIFIER.json works.)
 
 For every data folder (pairs of validation objects rendered with seeds used for nothing else) and
 both modes (``default``: cvsi as shipped, its pool and early stop on; ``learned-only``: pool None),

@@ -6,7 +6,7 @@
 
 Rows: plain Open3D (``open3d_reference`` and its ICP), each classical method raw and with
 ``refine="point_to_plane"``, ``vfm_fpfh``, ``cvsi`` learned-only (``pool=None``, raw and refined),
-the default ``cvsi`` and ``cvsi`` with the paper's model (``weights="full"``). Columns: (AR_MSSD+AR_MSPD)/2 and median s/pair on rendered view pairs and challenging
+and the default ``cvsi``. Columns: (AR_MSSD+AR_MSPD)/2 and median s/pair on rendered view pairs and challenging
 pairs of validation objects (method seed 0), and AR on the real queries (mean over ``--seeds``
 and the spread between seeds). Every bench resumes, so an interrupted run continues. Writes
 OUT/results_table.md, stamped with the machine, the regtool version and this command.
@@ -31,7 +31,6 @@ ROWS = [  # (row name, method, refine, backend options)
     ("cvsi learned-only (pool=None)", "cvsi", None, {"pool": None}),
     ("cvsi learned-only + point_to_plane", "cvsi", "point_to_plane", {"pool": None}),
     ("cvsi (default)", "cvsi", None, {}),
-    ('cvsi, weights="full" (the paper\'s model)', "cvsi", None, {"weights": "full"}),
 ]
 
 

@@ -76,12 +76,12 @@ def test_register_command_passes_backend_options_weights_and_device_to_the_metho
     _write_view(tmp_path, "q", sample_pair.query)
     _write_view(tmp_path, "r", sample_pair.ref)
     extra = ["--method", "cvsi", "--options", '{"cvsi": {"pool": null, "stop_above": 0.5}}',
-             "--weights", "full", "--device", "cpu", "--seed", "3"]
+             "--weights", "my_weights.pt", "--device", "cpu", "--seed", "3"]
     assert main(_register_args(tmp_path, extra)) == 0
     (call,) = captured_register
     assert call["method"] == "cvsi" and call["seed"] == 3
     assert {k: call[k] for k in ("pool", "stop_above", "weights", "device")} == \
-        {"pool": None, "stop_above": 0.5, "weights": "full", "device": "cpu"}
+        {"pool": None, "stop_above": 0.5, "weights": "my_weights.pt", "device": "cpu"}
 
 
 def test_register_command_with_several_methods_gives_each_its_own_options(tmp_path, sample_pair, captured_register):

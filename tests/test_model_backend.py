@@ -1,5 +1,6 @@
 """Backend "cvsi" behind regtool.register, with a randomly initialised tiny checkpoint."""
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +14,8 @@ from regtool.models.config import ModelConfig
 from regtool.models.model import build_model, save_checkpoint
 from tests._model_fixtures import one_thread  # noqa: F401 (fixture)
 from tests.conftest import make_box_depth
+
+ROOT = Path(__file__).resolve().parents[1]
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -394,16 +397,14 @@ def test_a_weights_name_brings_its_verifier_unless_the_caller_gives_one(box_pair
     from regtool.backends.named_weights import NAMED_WEIGHTS, WEIGHTS_DIR
     from regtool.backends.registry import get_backend
 
-    for name in ("b0", "full"):
-        cvsi = get_backend("cvsi", {"weights": name})
-        assert _verification({}, [cvsi]).verifier == str(WEIGHTS_DIR / NAMED_WEIGHTS[name][1])
-    assert NAMED_WEIGHTS["b0"][1] != NAMED_WEIGHTS["full"][1]
+    cvsi = get_backend("cvsi", {"weights": "b0"})
+    assert _verification({}, [cvsi]).verifier == str(WEIGHTS_DIR / NAMED_WEIGHTS["b0"][1])
     assert _verification({"verifier": "mine.json"}, [cvsi]).verifier == "mine.json"
     assert _verification({}, [get_backend("cvsi", {})]).verifier is None       # the shipped one
 
 
 def test_the_named_weights_are_the_models_they_claim():
-    """b0 (the default): CVSI, RAGC and IVSP off; full: the paper's model with all three on."""
+    """b0 (the default): CVSI, RAGC and IVSP off, and the only named weights that ship."""
     from regtool.backends.named_weights import DEFAULT_WEIGHTS, NAMED_WEIGHTS, WEIGHTS_DIR
     from regtool.models.model import load_payload
 
@@ -411,5 +412,38 @@ def test_the_named_weights_are_the_models_they_claim():
     for name, (checkpoint, _) in NAMED_WEIGHTS.items():
         config = load_payload(WEIGHTS_DIR / checkpoint, "weights")["config"]
         switches[name] = (config["use_cvsi"], config["use_ragc"], config["use_ivsp"])
-    assert switches == {"b0": (False, False, False), "full": (True, True, True)}
+    assert switches == {"b0": (False, False, False)}
     assert DEFAULT_WEIGHTS == WEIGHTS_DIR / NAMED_WEIGHTS["b0"][0]
+    assert not list(WEIGHTS_DIR.glob("*full*")), "the withdrawn full model's files must not ship"
+
+
+def test_weights_full_raises_an_input_error_that_says_why_and_how_to_get_the_model(box_pair):
+    from regtool.backends.cvsi import resolve_weights
+
+    with pytest.raises(regtool.InputError, match=r"'full'.*no longer ships.*real queries.*--export-weights"):
+        resolve_weights("full")
+    with pytest.raises(regtool.InputError, match=r"no longer ships.*full_B3_sep_l01_verifier\.json"):
+        regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights="full", pool=None)
+
+
+FULL_CHECKPOINT = ROOT / "training_checkpoints" / "full_B3_sep_l01_ckpt_last.pt"
+FULL_VERIFIER = ROOT / "training_checkpoints" / "full_B3_sep_l01_verifier.json"
+
+
+@pytest.mark.skipif(not FULL_CHECKPOINT.is_file(), reason="the repository's training_checkpoints/ is not here")
+def test_the_full_model_exported_from_its_trainer_checkpoint_registers_with_its_own_verifier(tmp_path, box_pair):
+    from regtool.api import _verification
+    from regtool.backends.registry import get_backend
+    from regtool.models.model import load_checkpoint
+    from regtool.train.task import export_weights
+
+    path = export_weights(FULL_CHECKPOINT, tmp_path / "full.pt")
+    config = load_checkpoint(path).config
+    assert (config.use_cvsi, config.cvsi_shared, config.use_ragc, config.use_ivsp) == (True, False, True, True)
+    cvsi = get_backend("cvsi", {"weights": str(path)})
+    assert _verification({}, [cvsi]).verifier is None                    # a path: the shipped one ...
+    assert _verification({"verifier": str(FULL_VERIFIER)}, [cvsi]).verifier == str(FULL_VERIFIER)   # ... unless given
+    res = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=str(path),
+                           verifier=str(FULL_VERIFIER), pool=None)
+    assert res.method == "cvsi" and np.all(np.isfinite(res.transformation)) and 0.0 <= res.confidence <= 1.0
+    assert "verification" in res.info

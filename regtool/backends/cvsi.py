@@ -26,7 +26,7 @@ import torch
 
 from regtool._threads import check_thread_count, torch_threads
 from regtool.backends import named_weights
-from regtool.backends.named_weights import NAMED_WEIGHTS, WEIGHTS_DIR
+from regtool.backends.named_weights import NAMED_WEIGHTS, WEIGHTS_DIR, WITHDRAWN_WEIGHTS
 from regtool.backends.registry import Backend, BackendOutput, Candidate, register_backend
 from regtool.errors import InputError
 from regtool.models.backbone import view_stage_maps
@@ -45,7 +45,9 @@ STOP_ABOVE = 0.75    # the pool is skipped where the learned pick's in-set proba
 
 def resolve_weights(weights) -> Path:
     """weights option (None, a NAMED_WEIGHTS name or a path) -> an existing checkpoint path, or a
-    clear InputError."""
+    clear InputError (a WITHDRAWN_WEIGHTS name: why it no longer ships and how to get it)."""
+    if isinstance(weights, str) and weights in WITHDRAWN_WEIGHTS:
+        raise InputError(WITHDRAWN_WEIGHTS[weights])
     if weights is None:
         default = named_weights.DEFAULT_WEIGHTS
         if default.is_file():
@@ -227,9 +229,10 @@ class CVSIBackend(Backend):
         """Options of ``cvsi`` (``regtool.register(q, r, method="cvsi", **options)``).
 
         Attributes:
-            weights: a NAMED_WEIGHTS name ("b0", the default; "full", the paper's model with
-                CVSI, RAGC and IVSP) or a checkpoint path; None: the default
-                (DEFAULT_WEIGHTS_NAME). A name brings its own verifier.
+            weights: a NAMED_WEIGHTS name ("b0", the default) or a checkpoint path; None: the
+                default (DEFAULT_WEIGHTS_NAME). A name brings its own verifier; a path uses the
+                shipped one unless register's ``verifier=`` names the checkpoint's own. "full"
+                (the paper's model) no longer ships: InputError says why and how to export it.
             device: "cpu" or "cuda".
             pool: training-free backend(s) whose poses join the selection; None: learned only.
             verify: distinct learned hypotheses that become candidates (1: the model's pick).

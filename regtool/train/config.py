@@ -187,8 +187,8 @@ SHIPPED_MODEL_CHANGES = dict(dim=64, heads=4, cvsi_dim=64, cvsi_heads=4, cvsi_bl
 NAMED_CONFIGS: dict[str, dict] = {
     # The CPU-sized full model (coarse stage only, ICP refines; dim 64, batch 4, pairs drawn from
     # per-object view caches). The default weights (b0) are this config with use_cvsi, use_ragc
-    # and use_ivsp off, resumed to 9000 steps; "full" is it with separate CVSI stacks and
-    # lambda_ivsp 0.1 (regtool/weights/MODEL_CARD.md).
+    # and use_ivsp off, resumed to 9000 steps; the full model (regtool 0.2.0's "full", no longer
+    # shipped) is it with separate CVSI stacks and lambda_ivsp 0.1 (regtool/weights/MODEL_CARD.md).
     "default": {
         "name": "default",
         "model": ModelConfig.preset("default").replace(**SHIPPED_MODEL_CHANGES).to_dict(),
