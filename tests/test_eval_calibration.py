@@ -43,6 +43,24 @@ def test_centred_isotonic_passes_through_block_centres_and_keeps_the_ranking():
     assert len(np.unique(mapped)) > len(np.unique(fit_isotonic(conf, success)(grid)))
 
 
+def test_a_weighted_example_counts_as_that_many_copies():
+    """Scores 0, 1, 2 with successes 1, 0, 1 and weights 1, 3, 1 are the five examples 0 (right),
+    1, 1, 1 (wrong), 2 (right): PAV pools the rates 1 (weight 1) and 0 (weight 3) into 0.25, in
+    both fits; non-positive or missing weights are input errors."""
+    from regtool.errors import InputError
+
+    for centred in (False, True):
+        weighted = fit_isotonic([0, 1, 2], [1, 0, 1], centred=centred, weights=[1, 3, 1])
+        copies = fit_isotonic([0, 1, 1, 1, 2], [1, 0, 0, 0, 1], centred=centred)
+        grid = np.linspace(-1, 3, 41)
+        np.testing.assert_allclose(weighted(grid), copies(grid))
+    assert fit_isotonic([0, 1, 2], [1, 0, 1], weights=[1, 3, 1])(0.0) == pytest.approx(0.25)
+    with pytest.raises(InputError, match="weights"):
+        fit_isotonic([0, 1, 2], [1, 0, 1], weights=[1, 0, 1])
+    with pytest.raises(InputError, match="weights"):
+        fit_isotonic([0, 1, 2], [1, 0, 1], weights=[1, 1])
+
+
 def test_calibration_round_trips_through_json(tmp_path):
     cal = fit_isotonic([0.1, 0.2, 0.9, 0.95], [0, 1, 1, 1])
     path = cal.save(tmp_path / "cal.json")

@@ -4,6 +4,7 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "selection_study.py"
 
@@ -185,3 +186,67 @@ def test_recalibrate_refits_the_consensus_scorer_on_returned_picks_and_maps_each
     assert auroc(new, ok) > auroc([r["score"] for r in tune], ok) + 0.1
     assert np.all(np.diff(verifier.consensus_calibration.y) >= 0)
     assert verifier.probability([50.0], "ppf")[0] < 0.1 and verifier.probability([150.0], "ppf")[0] > 0.9
+
+
+def test_refit_confidence_learns_the_visible_overlap_and_keeps_the_early_stop(tmp_path):
+    """Synthetic candidate records (no registration runs): the pick is the candidate of highest
+    fitness, and it is right with probability q2r_facing (every other term is noise), so the
+    refitted consensus scorer must read q2r_facing with a positive weight and rank the tuning
+    returns better than the kept verifier; the kept selection and, as the early stop, the kept
+    confidence, calibration and consensus are written unchanged."""
+    import json
+
+    from regtool.eval.recalls import auroc
+    from regtool.verify import TERM_NAMES, Verifier
+
+    refit = _example("refit_confidence")
+    rng = np.random.default_rng(0)
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    names = ["learned_0", "learned_1", "vfm_fpfh", "ppf"]
+    points = rng.normal(size=(50, 3))
+
+    def records(n, tag):
+        out = []
+        for k in range(n):
+            terms = {t: rng.random(len(names)).tolist() for t in TERM_NAMES}
+            poses = [np.eye(4) for _ in names]
+            for i, T in enumerate(poses):       # distinct poses: every candidate a rival
+                T[:3, 3] = [0.5 * i, 0.0, 0.0]
+            best = int(np.argmax(terms["fitness"]))
+            mssd = [0.5] * len(names)
+            mssd[best] = 0.01 if rng.random() < terms["q2r_facing"][best] else 0.5
+            out.append({"pair_id": f"{tag}{k}", "group": "real-reference", "diameter": 1.0, "names": names,
+                        "poses": [T.tolist() for T in poses], "ar": [1.0 - m for m in mssd], "mssd": mssd,
+                        "fitness": terms["fitness"], "coverage": terms["coverage"], "terms": terms,
+                        "query_points": points.tolist(), "ref_extent": 1.0})
+        return out
+
+    for name, n in (("train", 400), ("tune", 200)):
+        (cache / f"{name}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records(n, name)))
+    line = {"x": [-5.0, 5.0], "y": [0.0, 1.0]}
+    kept = {"selection": {"kind": "linear", "features": ["fitness"], "mean": [0.0], "std": [1.0], "weights": [1.0],
+                          "bias": 0.0},
+            "confidence": {"kind": "linear", "features": ["fitness"], "mean": [0.5], "std": [0.3], "weights": [1.0],
+                           "bias": 0.0},
+            "calibration": line,
+            "consensus": {"scorer": {"kind": "linear", "features": ["mode_mass"], "mean": [0.0], "std": [1.0],
+                                     "weights": [1.0], "bias": 0.0}, "calibration": line}}
+    (tmp_path / "kept.json").write_text(json.dumps(kept))
+    out = tmp_path / "verifier.json"
+    assert refit.main(["--cache", str(cache), "--train", "train", "--tune", "tune", "--verifier",
+                       str(tmp_path / "kept.json"), "--l2", "1", "--out", str(out)]) == 0
+    written = json.loads(out.read_text())
+    assert written["selection"] == kept["selection"] and written["confidence"] == kept["confidence"]
+    assert written["early_stop"] == {k: kept[k] for k in ("confidence", "calibration", "consensus")}
+    verifier, old = Verifier.load(out), Verifier.load(tmp_path / "kept.json")
+    scorer = verifier.consensus_scorer
+    assert scorer.weights[scorer.features.index("q2r_facing")] > 0
+    tune = [r for r in _study().load_cache(cache / "tune.jsonl")]
+    picks = [refit.returned_pick(r, old, refit.stop_above()) for r in tune]
+    ok = [bool(r["success"][i]) for r, (i, _) in zip(tune, picks)]
+    terms = [{k: v[i:i + 1] for k, v in r["terms"].items()} for r, (i, _) in zip(tune, picks)]
+    new = [verifier.probability_in_set(t, c) for t, (_, c) in zip(terms, picks)]
+    before = [old.probability_in_set(t, c) for t, (_, c) in zip(terms, picks)]
+    assert auroc(new, ok) > auroc(before, ok) + 0.1
+    assert all(verifier.stop_probability(t, c) == pytest.approx(b) for t, (_, c), b in zip(terms, picks, before))

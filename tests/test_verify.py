@@ -119,7 +119,9 @@ def test_direction_terms_classify_each_point_as_hand_computed():
                 "outside_mask": 0.0, "unknown": 0.0, "tight": 0.25,
                 "normal": 1.0,       # the consistent point's normal is the plane's
                 "residual": 0.0,     # and it lies on the plane
-                "explained": 1.0 / dst.mask_cells.sum()}    # one point explains one cell of the mask
+                "explained": 1.0 / dst.mask_cells.sum(),    # one point explains one cell of the mask
+                "facing": 0.75,      # every normal faces the camera; the point off the image is not seen
+                "self_occluded": 0.0}    # the occluded point faces the camera: an occluder hides it
     for name, value in expected.items():
         assert t[name][0] == pytest.approx(value), name
     assert t["colour"][0] == pytest.approx(1.0)             # the consistent point sees its own colour
@@ -170,6 +172,21 @@ def test_learned_scorer_round_trips_and_ranks_by_its_weights():
     assert np.allclose(back(terms), expected)
     with pytest.raises(regtool.InputError, match="features"):
         LinearScorer(["magic"], [0], [1], [1], 0)
+
+
+def test_a_clipped_scorer_weighs_a_term_far_outside_its_fit_as_one_at_the_clip():
+    """clip 3: q2r_unknown 15 std above the mean counts as 3 std (0.9 with weight 0.3), inside the
+    clip as it is; the clip survives JSON and an unclipped scorer has none."""
+    terms = {"q2r_unknown": np.array([0.15, 0.02]), "q2r_consistent": np.zeros(2), "fitness": np.zeros(2),
+             "coverage": np.zeros(2)}
+    s = LinearScorer(["q2r_unknown"], [0.0], [0.01], [0.3], 0.0, clip=3.0)
+    np.testing.assert_allclose(s(terms), [0.9, 0.6])
+    back = scorer_from_dict(s.to_dict())
+    np.testing.assert_allclose(back(terms), [0.9, 0.6])
+    assert "clip" not in LinearScorer(["q2r_unknown"], [0.0], [0.01], [0.3], 0.0).to_dict()
+    np.testing.assert_allclose(LinearScorer(["q2r_unknown"], [0.0], [0.01], [0.3], 0.0)(terms), [4.5, 0.6])
+    with pytest.raises(regtool.InputError, match="clip"):
+        LinearScorer(["q2r_unknown"], [0.0], [0.01], [0.3], 0.0, clip=0)
 
 
 def test_a_method_with_its_own_calibration_gets_its_own_probability(tmp_path):
@@ -280,3 +297,79 @@ def test_the_extended_terms_are_computed_only_for_a_verifier_that_reads_them(sce
     assert "q2r_normal" in terms
     _, terms = score_poses(qv, rv, Ts, HAND)
     assert "q2r_normal" not in terms
+
+
+def test_the_visible_overlap_is_one_for_a_view_against_itself_and_zero_for_a_surface_turned_away():
+    """A plane at 1 m against itself: the identity keeps every normal facing the other camera
+    (facing 1); turned 180 deg about its own centre the plane lies where it was (consistent, which
+    the classes cannot tell from right) but faces away (facing 0); pushed 0.5 m back as well, every
+    point is hidden, by the object itself (self_occluded); pushed back unturned, by an occluder."""
+    view = _flat_view(1.0)
+    src, dst = ViewImages(view), ViewImages(view)
+    with_normal = (np.abs(src.point_normal).sum(axis=1) > 0).mean()
+    assert with_normal > 0.5
+    turned = rotation_about(np.array([0.0, 0.0, 1.0]), rotation_matrix([0, 1, 0], 180.0))
+    back = make_transform(np.eye(3), [0.0, 0.0, 0.5])
+    t = direction_terms(src, dst, np.stack([np.eye(4), turned, back @ turned, back]), tau=0.05)
+    np.testing.assert_allclose(t["facing"], [1.0, 0.0, 0.0, 1.0])
+    assert t["consistent"][1] > 0.9                          # the turned plane still agrees in depth
+    np.testing.assert_allclose(t["occluded"][2:], [1.0, 1.0])
+    np.testing.assert_allclose(t["self_occluded"], [0.0, 0.0, with_normal, 0.0])
+
+
+def test_the_visible_overlap_of_a_wide_turn_is_below_that_of_the_true_pose(scene):
+    """On the rendered scene: the true pose (35 deg) keeps most of each view's surface facing the
+    other camera; the same pose turned 180 deg about the query's vertical axis turns most of it away."""
+    qv, rv = prepare_pair(scene["q"], scene["r"])
+    away = scene["T_gt"] @ rotation_about(qv.centre, rotation_matrix([0, 1, 0], 180.0))
+    t = PoseVerifier(qv, rv).terms(np.stack([scene["T_gt"], away]))
+    for d in ("q2r", "r2q"):
+        assert t[f"{d}_facing"][0] > 0.8 and t[f"{d}_facing"][1] < 0.4
+        assert t[f"{d}_self_occluded"][1] > t[f"{d}_self_occluded"][0] + 0.2
+
+
+def test_the_early_stop_reads_its_own_verifier_and_survives_json(tmp_path):
+    """A verifier with an early_stop block: its in-set probability is its own consensus map's,
+    the early stop's (``stop_probability``) the block's; both load back from JSON, and a block
+    that reads an extended term makes the verifier compute them."""
+    consensus = {"mode_mass": 1.0, "margin": 0.0, "sources": 1.0}
+    terms = {"q2r_normal": np.array([0.5]), "fitness": np.zeros(1), "coverage": np.zeros(1)}
+    line = IsotonicCalibration(np.array([-3.0, 2.0]), np.array([0.0, 1.0]))
+    constant = IsotonicCalibration(np.array([-1e9, 1e9]), np.array([0.2, 0.2]))
+    reads_normal = LinearScorer(["q2r_normal", "mode_mass"], [0, 0], [1, 1], [4.0, 1.0], -3.0)
+    old = Verifier(HandScorer(), constant, None, reads_normal, constant)
+    new = Verifier(HandScorer(), line, None, reads_normal, line, early_stop=old)
+    path = tmp_path / "verifier.json"
+    path.write_text(json.dumps(new.to_dict()))
+    for v in (new, Verifier.load(path)):
+        assert v.probability_in_set(terms, consensus) == pytest.approx(0.6)
+        assert v.stop_probability(terms, consensus) == pytest.approx(0.2)
+        assert v.early_stop.stop_probability(terms, consensus) == pytest.approx(0.2)
+    assert Verifier(HandScorer(), line, early_stop=old).extended_terms
+    assert new.extended_terms and not new.extended_per_candidate    # the pick's terms only
+    nested = new.to_dict()
+    nested["early_stop"]["early_stop"] = dict(nested["early_stop"])
+    (tmp_path / "nested.json").write_text(json.dumps(nested))
+    with pytest.raises(regtool.InputError, match="early_stop"):
+        Verifier.load(tmp_path / "nested.json")
+
+
+def test_the_real_reference_verifier_returns_the_default_s_poses_with_its_own_confidence():
+    """regtool/weights/verifier_real_reference.json loads, reads the visible overlap of the pick
+    only, and keeps the default's early stop: on rendered real-reference pairs cvsi returns the
+    same pose with it as with the shipped verifier, the overlap terms in its verification."""
+    from regtool.data.pairs import generate_pairs
+    from regtool.verify.scoring import DEFAULT_VERIFIER, REAL_REFERENCE_VERIFIER
+
+    verifier = Verifier.load(REAL_REFERENCE_VERIFIER)
+    shipped = json.loads(DEFAULT_VERIFIER.read_text())
+    assert verifier.early_stop is not None and verifier.extended_terms and not verifier.extended_per_candidate
+    assert "q2r_facing" in verifier.consensus_scorer.features
+    assert json.loads(REAL_REFERENCE_VERIFIER.read_text())["selection"] == shipped["selection"]
+    for pair in generate_pairs("real-reference", 2, seed=11):
+        default = regtool.register(pair.query, pair.ref, method="cvsi")
+        refitted = regtool.register(pair.query, pair.ref, method="cvsi", verifier=str(REAL_REFERENCE_VERIFIER))
+        np.testing.assert_array_equal(default.transformation, refitted.transformation)
+        assert default.info["pool_run"] == refitted.info["pool_run"]
+        assert "q2r_facing" in refitted.info["verification"] and "q2r_facing" not in default.info["verification"]
+        assert 0.0 <= refitted.confidence <= 1.0

@@ -60,8 +60,9 @@ class Verification:
 @dataclass
 class Selection:
     """A pick among candidates: index into the candidates, the (possibly refined) poses (K, 4, 4),
-    their scores {name: (K,)}, consensus terms and the in-set probability of the pick (None for a
-    single candidate), what the refinement did."""
+    their scores {name: (K,)}, consensus terms and the in-set probability of the pick that the
+    early stop reads (``Verifier.stop_probability``; None for a single candidate), what the
+    refinement did."""
 
     index: int
     poses: np.ndarray
@@ -86,16 +87,20 @@ class SelectionStage:
         self._refined: dict = {}    # (levels, iterations, pose bytes) -> (refined pose, its scores)
 
     # ----------------------------------------------------------------- scores
-    def terms(self, Ts: np.ndarray) -> dict:
-        """Ts (K, 4, 4) T_ref_from_query -> the verifier's terms {name: (K,)}."""
+    def terms(self, Ts: np.ndarray, extended: bool | None = None) -> dict:
+        """Ts (K, 4, 4) T_ref_from_query -> the verifier's terms {name: (K,)}; the extended ones
+        where ``extended`` (None: wherever a scorer of the verifier reads one)."""
+        extended = self.verifier.extended_terms if extended is None else extended
         return PoseVerifier.of_pair(self.query_view, self.ref_view, tau_rel=self.tau_rel,
-                                    extended=self.verifier.extended_terms).terms(np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4))
+                                    extended=extended).terms(np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4))
 
     def score(self, Ts: np.ndarray) -> dict:
         """Ts (K, 4, 4) T_ref_from_query -> {name: (K,)}: verifier (the selection score),
         confidence_score, probability (each pose's calibrated P(MSSD < 0.1 d) on its own),
-        fitness, coverage, total (what the pick maximises: the selection score)."""
-        terms = self.terms(Ts)
+        fitness, coverage, total (what the pick maximises: the selection score). The extended
+        terms are computed only where the selection or confidence scorer reads them (a consensus
+        scorer reads them of the pick alone, in ``select``)."""
+        terms = self.terms(Ts, self.verifier.extended_per_candidate)
         confidence_score = self.verifier.confidence_scorer(terms)
         scores = {"verifier": self.verifier.scorer(terms), "confidence_score": confidence_score,
                   "probability": self.verifier.probability(confidence_score),
@@ -169,7 +174,7 @@ class SelectionStage:
             refine["seconds"] = perf_counter() - t0
         pick = int(np.argmax(scores["total"]))
         consensus = consensus_terms(Ts, scores["total"], pick, self.query_view.points, self.ref_view.extent, names)
-        probability = self.verifier.probability_in_set(self.terms(Ts[pick][None]), consensus)
+        probability = self.verifier.stop_probability(self.terms(Ts[pick][None]), consensus)
         return Selection(pick, Ts, scores, consensus, float(probability), refine)
 
     # ------------------------------------------------------------ confidence

@@ -5,7 +5,8 @@
 
 - ``render_compare``: the render-and-compare terms (depth consistency both ways, free-space
   violations, silhouette, colour; and, for a verifier that reads them, surface-normal agreement,
-  depth residual, the share of the mask explained) of many poses at once (``PoseVerifier``);
+  depth residual, the share of the mask explained and the visible overlap the pose implies) of
+  many poses at once (``PoseVerifier``);
 - ``scoring``: the hand-set and the learned combination, the calibrated confidence
   (``Verifier``, ``score_poses``, ``verify_pose``) and the keep-if-better rule of refinements
   (``keep_if_better``, ``refine_checked``);

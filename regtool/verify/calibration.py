@@ -73,8 +73,9 @@ def pool_adjacent_violators(values: np.ndarray, weights: np.ndarray) -> np.ndarr
     return np.concatenate([np.full(c, m) for m, _, c in blocks])
 
 
-def fit_isotonic(confidences, successes, centred: bool = False) -> IsotonicCalibration:
-    """confidences (N,) raw scores, successes (N,) bool -> IsotonicCalibration (needs N >= 2).
+def fit_isotonic(confidences, successes, centred: bool = False, weights=None) -> IsotonicCalibration:
+    """confidences (N,) raw scores, successes (N,) bool -> IsotonicCalibration (needs N >= 2);
+    weights (N,) positive, None: all 1 (a weight k counts as k copies of its example).
 
     The plain fit is constant over each block of pooled scores, so every pose in a block gets
     the same probability and their ranking is lost. ``centred`` (centred isotonic regression)
@@ -87,12 +88,16 @@ def fit_isotonic(confidences, successes, centred: bool = False) -> IsotonicCalib
         raise InputError(f"calibration: need >= 2 (confidence, success) pairs of equal length, got {len(c)}, {len(s)}")
     if not np.all(np.isfinite(c)):
         raise InputError("calibration: confidences contain NaN or inf")
+    w = np.ones(len(c)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    if len(w) != len(c) or not np.all(w > 0):
+        raise InputError(f"calibration: need {len(c)} positive weights, got {len(w)}")
     order = np.argsort(c, kind="stable")
-    c, s = c[order], s[order]
+    c, s, w = c[order], s[order], w[order]
     # ties share one x: average them first so the fitted map is a function
-    xs, inverse, counts = np.unique(c, return_inverse=True, return_counts=True)
-    means = np.bincount(inverse, weights=s) / counts
-    fitted = pool_adjacent_violators(means, counts.astype(float))
+    xs, inverse = np.unique(c, return_inverse=True)
+    counts = np.bincount(inverse, weights=w)
+    means = np.bincount(inverse, weights=s * w) / counts
+    fitted = pool_adjacent_violators(means, counts)
     if centred:
         starts = np.r_[0, np.flatnonzero(np.diff(fitted) != 0) + 1]
         centres = np.add.reduceat(xs * counts, starts) / np.add.reduceat(counts, starts)

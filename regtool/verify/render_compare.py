@@ -38,6 +38,16 @@ a fraction of the direction's sampled points. Also per direction:
                  tightly the depths agree, continuous where ``tight`` is a count
   explained      fraction of the mask's coarse cells holding at least one consistent point: how
                  much of the observed object the pose explains, per region instead of on average
+  facing         visible overlap: fraction of the points with a normal that land in the image, in
+                 front of the camera, with their normal (rotated into dst) turned towards dst's
+                 camera (cosine with the direction to the camera above FACING_MIN_COS; 0 where no
+                 point has a normal): the share of src's surface the pose says dst could see. A
+                 pose that turns the observed surface away from the other camera claims the views
+                 share almost nothing, which the render-and-compare classes cannot tell from an
+                 occluder (both are ``occluded``)
+  self_occluded  fraction of the points that are occluded AND turned away from dst's camera: the
+                 part of ``occluded`` the object hides from itself (the pose's claim that the
+                 views see different sides), as opposed to a surface hidden by an occluder
 
 and, from ``FitScorer`` (3-D nearest neighbours, no cameras, on FIT_MAX_POINTS points of each
 view), fitness and coverage at tau.
@@ -63,9 +73,10 @@ COLOUR_STD_FLOOR = 0.05   # of the [0, 1] RGB range, per channel
 LOOSE_FACTOR = 4.0        # the "loose" term's tolerance, x tau
 NORMAL_STRIDE_CELLS = 0.5  # normals from depth differences this many silhouette cells apart (at least 2 px)
 NORMAL_MAX_JUMP_REL = 0.1  # a depth step over this x the depth between the differenced pixels: no normal
+FACING_MIN_COS = 0.1      # a normal faces a camera where its cosine with the direction to it exceeds this
 
 CLASSES = ("consistent", "outside_mask", "occluded", "violation", "unknown", "out_of_image")
-EXTENDED_TERMS = ("normal", "residual", "explained")    # computed only for a verifier that reads them
+EXTENDED_TERMS = ("normal", "residual", "explained", "facing", "self_occluded")   # only for a verifier that reads them
 DIRECTION_TERMS = CLASSES + ("tight", "loose", "silhouette", "sil_precision", "colour") + EXTENDED_TERMS
 DIRECTIONS = ("q2r", "r2q")
 TERM_NAMES = tuple(f"{d}_{t}" for d in DIRECTIONS for t in DIRECTION_TERMS) + ("fitness", "coverage")
@@ -218,14 +229,16 @@ def direction_terms(src: ViewImages, dst: ViewImages, Ts_dst_from_src: np.ndarra
     terms.update(_silhouette_terms(dst, ui, vi, agrees | violation))
     terms["colour"] = _colour_terms(src, dst, ui, vi, consistent)
     if extended:
-        terms.update(_extended_terms(src, dst, Ts, ui, vi, z, centre, consistent, tau))
+        terms.update(_extended_terms(src, dst, Ts, X, ui, vi, centre, inside, consistent, occluded, tau))
     return terms
 
 
-def _extended_terms(src: ViewImages, dst: ViewImages, Ts, ui, vi, z, centre, consistent, tau: float) -> dict:
-    """(K, N) pixels, depths, observed centre depths and consistent flags -> {normal, residual,
-    explained} (K,) (module docstring)."""
+def _extended_terms(src: ViewImages, dst: ViewImages, Ts, X, ui, vi, centre, inside, consistent, occluded,
+                    tau: float) -> dict:
+    """(K, N, 3) moved points, (K, N) pixels, observed centre depths and inside / consistent /
+    occluded flags -> {normal, residual, explained, facing, self_occluded} (K,) (module docstring)."""
     terms = {}
+    z = X[..., 2]
     normals = np.einsum("kij,nj->kni", Ts[:, :3, :3], src.point_normal)        # (K, N, 3)
     cosine = (normals * dst.normals[vi, ui]).sum(axis=2)
     with_normal = consistent & (np.abs(cosine) > 0)
@@ -236,7 +249,22 @@ def _extended_terms(src: ViewImages, dst: ViewImages, Ts, ui, vi, z, centre, con
     n_measured = measured.sum(axis=1)
     terms["residual"] = np.where(n_measured > 0, residual.sum(axis=1) / np.maximum(n_measured, 1), 1.0)
     terms["explained"] = _explained_cells(dst, ui, vi, consistent)
+    terms.update(_facing_terms(src, X, normals, inside, occluded))
     return terms
+
+
+def _facing_terms(src: ViewImages, X: np.ndarray, normals: np.ndarray, inside: np.ndarray,
+                  occluded: np.ndarray) -> dict:
+    """X (K, N, 3) src's points moved into dst's camera (m), normals (K, N, 3) their normals moved
+    the same way (0 where none), inside / occluded (K, N) -> {facing, self_occluded} (K,)."""
+    has_normal = np.abs(src.point_normal).sum(axis=1) > 0                       # (N,)
+    to_camera = -X / np.maximum(np.linalg.norm(X, axis=2, keepdims=True), 1e-12)
+    cosine = (normals * to_camera).sum(axis=2)                                  # (K, N)
+    facing = inside & has_normal & (cosine > FACING_MIN_COS)
+    turned_away = has_normal & (cosine <= FACING_MIN_COS)
+    n_with = int(has_normal.sum())
+    return {"facing": facing.sum(axis=1) / max(n_with, 1) if n_with else np.zeros(len(X)),
+            "self_occluded": (occluded & turned_away).mean(axis=1)}
 
 
 def _cells_hit(dst: ViewImages, ui: np.ndarray, vi: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -27,7 +27,9 @@ methods whose poses are right at different rates for the same score get their ow
 confidence score; other methods use the shared one.
 ``regtool/weights/verifier.json`` = {"selection": {...}, "confidence": {...}, "calibration": {x, y,
 n_pairs}, "method_calibration": {method: {x, y, n_pairs}}, "consensus": {"scorer": {...},
-"calibration": {...}}, ...}; each scorer is {"kind": "hand"} or a linear one.
+"calibration": {...}}, "early_stop": {"confidence": ..., "calibration": ..., "consensus": ...}, ...};
+each scorer is {"kind": "hand"} or a linear one. ``early_stop`` (optional) is the verifier whose
+probability cvsi's early stop reads (``Verifier.stop_probability``).
 """
 from __future__ import annotations
 
@@ -43,6 +45,9 @@ from regtool.verify.consensus import CONSENSUS_TERMS
 from regtool.verify.render_compare import DIRECTIONS, EXTENDED_TERM_NAMES, TAU_REL, TERM_NAMES, PoseVerifier
 
 DEFAULT_VERIFIER = Path(__file__).resolve().parents[1] / "weights" / "verifier.json"
+# the default's confidence refitted with real-reference pairs (examples/refit_confidence.sh): the
+# same poses as the default, another res.confidence; opt in with register(..., verifier=this)
+REAL_REFERENCE_VERIFIER = DEFAULT_VERIFIER.with_name("verifier_real_reference.json")
 HAND_DIRECTION_WEIGHTS = {"consistent": 1.0, "tight": 0.5, "violation": -2.0, "outside_mask": -0.5,
                           "out_of_image": -0.5, "silhouette": 0.5}
 HAND_COLOUR_WEIGHT = 0.5      # on consistent x colour
@@ -69,11 +74,16 @@ class HandScorer:
 
 
 class LinearScorer:
-    """score = bias + sum_i w_i (x_i - mean_i) / std_i over ``features`` (names of terms)."""
+    """score = bias + sum_i w_i z_i over ``features`` (names of terms), z_i = (x_i - mean_i) / std_i,
+    clipped to [-clip, clip] where ``clip`` is set: a term far outside what the scorer was fitted
+    on (a real depth map's holes, say) then weighs no more than one at ``clip`` standard deviations."""
 
     kind = "linear"
 
-    def __init__(self, features, mean, std, weights, bias: float):
+    def __init__(self, features, mean, std, weights, bias: float, clip: float | None = None):
+        if clip is not None and not (isinstance(clip, (int, float)) and clip > 0):
+            raise InputError(f"verifier: a scorer's clip must be a positive number or absent, got {clip!r}")
+        self.clip = None if clip is None else float(clip)
         self.features = list(features)
         unknown = set(self.features) - set(TERM_NAMES) - set(_DERIVED) - set(CONSENSUS_FEATURES)
         if unknown:
@@ -84,8 +94,9 @@ class LinearScorer:
             raise InputError("verifier: scorer features, mean, std and weights differ in length")
 
     def matrix(self, terms: dict) -> np.ndarray:
-        """terms {name: (K,)} -> (K, F) standardised features."""
-        return (feature_matrix(terms, self.features) - self.mean) / self.std
+        """terms {name: (K,)} -> (K, F) standardised features (clipped where ``clip`` is set)."""
+        z = (feature_matrix(terms, self.features) - self.mean) / self.std
+        return z if self.clip is None else np.clip(z, -self.clip, self.clip)
 
     def __call__(self, terms: dict) -> np.ndarray:
         if "q2r_consistent" not in terms:        # point-cloud input: the hand score of what exists
@@ -97,8 +108,11 @@ class LinearScorer:
         return self.matrix(terms) @ self.weights + self.bias
 
     def to_dict(self) -> dict:
-        return {"kind": "linear", "features": self.features, "mean": self.mean.tolist(),
-                "std": self.std.tolist(), "weights": self.weights.tolist(), "bias": self.bias}
+        out = {"kind": "linear", "features": self.features, "mean": self.mean.tolist(),
+               "std": self.std.tolist(), "weights": self.weights.tolist(), "bias": self.bias}
+        if self.clip is not None:
+            out["clip"] = self.clip
+        return out
 
 
 CONSENSUS_FEATURES = ("confidence_score",) + CONSENSUS_TERMS   # the consensus scorer's inputs
@@ -118,7 +132,7 @@ def scorer_from_dict(d: dict):
         return HandScorer()
     if kind == "linear":
         try:
-            return LinearScorer(d["features"], d["mean"], d["std"], d["weights"], d["bias"])
+            return LinearScorer(d["features"], d["mean"], d["std"], d["weights"], d["bias"], d.get("clip"))
         except KeyError as exc:
             raise InputError(f"verifier: scorer lacks {exc}") from exc
     raise InputError(f"verifier: scorer kind must be 'hand' or 'linear', got {kind!r}")
@@ -132,11 +146,15 @@ class Verifier:
     ``consensus_calibration``: the confidence of a pose picked among
     candidates (None: the pose's own confidence is used). ``method_calibrations`` {method name:
     IsotonicCalibration}: the map of the confidence score for a pose that method returned (a
-    method not named there uses ``calibration``)."""
+    method not named there uses ``calibration``). ``early_stop``: the verifier whose in-set
+    probability cvsi's early stop reads (``stop_probability``; None: this one): a verifier whose
+    confidence was refitted keeps there the probability the stop's threshold was chosen on, so
+    that it returns the same poses and only its confidence changes."""
 
     def __init__(self, scorer=None, calibration: IsotonicCalibration | None = None, confidence_scorer=None,
                  consensus_scorer: LinearScorer | None = None, consensus_calibration: IsotonicCalibration | None = None,
-                 method_calibrations: dict | None = None):
+                 method_calibrations: dict | None = None, early_stop: "Verifier | None" = None):
+        self.early_stop = early_stop
         self.scorer = scorer or HandScorer()
         self.confidence_scorer = confidence_scorer or self.scorer
         self.calibration = calibration
@@ -153,11 +171,19 @@ class Verifier:
         return _load(str(Path(path).expanduser()))
 
     @property
+    def extended_per_candidate(self) -> bool:
+        """Whether the selection or the confidence scorer reads one of the EXTENDED_TERM_NAMES:
+        every candidate's score then needs them; else only what reads a pick (the consensus scorer,
+        the early stop) and the returned pose's verification do."""
+        return any(set(getattr(s, "features", ())) & set(EXTENDED_TERM_NAMES) for s in (self.scorer, self.confidence_scorer))
+
+    @property
     def extended_terms(self) -> bool:
         """Whether a scorer of this verifier reads one of the EXTENDED_TERM_NAMES (else they need not
         be computed)."""
         scorers = (self.scorer, self.confidence_scorer, self.consensus_scorer)
-        return any(set(getattr(s, "features", ())) & set(EXTENDED_TERM_NAMES) for s in scorers)
+        return (any(set(getattr(s, "features", ())) & set(EXTENDED_TERM_NAMES) for s in scorers)
+                or (self.early_stop is not None and self.early_stop.extended_terms))
 
     def probability_of(self, terms: dict) -> np.ndarray:
         """terms {name: (K,)} -> (K,) calibrated P(MSSD < 0.1 d) of each pose."""
@@ -198,6 +224,11 @@ class Verifier:
             return float(self.probability(self.pick_features(terms, consensus)["confidence_score"])[0])
         return float(np.asarray(self.consensus_calibration(np.array([score])), float).reshape(-1)[0])
 
+    def stop_probability(self, terms: dict, consensus: dict) -> float:
+        """The in-set probability (``probability_in_set``) of a pick that cvsi's early stop
+        compares with its threshold: the ``early_stop`` verifier's where there is one."""
+        return (self.early_stop or self).probability_in_set(terms, consensus)
+
     def to_dict(self) -> dict:
         out = {"selection": self.scorer.to_dict(), "confidence": self.confidence_scorer.to_dict()}
         if self.calibration is not None:
@@ -207,6 +238,8 @@ class Verifier:
         if self.consensus_scorer is not None:
             out["consensus"] = {"scorer": self.consensus_scorer.to_dict(),
                                 "calibration": self.consensus_calibration.to_dict()}
+        if self.early_stop is not None:
+            out["early_stop"] = {k: v for k, v in self.early_stop.to_dict().items() if k != "selection"}
         return out
 
 
@@ -215,7 +248,18 @@ def _load(path: str) -> Verifier:
     p = Path(path)
     if not p.is_file():
         raise InputError(f"verifier: {p} does not exist (fit one with examples/calibrate_auto.py)")
-    data = json.loads(p.read_text())
+    return verifier_from_dict(json.loads(p.read_text()))
+
+
+def verifier_from_dict(data: dict) -> Verifier:
+    """A verifier JSON's content -> its Verifier (the module docstring's format; "early_stop", where
+    present, holds the confidence, calibration and consensus blocks of the verifier the early stop
+    reads)."""
+    early_stop = None
+    if "early_stop" in data:
+        if "early_stop" in data["early_stop"]:
+            raise InputError("verifier: an early_stop block cannot hold another one")
+        early_stop = verifier_from_dict(data["early_stop"])
     cal = data.get("calibration")
     selection = scorer_from_dict(data.get("selection", data.get("scorer", {"kind": "hand"})))
     confidence = scorer_from_dict(data["confidence"]) if "confidence" in data else None
@@ -227,7 +271,7 @@ def _load(path: str) -> Verifier:
         consensus_cal = IsotonicCalibration.from_dict(data["consensus"]["calibration"])
     methods = {m: IsotonicCalibration.from_dict(c) for m, c in data.get("method_calibration", {}).items()}
     return Verifier(selection, IsotonicCalibration.from_dict(cal) if cal else None, confidence, consensus, consensus_cal,
-                    methods)
+                    methods, early_stop)
 
 
 def _default_verifier() -> Verifier:
