@@ -4,7 +4,7 @@
 #   examples/fit_verifier.sh WEIGHTS.pt OUT_DIR       # writes OUT_DIR/verifier.json
 #   KEEP_SELECTION=V.json examples/fit_verifier.sh ...  # V's selection scorer, the rest refitted
 #
-# The shipped regtool/weights/verifier.json (and verifier_full.json) come from regtool 0.2.0's
+# The shipped regtool/weights/verifier.json (and training_checkpoints/full_B3_sep_l01_verifier.json) come from regtool 0.2.0's
 # scripts (examples/evaluate_weights.sh, then recalibrate_consensus.py, in the git history);
 # verifier_real_reference.json is verifier.json with cvsi's confidence refitted with
 # real-reference pairs in the mix, every returned pose kept (examples/refit_confidence.sh).
