@@ -72,12 +72,14 @@ def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1.0, iterations: int 
     return w[:-1], float(w[-1])
 
 
-def logistic_scorer(X: np.ndarray, y: np.ndarray, features, l2: float) -> LinearScorer:
+def logistic_scorer(X: np.ndarray, y: np.ndarray, features, l2: float, clip: float | None = None) -> LinearScorer:
     """X (N, F) raw features named ``features``, y (N,) successes -> the LinearScorer of the
-    L2-regularised logistic regression on the standardised features (its logit is the score)."""
+    L2-regularised logistic regression on the standardised features (its logit is the score),
+    fitted and scoring with them clipped to +-clip (None: not clipped)."""
     mean, std = X.mean(axis=0), np.maximum(X.std(axis=0), 1e-6)
-    w, b = fit_logistic((X - mean) / std, np.asarray(y, float), l2)
-    return LinearScorer(features, mean, std, w, b)
+    z = (X - mean) / std
+    w, b = fit_logistic(z if clip is None else np.clip(z, -clip, clip), np.asarray(y, float), l2)
+    return LinearScorer(features, mean, std, w, b, clip)
 
 
 def standardise(train):

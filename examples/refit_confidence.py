@@ -43,13 +43,12 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from calibrate_auto import FEATURES, fit_logistic  # noqa: E402
+from calibrate_auto import FEATURES, logistic_scorer  # noqa: E402
 from selection_study import DEFAULT_POOL, load_cache, pick_consensus, terms_of  # noqa: E402
 
 from regtool.verify import Verifier, fit_isotonic  # noqa: E402
-from regtool.verify.consensus import CONSENSUS_TERMS  # noqa: E402
 from regtool.verify.render_compare import EXTENDED_TERM_NAMES  # noqa: E402
-from regtool.verify.scoring import CONSENSUS_FEATURES, LinearScorer, feature_matrix, verifier_from_dict  # noqa: E402
+from regtool.verify.scoring import CONSENSUS_FEATURES, feature_matrix, verifier_from_dict  # noqa: E402
 
 OVERLAP_TERM_NAMES = [f"{d}_{t}" for d in ("q2r", "r2q") for t in ("facing", "self_occluded")]
 _PICK = list(CONSENSUS_FEATURES) + [f for f in FEATURES if f not in EXTENDED_TERM_NAMES]
@@ -57,15 +56,6 @@ FEATURE_SETS = {"consensus": list(CONSENSUS_FEATURES), "pick": _PICK,
                 "no-overlap": _PICK + [f for f in EXTENDED_TERM_NAMES if f not in OVERLAP_TERM_NAMES],
                 "extended": _PICK + list(EXTENDED_TERM_NAMES)}
 GAP_BINS = ((0, 60), (60, 90), (90, 120), (120, 180.01))
-
-
-def clipped_logistic(X: np.ndarray, y: np.ndarray, features, l2: float, clip: float | None) -> LinearScorer:
-    """X (N, F) raw features named ``features``, y (N,) successes -> the LinearScorer of the
-    L2-regularised logistic regression on the standardised features, clipped to +-clip (None: not)."""
-    mean, std = X.mean(axis=0), np.maximum(X.std(axis=0), 1e-6)
-    z = (X - mean) / std
-    w, b = fit_logistic(z if clip is None else np.clip(z, -clip, clip), np.asarray(y, float), l2)
-    return LinearScorer(features, mean, std, w, b, clip)
 
 
 def stop_above() -> float:
@@ -177,7 +167,7 @@ def main(argv=None) -> int:
         X, ok, _ = pick_rows(train, kept, features, "both", threshold)
         X_tune, _, _ = pick_rows(tune, kept, features, "returned", threshold)
         for l2 in a.l2:
-            scorer = clipped_logistic(X, ok, features, l2, a.clip)
+            scorer = logistic_scorer(X, ok, features, l2, a.clip)
             score = scorer.linear({f: X_tune[:, k] for k, f in enumerate(features)})
             value = auroc(score, ok_tune)
             summary[f"{name}, l2 {l2:g}"] = {"auroc": value}
