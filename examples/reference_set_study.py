@@ -86,6 +86,16 @@ def chain(n_sets: int, seed: int, min_confidence: float, method: str = "cvsi") -
             "median_mssd_d": float(np.median(e[:, 1])) if len(e) else None}
 
 
+def _pair_ar(res, pair) -> tuple[float, bool]:
+    """(AR (MSSD+MSPD)/2, MSSD < 0.1 d) of a set result's object pose."""
+    from regtool.eval import recalls
+    from regtool.eval.bench import pose_errors
+
+    e = pose_errors(res.object_pose, pair)
+    ar = 0.5 * (recalls.ar_mssd([e["mssd"]], [pair.diameter]) + recalls.ar_mspd([e["mspd"]], [pair.query.width]))
+    return float(ar), bool(e["mssd"] < 0.1 * pair.diameter)
+
+
 def stop(K: int, n_pairs: int, seed: int, stop_above: float, baseline: str | None, method: str = "cvsi") -> dict:
     """ref-set-K pairs registered with ``prepare_reference(..., stop_above=stop_above)`` -> the
     share of references that ran, median seconds, AR ((MSSD+MSPD)/2) and, against a ``regtool
@@ -93,17 +103,15 @@ def stop(K: int, n_pairs: int, seed: int, stop_above: float, baseline: str | Non
     import regtool
     from regtool.data.reference_sets import reference_set_pairs
     from regtool.eval import recalls
-    from regtool.eval.bench import pose_errors
 
     rows = []
     for pair in reference_set_pairs(K, n_pairs, seed=seed):
         refs = regtool.prepare_reference([o for o, _ in pair.meta["references"]],
                                          poses=[T for _, T in pair.meta["references"]], stop_above=stop_above)
         res = regtool.register(pair.query, refs, method=method, seed=0)
-        e = pose_errors(res.object_pose, pair)
-        ar = 0.5 * (recalls.ar_mssd([e["mssd"]], [pair.diameter]) + recalls.ar_mspd([e["mspd"]], [pair.query.width]))
+        ar, right = _pair_ar(res, pair)
         rows.append({"pair_id": pair.pair_id, "ar": ar, "run": res.info["references_run"], "s": res.timings["total"],
-                     "right": e["mssd"] < 0.1 * pair.diameter})
+                     "right": right})
         print(f"{pair.pair_id}: {res.info['references_run']} of {K} references ran, AR {ar:.2f}, {res.timings['total']:.2f} s",
               flush=True)
     out = {"pairs": len(rows), "references_run_mean": float(np.mean([r["run"] for r in rows])),
@@ -124,16 +132,6 @@ def stop(K: int, n_pairs: int, seed: int, stop_above: float, baseline: str | Non
         out.update(paired_ar_diff=float(diff.mean()), ci95=[float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5))],
                    baseline_median_s=float(np.median([base[r["pair_id"]]["seconds"] for r in rows])))
     return out
-
-
-def _pair_ar(res, pair) -> tuple[float, bool]:
-    """(AR (MSSD+MSPD)/2, MSSD < 0.1 d) of a set result's object pose."""
-    from regtool.eval import recalls
-    from regtool.eval.bench import pose_errors
-
-    e = pose_errors(res.object_pose, pair)
-    ar = 0.5 * (recalls.ar_mssd([e["mssd"]], [pair.diameter]) + recalls.ar_mspd([e["mspd"]], [pair.query.width]))
-    return float(ar), bool(e["mssd"] < 0.1 * pair.diameter)
 
 
 def skip(K: int, n_pairs: int, seed: int, skip_far_deg: float, method: str = "cvsi") -> dict:

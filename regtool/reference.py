@@ -38,13 +38,14 @@ class Reference:
     has been cached so far (for inspection and tests).
     """
 
-    def __init__(self, observation):
+    def __init__(self, observation, name: str = "ref"):
+        """``name``: the reference's name in an InputError (``ref[k]`` in a ReferenceSet)."""
         from regtool.observation import Observation
 
         if isinstance(observation, Reference):
-            raise InputError("ref: already a regtool.Reference")
+            raise InputError(f"{name}: already a regtool.Reference")
         if not isinstance(observation, Observation) and not _is_point_cloud(observation):
-            raise InputError(f"ref: expected a regtool.Observation or open3d PointCloud, "
+            raise InputError(f"{name}: expected a regtool.Observation or open3d PointCloud, "
                              f"got {type(observation).__name__}")
         self.observation = observation
         self._views: dict[str, object] = {}
@@ -117,10 +118,9 @@ class ReferenceSet:
             raise InputError(f"stop_above: expected None or a probability in [0, 1], got {stop_above!r}")
         if skip_far_deg is not None and not (isinstance(skip_far_deg, (int, float)) and 0.0 < skip_far_deg <= 180.0):
             raise InputError(f"skip_far_deg: expected None or an angle in (0, 180] degrees, got {skip_far_deg!r}")
-        self.skip_far_deg = skip_far_deg
         if len(references) != len(poses):
             raise InputError(f"poses: expected one pose per reference ({len(references)}), got {len(poses)}")
-        self.stop_above = stop_above
+        self.stop_above, self.skip_far_deg = stop_above, skip_far_deg
         self.references, self.poses = [], []
         for k, (reference, pose) in enumerate(zip(references, poses)):
             self.add(reference, pose, name=f"poses[{k}]", ref_name=f"ref[{k}]")
@@ -133,12 +133,8 @@ class ReferenceSet:
         object-to-camera pose in the set's frame (``regtool.api.add_capture`` finds that pose by
         registration); ``name`` / ``ref_name``: the pose's and the reference's names in an InputError."""
         from regtool.geometry.se3 import check_transform
-        from regtool.observation import Observation
 
-        if not isinstance(observation, (Observation, Reference)) and not _is_point_cloud(observation):
-            raise InputError(f"{ref_name}: expected a regtool.Observation (or its Reference), "
-                             f"got {type(observation).__name__}")
-        reference = observation if isinstance(observation, Reference) else Reference(observation)
+        reference = observation if isinstance(observation, Reference) else Reference(observation, ref_name)
         if reference.is_point_cloud:
             raise InputError(f"{ref_name}: a reference set takes RGB-D Observations (its candidates are "
                              "verified by render-and-compare), not point clouds")

@@ -19,7 +19,7 @@ from time import perf_counter
 import numpy as np
 
 from regtool.errors import InputError
-from regtool.geometry.se3 import invert_transform
+from regtool.geometry.se3 import invert_transform, transform_points
 from regtool.result import RegistrationResult
 from regtool.verify import evaluate_fit
 
@@ -92,10 +92,9 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     skip_far_deg = getattr(reference_set, "skip_far_deg", None)
     prepared = [_named_stage(stage_for, reference, k) for k, reference in enumerate(reference_set.references)]
     stages = [stage for stage, _ in prepared]
-    centre = None           # the object's centre in its frame (any frame), from the first reference's view
-    if skip_far_deg is not None:
-        to_object = invert_transform(poses[0])
-        centre = to_object[:3, :3] @ stages[0].ref_view.centre + to_object[:3, 3]
+    # the object's centre in its frame (any frame), from the first reference's view
+    centre = None if skip_far_deg is None else transform_points(invert_transform(poses[0]),
+                                                               stages[0].ref_view.centre[None])[0]
     results, seconds, far = {}, {}, []
     scored = []     # per reference run: (its candidates (C, 4, 4), their probabilities (C, K), set scores (C,))
     t_select = 0.0
