@@ -51,6 +51,8 @@ class DataConfig:
         num_workers: data loader worker processes per rank (0: render in the training process)
         prefetch_factor: batches each worker prepares ahead (with num_workers > 0)
         seed: seed of the training stream (sample i is rendered from (seed, i) alone)
+        camera_colour: each training view's colour through its own exposure, white-balance,
+            saturation and gamma draw (``regtool.data.camera_colour``): the range of real cameras
         val_protocols: validation protocols, on objects the training never sees
         val_pairs_per_protocol: validation pairs per protocol
         n_val_objects: validation objects the validation pairs come from
@@ -67,6 +69,7 @@ class DataConfig:
     num_workers: int = 2
     prefetch_factor: int = 2
     seed: int = 0
+    camera_colour: bool = False
     val_protocols: list[str] = field(default_factory=lambda: ["view-pairs", "challenging"])
     val_pairs_per_protocol: int = 32
     n_val_objects: int = 10

@@ -15,6 +15,7 @@ Validation (``validation_pairs``): ``data.val_pairs_per_protocol`` pairs per pro
 """
 from __future__ import annotations
 
+import copy
 from functools import lru_cache
 from pathlib import Path
 
@@ -70,7 +71,27 @@ def _view_cache_source(cfg: DataConfig):
 
 
 def training_pair_source(cfg: DataConfig):
-    """-> (draw_pair(position, attempt) -> Pair, finite: bool, length or None)."""
+    """-> (draw_pair(position, attempt) -> Pair, finite: bool, length or None); with
+    ``cfg.camera_colour`` each view's colour goes through its own camera colour draw
+    (``regtool.data.camera_colour``), seeded by (seed, position, attempt) alone."""
+    draw, finite, length = _pair_source(cfg)
+    if not cfg.camera_colour:
+        return draw, finite, length
+    from regtool.data.camera_colour import apply_camera_colour
+
+    def draw_recoloured(position: int, attempt: int):
+        pair = copy.copy(draw(position, attempt))     # a rendered set's pairs are shared: never recolour them
+        pair.query, pair.ref = copy.copy(pair.query), copy.copy(pair.ref)
+        rng = np.random.default_rng([cfg.seed, 7919, position, attempt])
+        for view in (pair.query, pair.ref):
+            if view.rgb is not None:
+                view.rgb = apply_camera_colour(view.rgb, rng)
+        return pair
+
+    return draw_recoloured, finite, length
+
+
+def _pair_source(cfg: DataConfig):
     if cfg.source == VIEW_CACHE:
         return _view_cache_source(cfg)
     if cfg.source != ON_THE_FLY:
