@@ -39,11 +39,21 @@ def paired_bootstrap(a: np.ndarray, b: np.ndarray, n_resamples: int = 10000, lev
             "lo": float(lo), "hi": float(hi), "p_b_better": float((means > 0).mean())}
 
 
-def paired_records(dir_a, dir_b, method_a: str, method_b: str) -> tuple[np.ndarray, np.ndarray]:
-    """Per-pair AR of method_a in bench folder dir_a and method_b in dir_b, matched by pair_id."""
+def paired_records(dir_a, dir_b, method_a: str, method_b: str,
+                   rotation_range: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pair AR of method_a in bench folder dir_a and method_b in dir_b, matched by pair_id;
+    with ``rotation_range`` (lo, hi) degrees only the pairs whose ``rotation_deg`` lies in [lo, hi)
+    ([lo, hi] when hi >= 180)."""
     from regtool.eval.bench import load_records
 
-    ra = {r["pair_id"]: pair_ar(r) for r in load_records(dir_a)[0] if r["method"] == method_a}
-    rb = {r["pair_id"]: pair_ar(r) for r in load_records(dir_b)[0] if r["method"] == method_b}
+    def in_range(r: dict) -> bool:
+        if rotation_range is None:
+            return True
+        lo, hi = rotation_range
+        rot = r.get("rotation_deg")
+        return rot is not None and lo <= rot and (rot < hi or hi >= 180.0)
+
+    ra = {r["pair_id"]: pair_ar(r) for r in load_records(dir_a)[0] if r["method"] == method_a and in_range(r)}
+    rb = {r["pair_id"]: pair_ar(r) for r in load_records(dir_b)[0] if r["method"] == method_b and in_range(r)}
     common = sorted(set(ra) & set(rb))
     return np.array([ra[k] for k in common]), np.array([rb[k] for k in common])
