@@ -9,6 +9,8 @@ captures of a rendered set.
     python examples/reference_set_study.py stop --k 4 --pairs 200 --stop-above 0.9 --baseline reports/sets_ref-set-4
     python examples/reference_set_study.py timing --pairs 12 --seed 5
     python examples/reference_set_study.py skip --k 2 --pairs 80 --seed 5 --skip-far-deg 120
+    python examples/reference_set_study.py variant --k 2 --pairs 80 --seed 5 --set-options '{"pool_once": true}'
+    python examples/reference_set_study.py timing --pairs 12 --seed 5 --set-options '{"pool_once": true}'
 
 ``chain``: per rendered 4-reference set (validation objects, ``regtool.data.reference_sets``),
 reference 0 keeps its ground-truth pose; references 1, 2, 3 are added in turn with
@@ -18,8 +20,9 @@ a ``regtool bench --data ref-set-K`` report, with the set's early stop, against 
 ``timing``: seconds per query with CACHED references on ref-set-2 pairs: the set of both, the
 nearest reference alone as a set of one and as a plain reference (each prepared once and warmed
 by one call on the query; then timed, the set twice, in one process, interleaved per pair).
-``skip``: ref-set-K pairs registered twice, interleaved, with every reference and with
-``prepare_reference(..., skip_far_deg=...)``: the paired AR difference, references run, seconds.
+``variant``: ref-set-K pairs registered twice, interleaved, with the set as it is by default and
+with ``prepare_reference(..., **set_options)``: the paired AR difference, references run,
+seconds; ``skip`` is the variant ``{"skip_far_deg": ...}``.
 """
 from __future__ import annotations
 
@@ -134,10 +137,11 @@ def stop(K: int, n_pairs: int, seed: int, stop_above: float, baseline: str | Non
     return out
 
 
-def skip(K: int, n_pairs: int, seed: int, skip_far_deg: float, method: str = "cvsi") -> dict:
-    """ref-set-K pairs, each registered with all references and with ``skip_far_deg`` (fresh
-    references both times, interleaved) -> AR, right, references run, median seconds of both and
-    the paired AR difference (points) with its bootstrap 95% interval."""
+def variant(K: int, n_pairs: int, seed: int, set_options: dict, method: str = "cvsi") -> dict:
+    """ref-set-K pairs, each registered with the set as it is by default and with ``set_options``
+    (``prepare_reference(..., **set_options)``; fresh references both times, interleaved) -> AR,
+    right, references run, median seconds of both and the paired AR difference (points) with its
+    bootstrap 95% interval."""
     import regtool
     from regtool.data.reference_sets import reference_set_pairs
     from regtool.eval.compare import paired_bootstrap
@@ -145,18 +149,18 @@ def skip(K: int, n_pairs: int, seed: int, skip_far_deg: float, method: str = "cv
     rows = []
     for pair in reference_set_pairs(K, n_pairs, seed=seed):
         row = {"pair_id": pair.pair_id, "gap_deg": float(pair.rotation_deg)}
-        for name, option in (("all", None), ("skip", skip_far_deg)):
+        for name, options in (("all", {}), ("variant", set_options)):
             refs = regtool.prepare_reference([o for o, _ in pair.meta["references"]],
-                                             poses=[T for _, T in pair.meta["references"]], skip_far_deg=option)
+                                             poses=[T for _, T in pair.meta["references"]], **options)
             res = regtool.register(pair.query, refs, method=method, seed=0)
             ar, right = _pair_ar(res, pair)
             row[name] = {"ar": ar, "right": right, "run": res.info["references_run"], "s": res.timings["total"]}
         rows.append(row)
-        print(pair.pair_id, {n: row[n] for n in ("all", "skip")}, flush=True)
-    stats = paired_bootstrap([r["all"]["ar"] for r in rows], [r["skip"]["ar"] for r in rows])
-    out = {"pairs": len(rows), "K": K, "seed": seed, "skip_far_deg": skip_far_deg,
+        print(pair.pair_id, {n: row[n] for n in ("all", "variant")}, flush=True)
+    stats = paired_bootstrap([r["all"]["ar"] for r in rows], [r["variant"]["ar"] for r in rows])
+    out = {"pairs": len(rows), "K": K, "seed": seed, "set_options": set_options,
            "paired_ar_diff_points": 100 * stats["diff"], "ci95_points": [100 * stats["lo"], 100 * stats["hi"]]}
-    for name in ("all", "skip"):
+    for name in ("all", "variant"):
         out[name] = {"ar": 100 * float(np.mean([r[name]["ar"] for r in rows])),
                      "right": float(np.mean([r[name]["right"] for r in rows])),
                      "references_run_mean": float(np.mean([r[name]["run"] for r in rows])),
@@ -164,10 +168,11 @@ def skip(K: int, n_pairs: int, seed: int, skip_far_deg: float, method: str = "cv
     return out
 
 
-def timing(n_pairs: int, seed: int, method: str = "cvsi") -> dict:
-    """Per ref-set-2 pair: seconds of one call with cached references for the set of two, the
-    nearest reference as a set of one, and as a plain Reference -> medians and the median per-pair
-    ratio of the set of two (the faster of its two calls) to the plain reference."""
+def timing(n_pairs: int, seed: int, method: str = "cvsi", set_options: dict | None = None) -> dict:
+    """Per ref-set-2 pair: seconds of one call with cached references for the set of two (built
+    with ``prepare_reference(..., **set_options)``), the nearest reference as a set of one, and as
+    a plain Reference -> medians and the median per-pair ratio of the set of two (the faster of
+    its two calls) to the plain reference."""
     from time import perf_counter
 
     import regtool
@@ -176,7 +181,8 @@ def timing(n_pairs: int, seed: int, method: str = "cvsi") -> dict:
     rows = []
     for pair in reference_set_pairs(2, n_pairs, seed=seed):
         refs, k = pair.meta["references"], pair.meta["nearest_reference"]
-        kinds = {"set of 2": regtool.prepare_reference([o for o, _ in refs], poses=[T for _, T in refs]),
+        kinds = {"set of 2": regtool.prepare_reference([o for o, _ in refs], poses=[T for _, T in refs],
+                                                       **(set_options or {})),
                  "set of 1": regtool.prepare_reference([refs[k][0]], poses=[refs[k][1]]),
                  "reference": regtool.prepare_reference(refs[k][0])}
         for reference in kinds.values():
@@ -218,17 +224,26 @@ def main(argv=None) -> int:
     f.add_argument("--seed", type=int, default=5)
     f.add_argument("--skip-far-deg", type=float, default=120.0)
     f.add_argument("--method", default="cvsi")
+    v = sub.add_parser("variant")
+    v.add_argument("--k", type=int, default=2)
+    v.add_argument("--pairs", type=int, default=80)
+    v.add_argument("--seed", type=int, default=5)
+    v.add_argument("--set-options", type=json.loads, required=True, help='e.g. \'{"pool_once": true}\'')
+    v.add_argument("--method", default="cvsi")
     m = sub.add_parser("timing")
     m.add_argument("--pairs", type=int, default=12)
     m.add_argument("--seed", type=int, default=5)
     m.add_argument("--method", default="cvsi")
+    m.add_argument("--set-options", type=json.loads, default=None, help="prepare_reference options of the set of 2")
     args = parser.parse_args(argv)
     if args.command == "plot":
         print(plot(args.reports.split(","), args.out, args.method))
     elif args.command == "skip":
-        print(json.dumps(skip(args.k, args.pairs, args.seed, args.skip_far_deg, args.method), indent=1))
+        print(json.dumps(variant(args.k, args.pairs, args.seed, {"skip_far_deg": args.skip_far_deg}, args.method), indent=1))
+    elif args.command == "variant":
+        print(json.dumps(variant(args.k, args.pairs, args.seed, args.set_options, args.method), indent=1))
     elif args.command == "timing":
-        print(json.dumps(timing(args.pairs, args.seed, args.method), indent=1))
+        print(json.dumps(timing(args.pairs, args.seed, args.method, args.set_options), indent=1))
     elif args.command == "stop":
         print(json.dumps(stop(args.k, args.pairs, args.seed, args.stop_above, args.baseline, args.method), indent=1))
     else:

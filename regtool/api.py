@@ -143,10 +143,12 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
         t_pre = perf_counter() - t0
         return SelectionStage(query_view, ref_view, verification), t_pre
 
-    def run_on(stage, t_pre):
-        """-> the RegistrationResult of the method(s) on one stage's pair of views."""
+    def run_on(stage, t_pre, with_pool: bool = True):
+        """-> the RegistrationResult of the method(s) on one stage's pair of views (a learned
+        method without its pool when not ``with_pool``)."""
         q_view, r_view = stage.query_view, stage.ref_view
-        runs = [run_method(name, backends[name], backends, stage, q_view, r_view, int(seed)) for name in names]
+        runs = [run_method(name, backends[name], backends, stage, q_view, r_view, int(seed), with_pool)
+                for name in names]
         run = runs[0] if len(runs) == 1 else run_list(names, runs, stage)
         return finish_result(run, stage, q_view, r_view, threshold, refine, refine_options, {"preprocess": t_pre})
 

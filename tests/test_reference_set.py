@@ -51,23 +51,25 @@ def no_fit(monkeypatch):
     monkeypatch.setattr("regtool.pipeline.reference_set.evaluate_fit", lambda *a: (0.5, 0.001))
 
 
-def _set(poses, stop_above=None):
+def _set(poses, stop_above=None, pool_once=False):
     """A stand-in ReferenceSet: reference k is the index k."""
     return type("Set", (), {"poses": poses, "references": list(range(len(poses))), "stop_above": stop_above,
-                            "__len__": lambda self: len(poses)})()
+                            "pool_once": pool_once, "__len__": lambda self: len(poses)})()
 
 
-def _fake_runs(results, stages):
-    """(stage_for, run_on) handing out the given per-reference results and stages; run_on records
-    which references ran in run_on.ran."""
+def _fake_runs(results, stages, pooled_results=None):
+    """(stage_for, run_on) handing out the given per-reference results and stages (``pooled_results``
+    for a run with the pool, when given); run_on records which references ran in run_on.ran and
+    (reference, with_pool) in run_on.calls."""
     def stage_for(k):
         return stages[k], k
 
-    def run_on(stage, k):
+    def run_on(stage, k, with_pool=True):
         run_on.ran.append(k)
-        return results[k]
+        run_on.calls.append((k, with_pool))
+        return (pooled_results or results)[k] if with_pool else results[k]
 
-    run_on.ran = []
+    run_on.ran, run_on.calls = [], []
     return stage_for, run_on
 
 
@@ -264,3 +266,28 @@ def test_with_skip_far_a_reference_the_confident_candidate_puts_on_the_far_side_
         regtool.prepare_reference([_real_pairs()[4].ref] * 2, poses=[poses[0]] * 2, skip_far_deg=0)
     with pytest.raises(InputError, match="skip_far_deg"):
         regtool.prepare_reference(_real_pairs()[4].ref, skip_far_deg=120)
+
+
+def test_with_pool_once_the_pool_runs_only_when_unsure_and_on_the_reference_that_believes_the_best(no_fit):
+    T_obj_q = _pose(30)
+    poses = [_pose(0), _pose(150, (0, 1, 0))]
+    true_rel = [P @ invert_transform(T_obj_q) for P in poses]
+    wrong = [_pose(90) @ true_rel[0], _pose(60) @ true_rel[1]]
+    # learned alone: ref 0's pick wrong, its second candidate right (p 0.4); ref 1 wrong (ref 1 gives the
+    # right pose 0.1) -> best set score 1 - 0.6 * 0.9 = 0.46 < 0.75: the pool runs on ref 0 (0.4 > 0.1)
+    stages = [_Stage(true_rel[0], 0.4), _Stage(true_rel[1], 0.1)]
+    learned = [_result(wrong[0], [true_rel[0]]), _result(wrong[1])]
+    pooled = [_result(true_rel[0]), _result(true_rel[1])]
+    stage_for, run_on = _fake_runs(learned, stages, pooled)
+    res = register_with_set(_set(poses, pool_once=True), stage_for, run_on)
+    assert run_on.calls == [(0, False), (1, False), (0, True)] and res.info["pool_reference"] == 0
+    np.testing.assert_allclose(res.object_pose, T_obj_q, atol=1e-9)
+    assert res.info["set_candidates"] == 2                  # ref 0's pooled candidates replace its learned ones
+    # sure enough without the pool (1 - 0.2 * 0.9 = 0.82): no pool run
+    stages = [_Stage(true_rel[0], 0.8), _Stage(true_rel[1], 0.1)]
+    stage_for, run_on = _fake_runs([_result(true_rel[0]), _result(wrong[1])], stages, pooled)
+    res = register_with_set(_set(poses, pool_once=True), stage_for, run_on)
+    assert run_on.calls == [(0, False), (1, False)] and res.info["pool_reference"] is None
+    np.testing.assert_allclose(res.object_pose, T_obj_q, atol=1e-9)
+    with pytest.raises(InputError, match="pool_once"):
+        regtool.prepare_reference(_real_pairs()[4].ref, pool_once=True)

@@ -24,21 +24,24 @@ from regtool.result import RegistrationResult
 from regtool.verify import evaluate_fit
 
 
-def candidates_of(result, pose: np.ndarray) -> np.ndarray:
-    """One reference's RegistrationResult and that reference's object-to-camera pose (4, 4) ->
-    its candidates as object poses in the query camera (C, 4, 4): the returned pose first, then
-    the candidates its selection scored (``info["selection_poses"]``)."""
+def relative_candidates(result) -> np.ndarray:
+    """One reference's RegistrationResult -> its candidates (C, 4, 4) T_ref_from_query: the
+    returned pose first, then the candidates its selection scored (``info["selection_poses"]``)."""
     Ts = [result.transformation] + [np.asarray(t) for t in result.info.get("selection_poses", [])]
-    return np.stack([invert_transform(np.asarray(T, dtype=np.float64)) @ pose for T in Ts])
+    return np.stack([np.asarray(T, dtype=np.float64) for T in Ts])
 
 
-def probabilities_per_reference(object_poses: np.ndarray, stages: list, poses: list) -> np.ndarray:
+def probabilities_per_reference(object_poses: np.ndarray, stages: list, poses: list, own: int | None = None,
+                                own_relative: np.ndarray | None = None) -> np.ndarray:
     """(C, 4, 4) query object poses -> (C, K): each one's calibrated probability under each
-    reference's verifier (its own, no rivals), scored in one batch per reference."""
+    reference's verifier (its own, no rivals), scored in one batch per reference. ``own``: the
+    reference the candidates came from, with ``own_relative`` (C, 4, 4) their relative poses to it
+    as its selection scored them (so that stage looks its scores up instead of scoring again)."""
     out = np.zeros((len(object_poses), len(stages)))
     inverse = np.stack([invert_transform(T) for T in object_poses])
     for j, (stage, P) in enumerate(zip(stages, poses)):
-        out[:, j] = stage.score(P[None] @ inverse)["probability"]
+        relative = own_relative if j == own and own_relative is not None else P[None] @ inverse
+        out[:, j] = stage.score(relative)["probability"]
     return out
 
 
@@ -75,47 +78,77 @@ def _named_stage(stage_for, reference, k: int):
         raise InputError(f"ref[{k}] of the reference set: {exc}") from exc
 
 
+# With ``pool_once`` the pool runs, after every reference's learned candidates, only when the best
+# set score is below this (the default early stop of one reference, regtool.backends.cvsi).
+POOL_ONCE_BELOW = 0.75
+
+
 def register_with_set(reference_set, stage_for, run_on, refine: str | None = None,
                       refine_options: dict | None = None) -> RegistrationResult:
     """The query against the references of ``reference_set`` -> one RegistrationResult:
     ``transformation`` relative to reference ``info["reference_index"]``, ``object_pose`` the
-    query's object-to-camera pose in the set's frame; info also holds reference_probabilities (K,)
-    of the returned pose, per_reference (each reference's own pick, or skipped), references_run and
-    set_candidates (how many poses competed).
+    query's object pose in the set's frame; info also holds reference_probabilities (K,)
+    of the returned pose, per_reference (each reference's own pick, or skipped), references_run,
+    set_candidates (how many poses competed) and, with pool_once, pool_reference (the reference
+    the pool ran on, or None).
 
     stage_for(reference) -> (SelectionStage, preparation seconds), cheap, done for every
-    reference; run_on(stage, seconds) -> the method's RegistrationResult on that stage (the model
-    and pool: the expensive part). References run in set order; with ``reference_set.stop_above``
-    the rest are skipped as soon as a candidate's set score (scored against EVERY reference) reaches it."""
+    reference; run_on(stage, seconds, with_pool=True) -> the method's RegistrationResult on that
+    stage (the model and pool: the expensive part). References run in set order; with
+    ``reference_set.stop_above`` the rest are skipped as soon as a candidate's set score (scored
+    against EVERY reference) reaches it. With ``reference_set.pool_once`` every reference runs
+    without its pool first; then, only if the best set score is below POOL_ONCE_BELOW, the method
+    runs with its pool on the one reference that gives the best candidate the highest
+    probability (its model's candidates kept from the first run), and its candidates replace
+    that reference's."""
     poses, K = reference_set.poses, len(reference_set)
     stop_above = getattr(reference_set, "stop_above", None)
     skip_far_deg = getattr(reference_set, "skip_far_deg", None)
+    pool_once = bool(getattr(reference_set, "pool_once", False)) and K > 1
     prepared = [_named_stage(stage_for, reference, k) for k, reference in enumerate(reference_set.references)]
     stages = [stage for stage, _ in prepared]
     # the object's centre in its frame (any frame), from the first reference's view
     centre = None if skip_far_deg is None else transform_points(invert_transform(poses[0]),
                                                                stages[0].ref_view.centre[None])[0]
     results, seconds, far = {}, {}, []
-    scored = []     # per reference run: (its candidates (C, 4, 4), their probabilities (C, K), set scores (C,))
+    scored = {}     # reference k -> (its candidates (C, 4, 4), their probabilities (C, K), set scores (C,))
     t_select = 0.0
+
+    def score_candidates(k: int) -> None:
+        relative = relative_candidates(results[k])
+        candidates = np.stack([invert_transform(T) @ poses[k] for T in relative])
+        P_k = probabilities_per_reference(candidates, stages, poses, own=k, own_relative=relative)
+        # the noisy-or set score; a failed reference's poses do not compete
+        score = np.full(len(P_k), -1.0) if results[k].failed else 1.0 - np.prod(1.0 - np.clip(P_k, 0.0, 1.0), axis=1)
+        scored[k] = (candidates, P_k, score)
+
+    def best_set_score() -> float:
+        return max(sc.max() for _, _, sc in scored.values())
+
+    pool_reference = None
     for k in range(K):
-        if _far_from_query(scored, poses[k], centre, skip_far_deg):
+        if _far_from_query(list(scored.values()), poses[k], centre, skip_far_deg):
             far.append(k)
             continue
         t0 = perf_counter()
-        results[k] = run_on(*prepared[k])
+        results[k] = run_on(*prepared[k], with_pool=False) if pool_once else run_on(*prepared[k])
         seconds[f"reference_{k}"] = perf_counter() - t0
         if K == 1:
             break
         t0 = perf_counter()
-        candidates = candidates_of(results[k], poses[k])
-        P_k = probabilities_per_reference(candidates, stages, poses)
-        # the noisy-or set score; a failed reference's poses do not compete
-        score = np.full(len(P_k), -1.0) if results[k].failed else 1.0 - np.prod(1.0 - np.clip(P_k, 0.0, 1.0), axis=1)
-        scored.append((candidates, P_k, score))
+        score_candidates(k)
         t_select += perf_counter() - t0
-        if stop_above is not None and max(sc.max() for _, _, sc in scored) >= stop_above:
+        if stop_above is not None and best_set_score() >= stop_above:
             break
+    if pool_once and best_set_score() < POOL_ONCE_BELOW:
+        best = max(scored, key=lambda k: scored[k][2].max())
+        pool_reference = int(np.argmax(scored[best][1][int(np.argmax(scored[best][2]))]))
+        t0 = perf_counter()
+        results[pool_reference] = run_on(*prepared[pool_reference])
+        seconds[f"reference_{pool_reference}_pool"] = perf_counter() - t0
+        t0 = perf_counter()
+        score_candidates(pool_reference)
+        t_select += perf_counter() - t0
     per_reference = [{"method": results[k].method, "confidence": float(results[k].confidence),
                       **({"selected": results[k].info["selected"]} if "selected" in results[k].info else {}),
                       **({"failure": results[k].info["failure"]} if "failure" in results[k].info else {})}
@@ -127,10 +160,11 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
                            per_reference=per_reference, set_candidates=len(results), references_run=len(results))
         return result
     t0 = perf_counter()
-    object_poses = np.concatenate([c for c, _, _ in scored])
-    P = np.concatenate([p for _, p, _ in scored])
-    combined = np.concatenate([sc for _, _, sc in scored])
-    origin = np.concatenate([np.full(len(c), k) for k, (c, _, _) in enumerate(scored)])
+    order = sorted(scored)
+    object_poses = np.concatenate([scored[k][0] for k in order])
+    P = np.concatenate([scored[k][1] for k in order])
+    combined = np.concatenate([scored[k][2] for k in order])
+    origin = np.concatenate([np.full(len(scored[k][0]), k) for k in order])
     pick = int(np.argmax(combined))
     T_obj_q = object_poses[pick]
     method = results[int(origin[pick])].method
@@ -151,7 +185,8 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     info = {k: v for k, v in template.info.items() if k != "failure"}    # the pose is a working reference's
     info.update(verification=verified[j][1], reference_index=j, reference_probabilities=[float(p) for p in final],
                 per_reference=per_reference, set_candidates=int(len(object_poses)),
-                set_pick_from_reference=int(origin[pick]), references_run=len(results))
+                set_pick_from_reference=int(origin[pick]), references_run=len(results),
+                **({"pool_reference": pool_reference} if pool_once else {}))
     timings = {**template.timings, **seconds, "set_selection": t_select + perf_counter() - t0}
     return RegistrationResult(transformation=T, method=method, fitness=fitness, inlier_rmse=rmse,
                               correspondences=template.correspondences, query_points=template.query_points,

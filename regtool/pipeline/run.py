@@ -94,12 +94,13 @@ def _first_output(backend, query_view, ref_view, seed: int) -> tuple[BackendOutp
 
 
 def run_method(name: str, backend, backends: dict, stage: SelectionStage, query_view, ref_view,
-               seed: int) -> MethodRun:
-    """One method by its recipe. backends: name -> instance for the recipe's pool members."""
+               seed: int, with_pool: bool = True) -> MethodRun:
+    """One method by its recipe. backends: name -> instance for the recipe's pool members;
+    ``with_pool=False``: a learned recipe without its pool (as ``pool=None`` runs it)."""
     recipe = recipe_for(backend)
     t0 = perf_counter()
     if recipe.sources == ("cvsi",):
-        run = _run_learned(name, backend, recipe, backends, stage, query_view, ref_view, seed)
+        run = _run_learned(name, backend, recipe, backends, stage, query_view, ref_view, seed, with_pool)
         if name == "auto":       # the alias's info keys
             info, selected = run.output.info, run.output.info.get("selected", "learned_0")
             info.update(p_cvsi=info.get("p_learned"), fallback_run=bool(info.get("pool_run", False)),
@@ -114,15 +115,20 @@ def run_method(name: str, backend, backends: dict, stage: SelectionStage, query_
 
 
 def _run_learned(name, backend, recipe: Recipe, backends: dict, stage: SelectionStage, query_view, ref_view,
-                 seed: int) -> MethodRun:
-    """The learned recipe: the model's candidates, the early stop, the pool on threads, the pick."""
-    pool_backends = {n: backends[n] for n in recipe.pool}
+                 seed: int, with_pool: bool = True) -> MethodRun:
+    """The learned recipe: the model's candidates, the early stop, the pool on threads, the pick.
+    The model's candidates are kept on the stage: a second run on it (with the pool, after one
+    without) does not run the model again."""
+    pool_backends = {n: backends[n] for n in recipe.pool} if with_pool else {}
     workers = min(recipe.workers or available_cores(), max(1, len(pool_backends)))
     t_start = perf_counter()
     with _pool_executor(workers) as executor, torch_threads(recipe.num_threads):
         early = recipe.stop_above is not None and bool(pool_backends)
         futures = {} if early else _start_pool(executor, pool_backends, query_view, ref_view, seed)
-        learned = backend.propose(query_view, ref_view, seed)
+        key = (name, int(seed))
+        if key not in stage.proposals:
+            stage.proposals[key] = backend.propose(query_view, ref_view, seed)
+        learned = stage.proposals[key]
         t0 = perf_counter()
         Ts = np.stack([c.pose for c in learned])
         learned_scores = stage.score(Ts) if len(learned) > 1 or (futures or early) else None

@@ -85,6 +85,8 @@ class SelectionStage:
         self.verifier = self.verification.load()
         self.tau_rel = self.verification.tau_rel(ref_view.extent)
         self._refined: dict = {}    # (levels, iterations, pose bytes) -> (refined pose, its scores)
+        self._scored: dict = {}     # pose bytes -> its scores {name: float}
+        self.proposals: dict = {}   # (method, seed) -> a learned backend's candidates on this pair
 
     # ----------------------------------------------------------------- scores
     def terms(self, Ts: np.ndarray, extended: bool | None = None) -> dict:
@@ -99,7 +101,22 @@ class SelectionStage:
         confidence_score, probability (each pose's calibrated P(MSSD < 0.1 d) on its own),
         fitness, coverage, total (what the pick maximises: the selection score). The extended
         terms are computed only where the selection or confidence scorer reads them (a consensus
-        scorer reads them of the pick alone, in ``select``)."""
+        scorer reads them of the pick alone, in ``select``). A pose scored before in this stage
+        is not scored again (the scores are a function of the pose alone)."""
+        Ts = np.ascontiguousarray(Ts, dtype=np.float64).reshape(-1, 4, 4)
+        keys = [T.tobytes() for T in Ts]
+        todo = {}                   # pose bytes -> its first row, for the poses not scored yet
+        for n, key in enumerate(keys):
+            if key not in self._scored and key not in todo:
+                todo[key] = n
+        if todo:
+            new = self._score_new(Ts[list(todo.values())])
+            for m, key in enumerate(todo):
+                self._scored[key] = {k: v[m] for k, v in new.items()}
+        rows = [self._scored[key] for key in keys]
+        return {k: np.array([row[k] for row in rows], dtype=np.float64) for k in rows[0]}
+
+    def _score_new(self, Ts: np.ndarray) -> dict:
         terms = self.terms(Ts, self.verifier.extended_per_candidate)
         confidence_score = self.verifier.confidence_scorer(terms)
         scores = {"verifier": self.verifier.scorer(terms), "confidence_score": confidence_score,
