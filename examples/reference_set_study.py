@@ -9,8 +9,8 @@ captures of a rendered set.
     python examples/reference_set_study.py stop --k 4 --pairs 200 --stop-above 0.9 --baseline reports/sets_ref-set-4
     python examples/reference_set_study.py timing --pairs 12 --seed 5
     python examples/reference_set_study.py skip --k 2 --pairs 80 --seed 5 --skip-far-deg 120
-    python examples/reference_set_study.py variant --k 2 --pairs 80 --seed 5 --set-options '{"pool_once": true}'
-    python examples/reference_set_study.py timing --pairs 12 --seed 5 --set-options '{"pool_once": true}'
+    python examples/reference_set_study.py variant --k 2 --pairs 80 --seed 5 --set-options '{"pool_references": 1}'
+    python examples/reference_set_study.py timing --pairs 12 --seed 5 --set-options '{"pool_references": 1}'
 
 ``chain``: per rendered 4-reference set (validation objects, ``regtool.data.reference_sets``),
 reference 0 keeps its ground-truth pose; references 1, 2, 3 are added in turn with
@@ -228,7 +228,7 @@ def main(argv=None) -> int:
     v.add_argument("--k", type=int, default=2)
     v.add_argument("--pairs", type=int, default=80)
     v.add_argument("--seed", type=int, default=5)
-    v.add_argument("--set-options", type=json.loads, required=True, help='e.g. \'{"pool_once": true}\'')
+    v.add_argument("--set-options", type=json.loads, required=True, help='e.g. \'{"pool_references": 1}\'')
     v.add_argument("--method", default="cvsi")
     m = sub.add_parser("timing")
     m.add_argument("--pairs", type=int, default=12)

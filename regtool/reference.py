@@ -105,9 +105,10 @@ class ReferenceSet:
     (deg): a reference not yet run is skipped when the best candidate so far (set score at least
     ``regtool.pipeline.reference_set.SKIP_FAR_MIN_SCORE``) puts the query camera more than this
     far round the object from that reference's camera (it would see the other side; it still
-    scores the candidates). pool_once: every reference proposes without its pool first, and the
-    pool runs on one reference only, when no candidate's set score reaches
-    ``regtool.pipeline.reference_set.POOL_ONCE_BELOW``.
+    scores the candidates). pool_references: None (each reference runs its method, pool and early
+    stop as one reference would) or n >= 1: every reference proposes without its pool first, and
+    the pool runs on the n references that believe the best candidate most, only when no
+    candidate's set score reaches ``regtool.pipeline.reference_set.POOL_BELOW``.
     ``register(query, reference_set)`` lets every reference propose, scores every candidate
     against every reference and returns the query's object pose (``res.object_pose``) and the
     relative pose to the reference it is expressed against (``res.info["reference_index"]``).
@@ -115,16 +116,17 @@ class ReferenceSet:
     """
 
     def __init__(self, references: list, poses: list, stop_above: float | None = None,
-                 skip_far_deg: float | None = None, pool_once: bool = False):
+                 skip_far_deg: float | None = None, pool_references: int | None = None):
         if stop_above is not None and not (isinstance(stop_above, (int, float)) and 0.0 <= stop_above <= 1.0):
             raise InputError(f"stop_above: expected None or a probability in [0, 1], got {stop_above!r}")
         if skip_far_deg is not None and not (isinstance(skip_far_deg, (int, float)) and 0.0 < skip_far_deg <= 180.0):
             raise InputError(f"skip_far_deg: expected None or an angle in (0, 180] degrees, got {skip_far_deg!r}")
-        if not isinstance(pool_once, bool):
-            raise InputError(f"pool_once: expected True or False, got {pool_once!r}")
+        if pool_references is not None and not (isinstance(pool_references, int) and not isinstance(pool_references, bool)
+                                                and pool_references >= 1):
+            raise InputError(f"pool_references: expected None or a number of references >= 1, got {pool_references!r}")
         if len(references) != len(poses):
             raise InputError(f"poses: expected one pose per reference ({len(references)}), got {len(poses)}")
-        self.stop_above, self.skip_far_deg, self.pool_once = stop_above, skip_far_deg, pool_once
+        self.stop_above, self.skip_far_deg, self.pool_references = stop_above, skip_far_deg, pool_references
         self.references, self.poses = [], []
         for k, (reference, pose) in enumerate(zip(references, poses)):
             self.add(reference, pose, name=f"poses[{k}]", ref_name=f"ref[{k}]")
@@ -150,7 +152,7 @@ class ReferenceSet:
 
 
 def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far_deg: float | None = None,
-                      pool_once: bool = False):
+                      pool_references: int | None = None):
     """A reference Observation (or open3d PointCloud) -> a ``Reference`` that caches, per
     backend, the work that depends on the reference alone. Nothing is computed until a
     ``register`` call needs it; pass it to ``register`` / ``register_many`` as ``ref``.
@@ -161,11 +163,11 @@ def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far
     T_1 = identity). One reference with ``poses=[T]`` gives a set of one, whose results carry the
     query's object pose too. ``stop_above`` (a set only): skip the references not yet run once a
     candidate's set score reaches it; ``skip_far_deg`` (a set only): skip those the best candidate
-    puts this far round the object from the query; ``pool_once`` (a set only): the pool runs on
-    one reference, and only when the references' learned candidates leave the set unsure
+    puts this far round the object from the query; ``pool_references`` (a set only): the pool runs
+    on that many references, and only when the references' learned candidates leave the set unsure
     (``ReferenceSet``, ``regtool.pipeline.reference_set``)."""
     for option, value in (("stop_above", stop_above), ("skip_far_deg", skip_far_deg),
-                          ("pool_once", pool_once or None)):
+                          ("pool_references", pool_references)):
         if value is not None and poses is None:
             raise InputError(f"{option}: an option of a reference set (give poses=[...])")
     if isinstance(ref, ReferenceSet):
@@ -182,11 +184,11 @@ def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far
                              "object frame (poses=[T_obj_to_cam_1, ...])")
         if not isinstance(poses, (list, tuple)):
             raise InputError(f"poses: expected a list of (4, 4) poses, got {type(poses).__name__}")
-        return ReferenceSet(list(ref), list(poses), stop_above, skip_far_deg, pool_once)
+        return ReferenceSet(list(ref), list(poses), stop_above, skip_far_deg, pool_references)
     if poses is not None:
         if not isinstance(poses, (list, tuple)) or len(poses) != 1:
             raise InputError("poses: one reference takes a list of one pose, poses=[T_obj_to_cam]")
-        return ReferenceSet([ref], list(poses), stop_above, skip_far_deg, pool_once)
+        return ReferenceSet([ref], list(poses), stop_above, skip_far_deg, pool_references)
     if isinstance(ref, Reference):
         return ref
     return Reference(ref)

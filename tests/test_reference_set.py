@@ -51,10 +51,10 @@ def no_fit(monkeypatch):
     monkeypatch.setattr("regtool.pipeline.reference_set.evaluate_fit", lambda *a: (0.5, 0.001))
 
 
-def _set(poses, stop_above=None, pool_once=False):
+def _set(poses, stop_above=None, pool_references=None):
     """A stand-in ReferenceSet: reference k is the index k."""
     return type("Set", (), {"poses": poses, "references": list(range(len(poses))), "stop_above": stop_above,
-                            "pool_once": pool_once, "__len__": lambda self: len(poses)})()
+                            "pool_references": pool_references, "__len__": lambda self: len(poses)})()
 
 
 def _fake_runs(results, stages, pooled_results=None):
@@ -268,7 +268,7 @@ def test_with_skip_far_a_reference_the_confident_candidate_puts_on_the_far_side_
         regtool.prepare_reference(_real_pairs()[4].ref, skip_far_deg=120)
 
 
-def test_with_pool_once_the_pool_runs_only_when_unsure_and_on_the_reference_that_believes_the_best(no_fit):
+def test_with_pool_references_the_pool_runs_only_when_unsure_and_on_the_references_that_believe_the_best(no_fit):
     T_obj_q = _pose(30)
     poses = [_pose(0), _pose(150, (0, 1, 0))]
     true_rel = [P @ invert_transform(T_obj_q) for P in poses]
@@ -279,15 +279,20 @@ def test_with_pool_once_the_pool_runs_only_when_unsure_and_on_the_reference_that
     learned = [_result(wrong[0], [true_rel[0]]), _result(wrong[1])]
     pooled = [_result(true_rel[0]), _result(true_rel[1])]
     stage_for, run_on = _fake_runs(learned, stages, pooled)
-    res = register_with_set(_set(poses, pool_once=True), stage_for, run_on)
-    assert run_on.calls == [(0, False), (1, False), (0, True)] and res.info["pool_reference"] == 0
+    res = register_with_set(_set(poses, pool_references=1), stage_for, run_on)
+    assert run_on.calls == [(0, False), (1, False), (0, True)] and res.info["pool_run_on"] == [0]
     np.testing.assert_allclose(res.object_pose, T_obj_q, atol=1e-9)
     assert res.info["set_candidates"] == 2                  # ref 0's pooled candidates replace its learned ones
+    stage_for, run_on = _fake_runs(learned, stages, pooled)
+    res = register_with_set(_set(poses, pool_references=2), stage_for, run_on)
+    assert run_on.calls == [(0, False), (1, False), (0, True), (1, True)] and res.info["pool_run_on"] == [0, 1]
     # sure enough without the pool (1 - 0.2 * 0.9 = 0.82): no pool run
     stages = [_Stage(true_rel[0], 0.8), _Stage(true_rel[1], 0.1)]
     stage_for, run_on = _fake_runs([_result(true_rel[0]), _result(wrong[1])], stages, pooled)
-    res = register_with_set(_set(poses, pool_once=True), stage_for, run_on)
-    assert run_on.calls == [(0, False), (1, False)] and res.info["pool_reference"] is None
+    res = register_with_set(_set(poses, pool_references=2), stage_for, run_on)
+    assert run_on.calls == [(0, False), (1, False)] and res.info["pool_run_on"] == []
     np.testing.assert_allclose(res.object_pose, T_obj_q, atol=1e-9)
-    with pytest.raises(InputError, match="pool_once"):
-        regtool.prepare_reference(_real_pairs()[4].ref, pool_once=True)
+    with pytest.raises(InputError, match="pool_references"):
+        regtool.prepare_reference(_real_pairs()[4].ref, pool_references=1)
+    with pytest.raises(InputError, match="pool_references"):
+        regtool.prepare_reference([_real_pairs()[4].ref] * 2, poses=poses, pool_references=0)

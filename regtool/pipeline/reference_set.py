@@ -78,9 +78,9 @@ def _named_stage(stage_for, reference, k: int):
         raise InputError(f"ref[{k}] of the reference set: {exc}") from exc
 
 
-# With ``pool_once`` the pool runs, after every reference's learned candidates, only when the best
-# set score is below this (the default early stop of one reference, regtool.backends.cvsi).
-POOL_ONCE_BELOW = 0.75
+# With ``pool_references`` the pools run, after every reference's learned candidates, only when the
+# best set score is below this (the default early stop of one reference, regtool.backends.cvsi).
+POOL_BELOW = 0.75
 
 
 def register_with_set(reference_set, stage_for, run_on, refine: str | None = None,
@@ -89,22 +89,22 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     ``transformation`` relative to reference ``info["reference_index"]``, ``object_pose`` the
     query's object pose in the set's frame; info also holds reference_probabilities (K,)
     of the returned pose, per_reference (each reference's own pick, or skipped), references_run,
-    set_candidates (how many poses competed) and, with pool_once, pool_reference (the reference
-    the pool ran on, or None).
+    set_candidates (how many poses competed) and, with pool_references, pool_run_on (the
+    references the pool ran on).
 
     stage_for(reference) -> (SelectionStage, preparation seconds), cheap, done for every
     reference; run_on(stage, seconds, with_pool=True) -> the method's RegistrationResult on that
     stage (the model and pool: the expensive part). References run in set order; with
     ``reference_set.stop_above`` the rest are skipped as soon as a candidate's set score (scored
-    against EVERY reference) reaches it. With ``reference_set.pool_once`` every reference runs
-    without its pool first; then, only if the best set score is below POOL_ONCE_BELOW, the method
-    runs with its pool on the one reference that gives the best candidate the highest
-    probability (its model's candidates kept from the first run), and its candidates replace
-    that reference's."""
+    against EVERY reference) reaches it. With ``reference_set.pool_references`` = n every
+    reference runs without its pool first; then, only if the best set score is below POOL_BELOW,
+    the method runs with its pool on the n references that give the best candidate the highest
+    probabilities (their model's candidates kept from the first run), whose candidates replace
+    theirs."""
     poses, K = reference_set.poses, len(reference_set)
     stop_above = getattr(reference_set, "stop_above", None)
     skip_far_deg = getattr(reference_set, "skip_far_deg", None)
-    pool_once = bool(getattr(reference_set, "pool_once", False)) and K > 1
+    pool_references = getattr(reference_set, "pool_references", None) if K > 1 else None
     prepared = [_named_stage(stage_for, reference, k) for k, reference in enumerate(reference_set.references)]
     stages = [stage for stage, _ in prepared]
     # the object's centre in its frame (any frame), from the first reference's view
@@ -125,13 +125,13 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     def best_set_score() -> float:
         return max(sc.max() for _, _, sc in scored.values())
 
-    pool_reference = None
+    pool_run_on = []
     for k in range(K):
         if _far_from_query(list(scored.values()), poses[k], centre, skip_far_deg):
             far.append(k)
             continue
         t0 = perf_counter()
-        results[k] = run_on(*prepared[k], with_pool=False) if pool_once else run_on(*prepared[k])
+        results[k] = run_on(*prepared[k]) if pool_references is None else run_on(*prepared[k], with_pool=False)
         seconds[f"reference_{k}"] = perf_counter() - t0
         if K == 1:
             break
@@ -140,15 +140,17 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
         t_select += perf_counter() - t0
         if stop_above is not None and best_set_score() >= stop_above:
             break
-    if pool_once and best_set_score() < POOL_ONCE_BELOW:
+    if pool_references is not None and best_set_score() < POOL_BELOW:
         best = max(scored, key=lambda k: scored[k][2].max())
-        pool_reference = int(np.argmax(scored[best][1][int(np.argmax(scored[best][2]))]))
-        t0 = perf_counter()
-        results[pool_reference] = run_on(*prepared[pool_reference])
-        seconds[f"reference_{pool_reference}_pool"] = perf_counter() - t0
-        t0 = perf_counter()
-        score_candidates(pool_reference)
-        t_select += perf_counter() - t0
+        belief = scored[best][1][int(np.argmax(scored[best][2]))]           # (K,) of the best candidate
+        pool_run_on = [int(j) for j in np.argsort(-belief, kind="stable")[:pool_references]]
+        for j in pool_run_on:
+            t0 = perf_counter()
+            results[j] = run_on(*prepared[j])
+            seconds[f"reference_{j}_pool"] = perf_counter() - t0
+            t0 = perf_counter()
+            score_candidates(j)
+            t_select += perf_counter() - t0
     per_reference = [{"method": results[k].method, "confidence": float(results[k].confidence),
                       **({"selected": results[k].info["selected"]} if "selected" in results[k].info else {}),
                       **({"failure": results[k].info["failure"]} if "failure" in results[k].info else {})}
@@ -186,7 +188,7 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     info.update(verification=verified[j][1], reference_index=j, reference_probabilities=[float(p) for p in final],
                 per_reference=per_reference, set_candidates=int(len(object_poses)),
                 set_pick_from_reference=int(origin[pick]), references_run=len(results),
-                **({"pool_reference": pool_reference} if pool_once else {}))
+                **({"pool_run_on": pool_run_on} if pool_references is not None else {}))
     timings = {**template.timings, **seconds, "set_selection": t_select + perf_counter() - t0}
     return RegistrationResult(transformation=T, method=method, fitness=fitness, inlier_rmse=rmse,
                               correspondences=template.correspondences, query_points=template.query_points,
