@@ -25,17 +25,14 @@ cd "$(dirname "$0")/.."
 W="$1"; OUT="$2"
 DATA="$OUT/data"
 mkdir -p "$DATA"
-render() {   # name pairs protocol split objects seed
-  [ -f "$DATA/$1/pairs.json" ] || regtool render --out "$DATA/$1" --pairs "$2" --protocol "$3" --split "$4" \
-    --objects "$5" --seed "$6"
-}
-render train_vp 125 view-pairs train 30 500
-render train_ch 125 challenging train 30 600
-render train_mild 125 mild train 30 700
-render train_rl 100 real-like train 30 800
-render tune_vp 60 view-pairs val 20 300
-render tune_ch 60 challenging val 20 400
-render tune_rl 60 real-like val 20 500
+source examples/render_once.sh
+render_once "$DATA/train_vp" 125 view-pairs train 30 500
+render_once "$DATA/train_ch" 125 challenging train 30 600
+render_once "$DATA/train_mild" 125 mild train 30 700
+render_once "$DATA/train_rl" 100 real-like train 30 800
+render_once "$DATA/tune_vp" 60 view-pairs val 20 300
+render_once "$DATA/tune_ch" 60 challenging val 20 400
+render_once "$DATA/tune_rl" 60 real-like val 20 500
 python examples/selection_study.py --collect-only --weights "$W" --cache "$OUT/candidates" \
   --data "$DATA"/{train_vp,train_ch,train_mild,train_rl,tune_vp,tune_ch,tune_rl}
 KEEP=(); [ -n "${KEEP_SELECTION:-}" ] && KEEP=(--keep-selection "$KEEP_SELECTION")

@@ -21,20 +21,17 @@ cd "$(dirname "$0")/.."
 KEEP="$1"; OUT="$2"
 DATA="$OUT/data"
 mkdir -p "$DATA"
-render() {   # name pairs protocol split objects seed
-  [ -f "$DATA/$1/pairs.json" ] || regtool render --out "$DATA/$1" --pairs "$2" --protocol "$3" --split "$4" \
-    --objects "$5" --seed "$6" --workers 1
-}
-render train_vp 80 view-pairs train 30 500
-render train_ch 80 challenging train 30 600
-render train_rl 60 real-like train 30 800
-render train_rr 100 real-reference train 30 910
-render train_rr2 80 real-reference train 30 911
-render tune_vp 60 view-pairs val 20 300
-render tune_ch 60 challenging val 20 400
-render tune_rl 60 real-like val 20 500
-render tune_rr 80 real-reference val 20 920
-render tune_rr2 100 real-reference val 20 921
+source examples/render_once.sh
+render_once "$DATA/train_vp" 80 view-pairs train 30 500 --workers 1
+render_once "$DATA/train_ch" 80 challenging train 30 600 --workers 1
+render_once "$DATA/train_rl" 60 real-like train 30 800 --workers 1
+render_once "$DATA/train_rr" 100 real-reference train 30 910 --workers 1
+render_once "$DATA/train_rr2" 80 real-reference train 30 911 --workers 1
+render_once "$DATA/tune_vp" 60 view-pairs val 20 300 --workers 1
+render_once "$DATA/tune_ch" 60 challenging val 20 400 --workers 1
+render_once "$DATA/tune_rl" 60 real-like val 20 500 --workers 1
+render_once "$DATA/tune_rr" 80 real-reference val 20 920 --workers 1
+render_once "$DATA/tune_rr2" 100 real-reference val 20 921 --workers 1
 SETS=(train_vp train_ch train_rl train_rr train_rr2 tune_vp tune_ch tune_rl tune_rr tune_rr2)
 python examples/selection_study.py --collect-only --cache "$OUT/candidates" --data "${SETS[@]/#/$DATA/}"
 python examples/refit_confidence.py --cache "$OUT/candidates" --data-root "$DATA" --verifier "$KEEP" \
