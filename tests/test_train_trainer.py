@@ -213,3 +213,53 @@ def test_loss_gradient_norms_match_hand_computed_gradients():
     assert not any("ivsp" in k for k in norms)                      # absent losses are skipped
     (losses["match_x"] + losses["ragc_y"]).backward()               # the graph is still there
     assert a.grad is not None
+
+
+def test_init_weights_starts_a_model_with_cvsi_blocks_from_a_b0_file_and_refuses_one_that_does_not_fit(tmp_path):
+    """Both file kinds (training checkpoint, exported weights) load into a larger model; the
+    tensors the file lacks are exactly the added CVSI blocks and keep their initialisation."""
+    from regtool.errors import InputError
+    from regtool.models.config import ModelConfig
+    from regtool.models.model import CHECKPOINT_FORMAT, build_model
+    from regtool.train.checkpoints import FORMAT, load_initial_weights
+
+    cfg = ModelConfig.preset("tiny").replace(backbone_dim=472, use_ragc=False)
+    torch.manual_seed(0)
+    b0 = build_model(cfg.replace(use_cvsi=False))
+    torch.save({"format": FORMAT, "model": b0.state_dict()}, tmp_path / "train.pt")
+    torch.save({"format": CHECKPOINT_FORMAT, "state_dict": b0.state_dict()}, tmp_path / "export.pt")
+    for name in ("train.pt", "export.pt"):
+        torch.manual_seed(1)
+        full = build_model(cfg.replace(use_cvsi=True, cvsi_shared=False))
+        before = {k: v.clone() for k, v in full.state_dict().items()}
+        missing = load_initial_weights(full, tmp_path / name)
+        assert missing and all(k.startswith(("cvsi.blocks_q", "cvsi.blocks_r")) for k in missing)
+        after = full.state_dict()
+        assert all(torch.equal(after[k], before[k]) for k in missing)
+        assert all(torch.equal(after[k], v) for k, v in b0.state_dict().items())
+
+    wider = build_model(cfg.replace(use_cvsi=False, cvsi_dim=cfg.cvsi_dim * 2))
+    with pytest.raises(InputError, match="another shape"):
+        load_initial_weights(wider, tmp_path / "export.pt")
+    with pytest.raises(InputError, match="lacks"):
+        load_initial_weights(build_model(cfg.replace(use_cvsi=False)), _saved_with_extra(b0, tmp_path))
+    torch.save({"format": "something else"}, tmp_path / "other.pt")
+    with pytest.raises(InputError, match="neither"):
+        load_initial_weights(b0, tmp_path / "other.pt")
+
+
+def _saved_with_extra(model, tmp_path):
+    from regtool.models.model import CHECKPOINT_FORMAT
+
+    state = {**model.state_dict(), "extra.weight": torch.zeros(2)}
+    torch.save({"format": CHECKPOINT_FORMAT, "state_dict": state}, tmp_path / "extra.pt")
+    return tmp_path / "extra.pt"
+
+
+def test_trainer_with_init_weights_starts_at_step_zero_from_the_file(tmp_path):
+    first = Trainer(standin_config(tmp_path / "a", max_steps=2), task=StandInTask(dropout=0.0), progress=False)
+    first.fit()
+    second = Trainer(standin_config(tmp_path / "b", max_steps=2, init_weights=str(tmp_path / "a" / LAST_NAME)),
+                     task=StandInTask(dropout=0.0), progress=False)
+    assert second.step_count == 0 and second.initialised_from_scratch == []
+    assert all(torch.equal(v, weights(first)[k]) for k, v in weights(second).items())

@@ -100,3 +100,32 @@ def resume_path(out_dir: str | Path, resume: str | Path | bool | None) -> Path |
     if not candidate.is_file():
         raise InputError(f"resume: checkpoint {candidate} does not exist")
     return candidate
+
+
+def load_initial_weights(model: torch.nn.Module, path: str | Path) -> list[str]:
+    """Start ``model`` from the weights of a training checkpoint or an exported weights file.
+
+    Every tensor of the file must exist in ``model`` with the same shape (InputError naming the
+    first offenders otherwise); the model's tensors the file lacks keep their values. Returns the
+    names of those tensors (sorted), so a caller can report what starts from scratch.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"init_weights: {path} does not exist")
+    from regtool.models.model import CHECKPOINT_FORMAT, load_payload
+    payload = load_payload(path, "init_weights")
+    fmt = payload.get("format") if isinstance(payload, dict) else None
+    if fmt == FORMAT:
+        state = payload["model"]
+    elif fmt == CHECKPOINT_FORMAT:
+        state = payload["state_dict"]
+    else:
+        raise InputError(f"init_weights: {path} is neither a regtool training checkpoint nor exported weights")
+    own = model.state_dict()
+    unknown = sorted(k for k in state if k not in own)
+    reshaped = sorted(k for k in state if k in own and tuple(state[k].shape) != tuple(own[k].shape))
+    if unknown or reshaped:
+        raise InputError(f"init_weights: {path} does not fit this model: tensors it lacks {unknown[:5]}, "
+                         f"of another shape {reshaped[:5]}; build the model with the file's sizes")
+    model.load_state_dict(state, strict=False)
+    return sorted(k for k in own if k not in state)

@@ -121,6 +121,10 @@ class TrainConfig:
         best_metric: the validation metric (higher is better) that picks ckpt_best.pt
         plot: draw curves.png from the logs
         out: the run folder (checkpoints, logs, plots)
+        init_weights: a training checkpoint or exported weights file whose model weights start
+            this run (step 0, a fresh optimiser and schedule; ignored on resume): every tensor
+            in it must exist in this model with the same shape, and the model's tensors it lacks
+            (CVSI blocks added to a B0 model, say) keep their initialisation. None: random start
     """
     name: str = "default"
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -139,6 +143,7 @@ class TrainConfig:
     best_metric: str = "ar"
     plot: bool = True
     out: str = "runs/default"
+    init_weights: str | None = None
 
     def __post_init__(self):
         self.validate()

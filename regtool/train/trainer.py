@@ -99,7 +99,14 @@ class Trainer:
         if setup is not None:        # frozen parts first: building them may draw random numbers
             setup()
         ckpt.seed_everything(config.seed)                    # identical initial weights on every rank
-        model = task.build_model().to(self.dist.device)
+        model = task.build_model()
+        self.initialised_from_scratch: list[str] = []      # tensors init_weights did not provide
+        if config.init_weights:
+            self.initialised_from_scratch = ckpt.load_initial_weights(model, config.init_weights)
+            if self.dist.is_main:
+                print(f"init_weights: {config.init_weights}; {len(self.initialised_from_scratch)} tensors of "
+                      f"this model start from their initialisation", flush=True)
+        model = model.to(self.dist.device)
         self.model = model
         self.ddp_model: nn.Module = model
         if self.dist.is_distributed:
