@@ -23,6 +23,7 @@ on threads); a value whose build fails (BackendFailure) is not cached.
 from __future__ import annotations
 
 import threading
+from pathlib import Path
 
 from regtool.errors import InputError
 from regtool.preprocess import view_cache
@@ -108,7 +109,11 @@ class ReferenceSet:
     scores the candidates). pool_references: None (each reference runs its method, pool and early
     stop as one reference would) or n >= 1: every reference proposes without its pool first, and
     the pool runs on the n references that believe the best candidate most, only when no
-    candidate's set score reaches ``regtool.pipeline.reference_set.POOL_BELOW``.
+    candidate's set score reaches ``regtool.pipeline.reference_set.POOL_BELOW``. set_verifier:
+    "default" (the shipped ``regtool/weights/verifier_set.json``), a JSON path
+    (``regtool.verify.set_scoring``) or None: which candidate wins and what the confidence is;
+    None is the first release's rule (the highest noisy-or of the per-reference probabilities
+    wins, and its confidence is the highest of them).
     ``register(query, reference_set)`` lets every reference propose, scores every candidate
     against every reference and returns the query's object pose (``res.object_pose``) and the
     relative pose to the reference it is expressed against (``res.info["reference_index"]``).
@@ -116,7 +121,8 @@ class ReferenceSet:
     """
 
     def __init__(self, references: list, poses: list, stop_above: float | None = None,
-                 skip_far_deg: float | None = None, pool_references: int | None = None):
+                 skip_far_deg: float | None = None, pool_references: int | None = None,
+                 set_verifier: str | None = "default"):
         if stop_above is not None and not (isinstance(stop_above, (int, float)) and 0.0 <= stop_above <= 1.0):
             raise InputError(f"stop_above: expected None or a probability in [0, 1], got {stop_above!r}")
         if skip_far_deg is not None and not (isinstance(skip_far_deg, (int, float)) and 0.0 < skip_far_deg <= 180.0):
@@ -127,6 +133,7 @@ class ReferenceSet:
         if len(references) != len(poses):
             raise InputError(f"poses: expected one pose per reference ({len(references)}), got {len(poses)}")
         self.stop_above, self.skip_far_deg, self.pool_references = stop_above, skip_far_deg, pool_references
+        self.set_verifier = _set_verifier(set_verifier)
         self.references, self.poses = [], []
         for k, (reference, pose) in enumerate(zip(references, poses)):
             self.add(reference, pose, name=f"poses[{k}]", ref_name=f"ref[{k}]")
@@ -152,7 +159,7 @@ class ReferenceSet:
 
 
 def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far_deg: float | None = None,
-                      pool_references: int | None = None):
+                      pool_references: int | None = None, set_verifier: str | None = "default"):
     """A reference Observation (or open3d PointCloud) -> a ``Reference`` that caches, per
     backend, the work that depends on the reference alone. Nothing is computed until a
     ``register`` call needs it; pass it to ``register`` / ``register_many`` as ``ref``.
@@ -164,10 +171,12 @@ def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far
     query's object pose too. ``stop_above`` (a set only): skip the references not yet run once a
     candidate's set score reaches it; ``skip_far_deg`` (a set only): skip those the best candidate
     puts this far round the object from the query; ``pool_references`` (a set only): the pool runs
-    on that many references, and only when the references' learned candidates leave the set unsure
+    on that many references, and only when the references' learned candidates leave the set unsure;
+    ``set_verifier`` (a set only): what picks the set's pose and gives its confidence
     (``ReferenceSet``, ``regtool.pipeline.reference_set``)."""
     for option, value in (("stop_above", stop_above), ("skip_far_deg", skip_far_deg),
-                          ("pool_references", pool_references)):
+                          ("pool_references", pool_references),
+                          ("set_verifier", None if set_verifier == "default" else set_verifier)):
         if value is not None and poses is None:
             raise InputError(f"{option}: an option of a reference set (give poses=[...])")
     if isinstance(ref, ReferenceSet):
@@ -184,14 +193,26 @@ def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far
                              "object frame (poses=[T_obj_to_cam_1, ...])")
         if not isinstance(poses, (list, tuple)):
             raise InputError(f"poses: expected a list of (4, 4) poses, got {type(poses).__name__}")
-        return ReferenceSet(list(ref), list(poses), stop_above, skip_far_deg, pool_references)
+        return ReferenceSet(list(ref), list(poses), stop_above, skip_far_deg, pool_references, set_verifier)
     if poses is not None:
         if not isinstance(poses, (list, tuple)) or len(poses) != 1:
             raise InputError("poses: one reference takes a list of one pose, poses=[T_obj_to_cam]")
-        return ReferenceSet([ref], list(poses), stop_above, skip_far_deg, pool_references)
+        return ReferenceSet([ref], list(poses), stop_above, skip_far_deg, pool_references, set_verifier)
     if isinstance(ref, Reference):
         return ref
     return Reference(ref)
+
+
+def _set_verifier(choice):
+    """ReferenceSet's set_verifier: None (the noisy-or pick, each reference's own probability as
+    the confidence), "default" (the shipped one) or a JSON path -> a SetVerifier or None."""
+    if choice is None:
+        return None
+    if not isinstance(choice, (str, Path)):
+        raise InputError(f"set_verifier: expected None, \"default\" or a JSON path, got {type(choice).__name__}")
+    from regtool.verify.set_scoring import load_set_verifier
+
+    return load_set_verifier(None if str(choice) == "default" else choice)
 
 
 def _is_point_cloud(x) -> bool:

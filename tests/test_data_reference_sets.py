@@ -72,3 +72,12 @@ def test_the_study_plots_ar_per_gap_bin_from_bench_reports(tmp_path):
         folders.append(str(folder))
     out = study.plot(folders, str(tmp_path / "fig.png"))
     assert out.is_file() and out.stat().st_size > 1000
+
+
+def test_reference_set_pairs_can_start_at_a_later_object_of_the_split():
+    from regtool.data.pairs import object_pool
+    from regtool.data.reference_sets import reference_set_pairs
+
+    later = reference_set_pairs(2, 2, seed=0, first_object=3, n_objects=2)
+    assert [p.obj_id for p in later] == [object_pool("val", [3])[0].obj_id, object_pool("val", [4])[0].obj_id]
+    assert later[0].obj_id != reference_set_pairs(2, 1, seed=0)[0].obj_id

@@ -1,6 +1,8 @@
 """Several references of one object (regtool.prepare_reference(refs, poses=...)): the set's
 selection on hand-made per-reference results, the API's checks, and the registration of a real
 query against two real references."""
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -31,7 +33,8 @@ class _Stage:
     def __init__(self, T_true_rel, p, fooled_by=None, p_fooled=0.0):
         self.T_true_rel, self.p = T_true_rel, p
         self.fooled_by, self.p_fooled = fooled_by, p_fooled      # one wrong pose it likes
-        self.query_view = self.ref_view = None
+        self.query_view = None
+        self.ref_view = SimpleNamespace(centre=np.zeros(3))      # the set's viewing gaps need it
 
     def _prob(self, T):
         if self.fooled_by is not None and np.allclose(T, self.fooled_by, atol=1e-9):
@@ -51,10 +54,11 @@ def no_fit(monkeypatch):
     monkeypatch.setattr("regtool.pipeline.reference_set.evaluate_fit", lambda *a: (0.5, 0.001))
 
 
-def _set(poses, stop_above=None, pool_references=None):
+def _set(poses, stop_above=None, pool_references=None, set_verifier=None):
     """A stand-in ReferenceSet: reference k is the index k."""
     return type("Set", (), {"poses": poses, "references": list(range(len(poses))), "stop_above": stop_above,
-                            "pool_references": pool_references, "__len__": lambda self: len(poses)})()
+                            "pool_references": pool_references, "set_verifier": set_verifier,
+                            "__len__": lambda self: len(poses)})()
 
 
 def _fake_runs(results, stages, pooled_results=None):
@@ -104,6 +108,35 @@ def test_a_set_of_one_returns_the_single_reference_result_with_the_object_pose(n
     np.testing.assert_allclose(res.object_pose, invert_transform(T) @ P)
 
 
+def test_a_set_verifier_picks_by_its_score_where_it_picks_and_gives_the_confidence_of_its_map(no_fit):
+    """The scene of the test above with a set verifier that reads only the highest per-reference
+    probability: the wrong pose reference 0 likes (0.8) now beats the right one (0.7, 0.6, 0.5),
+    and the confidence is the verifier's map of that pose's score, not a reference's probability."""
+    from regtool.verify.calibration import IsotonicCalibration
+    from regtool.verify.set_scoring import SET_FEATURES, SetVerifier
+
+    T_obj_q = _pose(30)
+    poses = [_pose(0), _pose(100, (0, 1, 0)), _pose(200, (1, 0, 0))]
+    true_rel = [P @ invert_transform(T_obj_q) for P in poses]
+    wrong = _pose(170) @ true_rel[0]
+    stages = [_Stage(true_rel[0], 0.7, fooled_by=wrong, p_fooled=0.8), _Stage(true_rel[1], 0.6),
+              _Stage(true_rel[2], 0.5)]
+    results = [_result(wrong, [true_rel[0]]), _result(true_rel[1]), _result(_pose(90) @ true_rel[2])]
+    F = len(SET_FEATURES)
+    only_max = SetVerifier(np.zeros(F), np.ones(F), np.eye(F)[SET_FEATURES.index("max")], 0.0,
+                           IsotonicCalibration(np.array([-10.0, 10.0]), np.array([0.0, 1.0])), picks=True)
+    res = register_with_set(_set(poses, set_verifier=only_max), *_fake_runs(results, stages))
+    np.testing.assert_allclose(res.transformation, wrong, atol=1e-9)
+    assert res.info["reference_index"] == 0
+    assert res.confidence == pytest.approx((np.log(0.8 / 0.2) + 10) / 20)
+    assert np.asarray(res.info["set_candidate_features"]).shape == (4, F)
+    # picks=False: the noisy-or picks (the right pose), the verifier only gives its confidence
+    only_max.picks = False
+    res = register_with_set(_set(poses, set_verifier=only_max), *_fake_runs(results, stages))
+    np.testing.assert_allclose(res.object_pose, T_obj_q, atol=1e-9)
+    assert res.confidence == pytest.approx((np.log(0.7 / 0.3) + 10) / 20)
+
+
 def _real_pairs():
     from regtool.data.pairs import load_pairs
 
@@ -126,6 +159,21 @@ def test_prepare_reference_checks_the_set():
             regtool.prepare_reference(**kwargs)
     with pytest.raises(InputError, match="prepare_reference"):
         regtool.register(pairs[4].query, [r1, r2])
+
+
+def test_a_set_loads_the_shipped_set_verifier_unless_told_otherwise(tmp_path):
+    from regtool.verify.set_scoring import SetVerifier
+
+    pairs = _real_pairs()
+    refs, P = [pairs[4].ref, pairs[6].ref], [pairs[4].T_ref_m2c, pairs[6].T_ref_m2c]
+    assert isinstance(regtool.prepare_reference(refs, poses=P).set_verifier, SetVerifier)
+    assert regtool.prepare_reference(refs, poses=P, set_verifier=None).set_verifier is None
+    with pytest.raises(InputError, match="does not exist"):
+        regtool.prepare_reference(refs, poses=P, set_verifier=str(tmp_path / "absent.json"))
+    with pytest.raises(InputError, match="an option of a reference set"):
+        regtool.prepare_reference(refs[0], set_verifier=str(tmp_path / "absent.json"))
+    with pytest.raises(InputError, match="set_verifier"):
+        regtool.prepare_reference(refs, poses=P, set_verifier=3)
 
 
 def test_a_real_query_against_two_real_references_gives_a_consistent_object_pose():
@@ -246,7 +294,7 @@ def test_viewing_gap_is_the_angle_between_the_cameras_round_the_object_centre():
 
 
 def test_with_skip_far_a_reference_the_confident_candidate_puts_on_the_far_side_does_not_run(no_fit):
-    from types import SimpleNamespace
+
 
     T_obj_q = _pose(0, t=(0, 0, 0.6))                     # the query camera on the object's -z side ...
     poses = [_pose(20, (0, 1, 0), t=(0, 0, 0.6)), _pose(180, (0, 1, 0), t=(0, 0, 0.6))]   # ... ref 1 on +z

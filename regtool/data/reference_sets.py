@@ -93,10 +93,12 @@ def render_set_pair(index: int, K: int, targets: list, distractors: list, seed: 
 
 
 def reference_set_pairs(K: int, n_pairs: int, seed: int = 0, split: str = "val", n_objects: int = 10,
-                        n_distractor_objects: int = 8) -> list:
-    """n_pairs K-reference pairs over the first n_objects objects of a split (validation by default)."""
+                        n_distractor_objects: int = 8, first_object: int = 0) -> list:
+    """n_pairs K-reference pairs over n_objects objects of a split (validation by default) from
+    index ``first_object`` on; the next n_distractor_objects objects are the clutter."""
     from regtool.data.pairs import object_pool
 
-    targets = object_pool(split, range(n_objects))
-    distractors = object_pool(split, range(n_objects, n_objects + n_distractor_objects), detect_symmetry=False)
+    end = first_object + n_objects
+    targets = object_pool(split, range(first_object, end))
+    distractors = object_pool(split, range(end, end + n_distractor_objects), detect_symmetry=False)
     return [render_set_pair(i, K, targets, distractors, seed) for i in range(int(n_pairs))]

@@ -6,11 +6,13 @@ its selection scored) becomes an object pose in the QUERY camera, T_obj_q = inv(
 P_k the reference's object-to-camera pose, and is scored against EVERY reference j through that
 reference's verifier (the relative pose P_j @ inv(T_obj_q)). A candidate's set score is the
 noisy-or of its per-reference probabilities, 1 - prod_j (1 - p_j): two references that agree beat
-one, and a reference that cannot see the query's side (a low p_j) takes nothing away. With
-``refine=``, the pick is refined against the reference that scores it highest (unless it is that
-reference's own, already refined, pose). The result is expressed against the reference whose
-verifier gives the returned pose the highest calibrated probability, and that probability is its
-confidence (no verifier is fitted for reference sets yet: each reference's own one decides).
+one, and a reference that cannot see the query's side (a low p_j) takes nothing away; the highest
+wins, unless the set's verifier (``regtool.verify.set_scoring``, ``ReferenceSet.set_verifier``)
+picks by its own score. With ``refine=``, the pick is refined against the reference that scores it
+highest (unless it is that reference's own, already refined, pose). The result is expressed
+against the reference whose verifier gives the returned pose the highest calibrated probability;
+its confidence is the set verifier's probability of the returned pose (from what every reference
+says of it and where each camera is), or without a set verifier that highest probability.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ from regtool.errors import InputError
 from regtool.geometry.se3 import invert_transform, transform_points
 from regtool.result import RegistrationResult
 from regtool.verify import evaluate_fit
+from regtool.verify.set_scoring import set_features
 
 
 def relative_candidates(result) -> np.ndarray:
@@ -43,6 +46,12 @@ def probabilities_per_reference(object_poses: np.ndarray, stages: list, poses: l
         relative = own_relative if j == own and own_relative is not None else P[None] @ inverse
         out[:, j] = stage.score(relative)["probability"]
     return out
+
+
+def gaps_to_references(object_poses: np.ndarray, poses: list, centre: np.ndarray) -> np.ndarray:
+    """(C, 4, 4) query object poses, K reference poses, the object's centre (3,) in the set's
+    frame -> (C, K) viewing gaps (deg) between the query camera each pose implies and each reference's."""
+    return np.array([[viewing_gap_deg(T, P, centre) for P in poses] for T in object_poses]).reshape(len(object_poses), len(poses))
 
 
 SKIP_FAR_MIN_SCORE = 0.5    # skip_far_deg trusts a candidate whose set score is at least this
@@ -89,8 +98,10 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     ``transformation`` relative to reference ``info["reference_index"]``, ``object_pose`` the
     query's object pose in the set's frame; info also holds reference_probabilities (K,)
     of the returned pose, per_reference (each reference's own pick, or skipped), references_run,
-    set_candidates (how many poses competed) and, with pool_references, pool_run_on (the
-    references the pool ran on).
+    set_candidates (how many poses competed; with two or more references run, every one of them:
+    set_candidate_poses (C, 4, 4) query object poses, set_candidate_probabilities (C, K),
+    set_candidate_origin (C,) the reference that proposed it) and, with pool_references,
+    pool_run_on (the references the pool ran on).
 
     stage_for(reference) -> (SelectionStage, preparation seconds), cheap, done for every
     reference; run_on(stage, seconds, with_pool=True) -> the method's RegistrationResult on that
@@ -108,8 +119,7 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     prepared = [_named_stage(stage_for, reference, k) for k, reference in enumerate(reference_set.references)]
     stages = [stage for stage, _ in prepared]
     # the object's centre in its frame (any frame), from the first reference's view
-    centre = None if skip_far_deg is None else transform_points(invert_transform(poses[0]),
-                                                               stages[0].ref_view.centre[None])[0]
+    centre = transform_points(invert_transform(poses[0]), stages[0].ref_view.centre[None])[0] if K > 1 else None
     results, seconds, far = {}, {}, []
     scored = {}     # reference k -> (its candidates (C, 4, 4), their probabilities (C, K), set scores (C,))
     t_select = 0.0
@@ -167,6 +177,10 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     P = np.concatenate([scored[k][1] for k in order])
     combined = np.concatenate([scored[k][2] for k in order])
     origin = np.concatenate([np.full(len(scored[k][0]), k) for k in order])
+    features = set_features(P, gaps_to_references(object_poses, poses, centre), origin)
+    set_verifier = getattr(reference_set, "set_verifier", None)
+    if set_verifier is not None and set_verifier.picks:     # a failed reference's poses do not compete
+        combined = np.where(combined < 0, -np.inf, set_verifier.score(features))
     pick = int(np.argmax(combined))
     T_obj_q = object_poses[pick]
     method = results[int(origin[pick])].method
@@ -177,6 +191,13 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
             options = {k: v for k, v in (refine_options or {}).items() if k != "verify"}
             T, _ = stages[j].refine_checked(poses[j] @ invert_transform(T_obj_q), refine, **options)
             T_obj_q = invert_transform(T) @ poses[j]
+    confidence = None
+    if set_verifier is not None:
+        pose_features = features[pick:pick + 1]
+        if not np.array_equal(T_obj_q, object_poses[pick]):     # refined: what the references say of it now
+            pose_features = set_features(probabilities_per_reference(T_obj_q[None], stages, poses),
+                                         gaps_to_references(T_obj_q[None], poses, centre), origin[pick:pick + 1])
+        confidence = float(set_verifier.probability(set_verifier.score(pose_features))[0])
     verified = [stage.verify(P_j @ invert_transform(T_obj_q), None, method) for stage, P_j in zip(stages, poses)]
     final = np.array([p for p, _ in verified])
     j = int(np.argmax(final))
@@ -188,10 +209,12 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     info.update(verification=verified[j][1], reference_index=j, reference_probabilities=[float(p) for p in final],
                 per_reference=per_reference, set_candidates=int(len(object_poses)),
                 set_pick_from_reference=int(origin[pick]), references_run=len(results),
+                set_candidate_poses=object_poses, set_candidate_probabilities=P, set_candidate_origin=origin,
+                set_candidate_features=features,
                 **({"pool_run_on": pool_run_on} if pool_references is not None else {}))
     timings = {**template.timings, **seconds, "set_selection": t_select + perf_counter() - t0}
     return RegistrationResult(transformation=T, method=method, fitness=fitness, inlier_rmse=rmse,
                               correspondences=template.correspondences, query_points=template.query_points,
                               ref_points=template.ref_points,
-                              confidence=float(np.clip(final[j], 0.0, 1.0)),
+                              confidence=float(np.clip(final[j] if confidence is None else confidence, 0.0, 1.0)),
                               timings=timings, info=info, object_pose=T_obj_q)
