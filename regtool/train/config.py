@@ -53,6 +53,9 @@ class DataConfig:
         seed: seed of the training stream (sample i is rendered from (seed, i) alone)
         camera_colour: each training view's colour through its own exposure, white-balance,
             saturation and gamma draw (``regtool.data.camera_colour``): the range of real cameras
+        query_roll: probability that a training pair's query camera is rolled about its optical
+            axis by 90, 180 or 270 deg (``regtool.data.roll``; 0: never): pairs turned in the
+            image plane, as a phone held in portrait against a landscape reference
         val_protocols: validation protocols, on objects the training never sees
         val_pairs_per_protocol: validation pairs per protocol
         n_val_objects: validation objects the validation pairs come from
@@ -70,6 +73,7 @@ class DataConfig:
     prefetch_factor: int = 2
     seed: int = 0
     camera_colour: bool = False
+    query_roll: float = 0.0
     val_protocols: list[str] = field(default_factory=lambda: ["view-pairs", "challenging"])
     val_pairs_per_protocol: int = 32
     n_val_objects: int = 10
@@ -164,6 +168,8 @@ class TrainConfig:
                 or sum(self.data.protocol_mix.values()) <= 0:
             raise InputError(f"TrainConfig.data.protocol_mix: expected non-negative weights with a "
                              f"positive sum, got {self.data.protocol_mix}")
+        if not 0.0 <= self.data.query_roll <= 1.0:
+            raise InputError(f"TrainConfig.data.query_roll: expected a probability in [0, 1], got {self.data.query_roll}")
         if self.data.num_workers < 0:
             raise InputError(f"TrainConfig.data.num_workers: expected >= 0, got {self.data.num_workers}")
 

@@ -73,22 +73,30 @@ def _view_cache_source(cfg: DataConfig):
 def training_pair_source(cfg: DataConfig):
     """-> (draw_pair(position, attempt) -> Pair, finite: bool, length or None); with
     ``cfg.camera_colour`` each view's colour goes through its own camera colour draw
-    (``regtool.data.camera_colour``), seeded by (seed, position, attempt) alone."""
+    (``regtool.data.camera_colour``), and with ``cfg.query_roll`` = p the query camera is rolled by
+    1, 2 or 3 quarter turns with probability p (``regtool.data.roll``), each seeded by (seed,
+    position, attempt) alone."""
     draw, finite, length = _pair_source(cfg)
-    if not cfg.camera_colour:
+    if not cfg.camera_colour and not cfg.query_roll:
         return draw, finite, length
     from regtool.data.camera_colour import apply_camera_colour
+    from regtool.data.roll import roll_query
 
-    def draw_recoloured(position: int, attempt: int):
-        pair = copy.copy(draw(position, attempt))     # a rendered set's pairs are shared: never recolour them
+    def draw_augmented(position: int, attempt: int):
+        pair = copy.copy(draw(position, attempt))     # a rendered set's pairs are shared: never change them
         pair.query, pair.ref = copy.copy(pair.query), copy.copy(pair.ref)
-        rng = np.random.default_rng([cfg.seed, 7919, position, attempt])
-        for view in (pair.query, pair.ref):
-            if view.rgb is not None:
-                view.rgb = apply_camera_colour(view.rgb, rng)
+        if cfg.camera_colour:
+            rng = np.random.default_rng([cfg.seed, 7919, position, attempt])
+            for view in (pair.query, pair.ref):
+                if view.rgb is not None:
+                    view.rgb = apply_camera_colour(view.rgb, rng)
+        if cfg.query_roll:
+            rng = np.random.default_rng([cfg.seed, 7927, position, attempt])
+            if rng.random() < cfg.query_roll:
+                pair = roll_query(pair, int(rng.integers(1, 4)))
         return pair
 
-    return draw_recoloured, finite, length
+    return draw_augmented, finite, length
 
 
 def _pair_source(cfg: DataConfig):
