@@ -204,15 +204,16 @@ def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far
 
 
 def _set_verifier(choice):
-    """ReferenceSet's set_verifier: None (the noisy-or pick, each reference's own probability as
-    the confidence), "default" (the shipped one) or a JSON path -> a SetVerifier or None."""
-    if choice is None:
-        return None
+    """ReferenceSet's set_verifier, checked: None (the noisy-or pick, each reference's own
+    probability as the confidence), "default" (the shipped one) or the path of an existing JSON
+    file (read by ``regtool.verify.set_scoring`` when the set registers a query)."""
+    if choice is None or choice == "default":
+        return choice
     if not isinstance(choice, (str, Path)):
         raise InputError(f"set_verifier: expected None, \"default\" or a JSON path, got {type(choice).__name__}")
-    from regtool.verify.set_scoring import load_set_verifier
-
-    return load_set_verifier(None if str(choice) == "default" else choice)
+    if not Path(choice).expanduser().is_file():
+        raise InputError(f"set_verifier: {str(choice)!r} does not exist")
+    return str(choice)
 
 
 def _is_point_cloud(x) -> bool:

@@ -162,11 +162,11 @@ def test_prepare_reference_checks_the_set():
 
 
 def test_a_set_loads_the_shipped_set_verifier_unless_told_otherwise(tmp_path):
-    from regtool.verify.set_scoring import SetVerifier
+    from regtool.verify.set_scoring import SetVerifier, resolve_set_verifier
 
     pairs = _real_pairs()
     refs, P = [pairs[4].ref, pairs[6].ref], [pairs[4].T_ref_m2c, pairs[6].T_ref_m2c]
-    assert isinstance(regtool.prepare_reference(refs, poses=P).set_verifier, SetVerifier)
+    assert isinstance(resolve_set_verifier(regtool.prepare_reference(refs, poses=P).set_verifier), SetVerifier)
     assert regtool.prepare_reference(refs, poses=P, set_verifier=None).set_verifier is None
     with pytest.raises(InputError, match="does not exist"):
         regtool.prepare_reference(refs, poses=P, set_verifier=str(tmp_path / "absent.json"))

@@ -24,7 +24,7 @@ from regtool.errors import InputError
 from regtool.geometry.se3 import invert_transform, transform_points
 from regtool.result import RegistrationResult
 from regtool.verify import evaluate_fit
-from regtool.verify.set_scoring import set_features
+from regtool.verify.set_scoring import resolve_set_verifier, set_features
 
 
 def relative_candidates(result) -> np.ndarray:
@@ -178,7 +178,7 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     combined = np.concatenate([scored[k][2] for k in order])
     origin = np.concatenate([np.full(len(scored[k][0]), k) for k in order])
     features = set_features(P, gaps_to_references(object_poses, poses, centre), origin)
-    set_verifier = getattr(reference_set, "set_verifier", None)
+    set_verifier = resolve_set_verifier(getattr(reference_set, "set_verifier", None))
     if set_verifier is not None and set_verifier.picks:     # a failed reference's poses do not compete
         combined = np.where(combined < 0, -np.inf, set_verifier.score(features))
     pick = int(np.argmax(combined))

@@ -23,6 +23,7 @@ the shipped one.
 from __future__ import annotations
 
 import json
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -111,6 +112,19 @@ class SetVerifier:
         path = Path(path)
         path.write_text(json.dumps(self.to_dict(), indent=1))
         return path
+
+
+def resolve_set_verifier(choice) -> SetVerifier | None:
+    """A ReferenceSet's ``set_verifier`` (None, "default", a JSON path or a SetVerifier) -> the
+    SetVerifier (files read once per path) or None."""
+    if choice is None or isinstance(choice, SetVerifier):
+        return choice
+    return _cached_set_verifier(str(DEFAULT_SET_VERIFIER if choice == "default" else Path(choice).expanduser().resolve()))
+
+
+@lru_cache(maxsize=8)
+def _cached_set_verifier(path: str) -> SetVerifier:
+    return load_set_verifier(path)
 
 
 def load_set_verifier(path=None) -> SetVerifier:
