@@ -53,18 +53,20 @@ CONSENSUS_FEATURE_SETS = {"consensus": list(CONSENSUS_FEATURES), "pick": list(CO
 CALIBRATION_METHODS = ("cvsi", "cvsi_learned", "vfm_fpfh", "ppf", "fpfh_ransac", "fpfh_fgr")
 
 
-def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1.0, iterations: int = 50):
+def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1.0, iterations: int = 50, weights=None):
     """X (N, F) standardised features, y (N,) in [0, 1] -> (weights (F,), bias): the minimiser of
-    the mean cross-entropy + l2 / (2 N) |w|^2, by Newton's method (the bias is not penalised)."""
+    the mean cross-entropy + l2 / (2 N) |w|^2, by Newton's method (the bias is not penalised);
+    weights (N,) > 0: each row's share of the mean (None: equal)."""
     N, F = X.shape
     A = np.concatenate([X, np.ones((N, 1))], axis=1)
     w = np.zeros(F + 1)
+    scale = np.ones(N) if weights is None else np.asarray(weights, float) / np.mean(weights)
     penalty = np.full(F + 1, l2 / N)
     penalty[-1] = 0.0
     for _ in range(iterations):
         p = 1.0 / (1.0 + np.exp(-np.clip(A @ w, -30, 30)))
-        grad = A.T @ (p - y) / N + penalty * w
-        H = (A * (p * (1 - p))[:, None]).T @ A / N + np.diag(penalty + 1e-9)
+        grad = A.T @ (scale * (p - y)) / N + penalty * w
+        H = (A * (scale * p * (1 - p))[:, None]).T @ A / N + np.diag(penalty + 1e-9)
         step = np.linalg.solve(H, grad)
         w -= step
         if np.abs(step).max() < 1e-8:

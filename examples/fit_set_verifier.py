@@ -23,9 +23,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))     # calibrate_auto's logistic fit
 
 CANDIDATE_POINTS = 300     # model points per candidate's errors (objects with many symmetries are slow)
 
@@ -86,6 +89,8 @@ def read_rows(data: str) -> list[dict]:
 
 
 def fit(data: str, out: str, l2: float = 1.0) -> dict:
+    from calibrate_auto import fit_logistic
+
     from regtool.verify.calibration import fit_isotonic
     from regtool.verify.set_scoring import SetVerifier
 
@@ -96,7 +101,7 @@ def fit(data: str, out: str, l2: float = 1.0) -> dict:
     weights = np.concatenate([np.full(len(r["right"]), 1.0 / len(r["right"])) for r in rows])
     mean, std = X.mean(axis=0), np.maximum(X.std(axis=0), 1e-6)
     z = (X - mean) / std
-    w, b = _weighted_logistic(z, y, weights, l2)
+    w, b = fit_logistic(z, y, l2, weights=weights)
     pair_scores = [((np.asarray(r["features"]) - mean) / std) @ w + b for r in rows]
     own_picks = [int(np.argmax(s)) for s in pair_scores]
     ar_own = float(np.mean([r["ar"][p] for r, p in zip(rows, own_picks)]))
@@ -113,26 +118,6 @@ def fit(data: str, out: str, l2: float = 1.0) -> dict:
                "tuning_AR_noisy_or_pick": 100 * ar_noisy_or, "tuning_AR_score_pick": 100 * ar_own, "picks": picks_by_score}
     print(json.dumps(summary, indent=1))
     return summary
-
-
-def _weighted_logistic(z, y, weights, l2):
-    """z (N, F) standardised features, y (N,) in [0, 1], weights (N,) > 0 -> (weights (F,), bias):
-    the minimiser of the weighted mean cross-entropy + l2 / (2 N) |w|^2, by Newton's method."""
-    N, F = z.shape
-    A = np.concatenate([z, np.ones((N, 1))], axis=1)
-    w = np.zeros(F + 1)
-    scale = weights / weights.mean()
-    penalty = np.full(F + 1, l2 / N)
-    penalty[-1] = 0.0
-    for _ in range(50):
-        p = 1.0 / (1.0 + np.exp(-np.clip(A @ w, -30, 30)))
-        grad = A.T @ (scale * (p - y)) / N + penalty * w
-        H = (A * (scale * p * (1 - p))[:, None]).T @ A / N + np.diag(penalty + 1e-9)
-        step = np.linalg.solve(H, grad)
-        w -= step
-        if np.abs(step).max() < 1e-8:
-            break
-    return w[:-1], float(w[-1])
 
 
 def compare(data: str, verifier_path: str) -> dict:
@@ -190,11 +175,11 @@ def main(argv=None) -> int:
     c.add_argument("--method", default="cvsi")
     c.add_argument("--out", required=True)
     f = sub.add_parser("fit")
-    f.add_argument("--data", required=True, help="comma-separated collect files (training objects)")
+    f.add_argument("--data", required=True, help="comma-separated collect files of the tuning sets")
     f.add_argument("--out", required=True)
     f.add_argument("--l2", type=float, default=1.0)
     m = sub.add_parser("compare")
-    m.add_argument("--data", required=True, help="comma-separated collect files (validation objects)")
+    m.add_argument("--data", required=True, help="comma-separated collect files of held-out sets")
     m.add_argument("--verifier", required=True)
     args = ap.parse_args(argv)
     if args.command == "collect":

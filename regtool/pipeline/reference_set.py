@@ -51,7 +51,8 @@ def probabilities_per_reference(object_poses: np.ndarray, stages: list, poses: l
 def gaps_to_references(object_poses: np.ndarray, poses: list, centre: np.ndarray) -> np.ndarray:
     """(C, 4, 4) query object poses, K reference poses, the object's centre (3,) in the set's
     frame -> (C, K) viewing gaps (deg) between the query camera each pose implies and each reference's."""
-    return np.array([[viewing_gap_deg(T, P, centre) for P in poses] for T in object_poses]).reshape(len(object_poses), len(poses))
+    gaps = [[viewing_gap_deg(T, P, centre) for P in poses] for T in object_poses]
+    return np.array(gaps, dtype=np.float64).reshape(len(object_poses), len(poses))
 
 
 SKIP_FAR_MIN_SCORE = 0.5    # skip_far_deg trusts a candidate whose set score is at least this
@@ -100,7 +101,8 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     of the returned pose, per_reference (each reference's own pick, or skipped), references_run,
     set_candidates (how many poses competed; with two or more references run, every one of them:
     set_candidate_poses (C, 4, 4) query object poses, set_candidate_probabilities (C, K),
-    set_candidate_origin (C,) the reference that proposed it) and, with pool_references,
+    set_candidate_origin (C,) the reference that proposed it, set_candidate_features (C, F) what
+    the set verifier reads, ``regtool.verify.set_scoring``) and, with pool_references,
     pool_run_on (the references the pool ran on).
 
     stage_for(reference) -> (SelectionStage, preparation seconds), cheap, done for every
