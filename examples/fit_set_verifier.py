@@ -36,15 +36,16 @@ CANDIDATE_POINTS = 300     # model points per candidate's errors (objects with m
 def _candidate_scores(T_obj_q: np.ndarray, pair, n_points: int | None = None) -> tuple[float, bool]:
     """(AR_MSSD+AR_MSPD)/2 and MSSD < 0.1 d of a query object pose, on n_points evenly chosen
     model points (None: all, as regtool bench scores the returned pose)."""
-    from regtool.eval import metrics, recalls
+    from regtool.eval import metrics
+    from regtool.eval.compare import pair_ar
 
     pts = pair.model_points
     if n_points is not None and len(pts) > n_points:
         pts = pts[np.linspace(0, len(pts) - 1, n_points).astype(int)]
     mssd = metrics.mssd(T_obj_q, pair.T_query_m2c, pts, pair.symmetries)
     mspd = metrics.mspd(T_obj_q, pair.T_query_m2c, pts, pair.query.K, pair.symmetries)
-    ar = 0.5 * (recalls.ar_mssd([mssd], [pair.diameter]) + recalls.ar_mspd([mspd], [pair.query.width]))
-    return float(ar), bool(mssd < 0.1 * pair.diameter)
+    record = {"errors": {"mssd": mssd, "mspd": mspd}, "diameter": pair.diameter, "image_width": pair.query.width}
+    return pair_ar(record), bool(mssd < 0.1 * pair.diameter)
 
 
 def collect(K: int, n_pairs: int, seed: int, split: str, n_objects: int, first_object: int, out: str,

@@ -21,8 +21,8 @@ def main(argv=None) -> int:
     import regtool
     from regtool.data.pairs import load_pairs
     from regtool.data.roll import roll_observation
-    from regtool.eval import recalls
     from regtool.eval.bench import pose_errors
+    from regtool.eval.compare import pair_ar
     from regtool.geometry.se3 import invert_transform
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -37,9 +37,8 @@ def main(argv=None) -> int:
             query, R4 = roll_observation(pair.query, k)
             res = regtool.register(query, pair.ref, method=args.method, **args.options)
             T_obj = invert_transform(res.transformation @ R4) @ pair.T_ref_m2c     # in the query as it was
-            e = pose_errors(T_obj, pair)
-            scores[k].append(0.5 * (recalls.ar_mssd([e["mssd"]], [pair.diameter])
-                                    + recalls.ar_mspd([e["mspd"]], [pair.query.width])))
+            scores[k].append(pair_ar({"errors": pose_errors(T_obj, pair), "diameter": pair.diameter,
+                                      "image_width": pair.query.width}))
         print(pair.pair_id, [round(scores[k][-1], 2) for k in range(4)], flush=True)
     print(json.dumps({f"roll {90 * k} deg": round(100 * float(np.mean(v)), 1) for k, v in scores.items()}))
     return 0

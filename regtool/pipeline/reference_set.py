@@ -48,26 +48,30 @@ def probabilities_per_reference(object_poses: np.ndarray, stages: list, poses: l
     return out
 
 
+SKIP_FAR_MIN_SCORE = 0.5    # skip_far_deg trusts a candidate whose set score is at least this
+
+
+def _camera_directions(poses: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) object-to-camera poses -> (N, 3) unit vectors from the object's centre (3,) to
+    each camera's centre, in the object frame."""
+    R, t = poses[:, :3, :3], poses[:, :3, 3]
+    d = -np.einsum("nji,nj->ni", R, t) - centre           # camera centre -R^T t, less the object's
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+
+
 def gaps_to_references(object_poses: np.ndarray, poses: list, centre: np.ndarray) -> np.ndarray:
     """(C, 4, 4) query object poses, K reference poses, the object's centre (3,) in the set's
     frame -> (C, K) viewing gaps (deg) between the query camera each pose implies and each reference's."""
-    gaps = [[viewing_gap_deg(T, P, centre) for P in poses] for T in object_poses]
-    return np.array(gaps, dtype=np.float64).reshape(len(object_poses), len(poses))
-
-
-SKIP_FAR_MIN_SCORE = 0.5    # skip_far_deg trusts a candidate whose set score is at least this
+    queries = _camera_directions(np.asarray(object_poses, dtype=np.float64).reshape(-1, 4, 4), centre)
+    references = _camera_directions(np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4), centre)
+    return np.degrees(np.arccos(np.clip(queries @ references.T, -1.0, 1.0)))
 
 
 def viewing_gap_deg(T_obj_q: np.ndarray, P: np.ndarray, centre: np.ndarray) -> float:
     """The angle (deg) at the object's centre ``centre`` (3,) (object frame, metres) between the
     query camera of object pose T_obj_q and the camera of reference pose P (both (4, 4)
     object-to-camera): how far round the object one camera is from the other."""
-    directions = []
-    for T in (T_obj_q, P):
-        camera = -T[:3, :3].T @ T[:3, 3]            # the camera's centre in the object frame
-        d = camera - centre
-        directions.append(d / max(float(np.linalg.norm(d)), 1e-12))
-    return float(np.degrees(np.arccos(np.clip(directions[0] @ directions[1], -1.0, 1.0))))
+    return float(gaps_to_references(np.asarray(T_obj_q)[None], [P], centre)[0, 0])
 
 
 def _far_from_query(scored: list, pose: np.ndarray, centre: np.ndarray, skip_far_deg: float | None) -> bool:
