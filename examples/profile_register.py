@@ -76,16 +76,18 @@ def _row(spec: str, options: dict) -> tuple[str, dict]:
 @contextlib.contextmanager
 def reuse_off(active: bool):
     """Inside the block (when ``active``) the reuse that docs/speed.md describes is off: pool threads
-    started per call, refinement clouds and fit k-d trees built per call (the same poses, bit
-    for bit)."""
+    started per call, refinement clouds and fit k-d trees built per call, a reference set's query
+    prepared per reference (the same poses, bit for bit)."""
     if not active:
         yield
         return
+    import regtool.api as api
     import regtool.pipeline.run as run
     import regtool.refine.icp as icp
     import regtool.verify.fit as fit
 
-    flags = [(run, "KEEP_POOL_THREADS"), (icp, "CACHE_LEVEL_CLOUDS"), (fit, "CACHE_VOXEL_TREES")]
+    flags = [(run, "KEEP_POOL_THREADS"), (icp, "CACHE_LEVEL_CLOUDS"), (fit, "CACHE_VOXEL_TREES"),
+             (api, "SHARE_QUERY_VIEWS")]
     flags = [(m, f) for m, f in flags if hasattr(m, f)]
     saved = [getattr(m, f) for m, f in flags]
     for m, f in flags:

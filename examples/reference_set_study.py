@@ -8,6 +8,7 @@ captures of a rendered set.
     python examples/reference_set_study.py chain --sets 30 --seed 500
     python examples/reference_set_study.py stop --k 4 --pairs 200 --stop-above 0.9 --baseline reports/sets_ref-set-4
     python examples/reference_set_study.py timing --pairs 12 --seed 5
+    python examples/reference_set_study.py timing --pairs 16 --seed 13 --query-apart
     python examples/reference_set_study.py skip --k 2 --pairs 80 --seed 5 --skip-far-deg 120
     python examples/reference_set_study.py variant --k 2 --pairs 80 --seed 5 --set-options '{"pool_references": 1}'
     python examples/reference_set_study.py timing --pairs 12 --seed 5 --set-options '{"pool_references": 1}'
@@ -19,7 +20,8 @@ reference 0 keeps its ground-truth pose; references 1, 2, 3 are added in turn wi
 a ``regtool bench --data ref-set-K`` report, with the set's early stop, against that report.
 ``timing``: seconds per query with CACHED references on ref-set-2 pairs: the set of both, the
 nearest reference alone as a set of one and as a plain reference (each prepared once and warmed
-by one call on the query; then timed, the set twice, in one process, interleaved per pair).
+by one call on the query; then timed, the set twice, in one process, interleaved per pair;
+``--query-apart`` adds the set with its query prepared per reference, as before that was shared).
 ``variant``: ref-set-K pairs registered twice, interleaved, with the set as it is by default and
 with ``prepare_reference(..., **set_options)``: the paired AR difference, references run,
 seconds; ``skip`` is the variant ``{"skip_far_deg": ...}``.
@@ -168,16 +170,22 @@ def variant(K: int, n_pairs: int, seed: int, set_options: dict, method: str = "c
     return out
 
 
-def timing(n_pairs: int, seed: int, method: str = "cvsi", set_options: dict | None = None) -> dict:
+def timing(n_pairs: int, seed: int, method: str = "cvsi", set_options: dict | None = None,
+           query_apart: bool = False) -> dict:
     """Per ref-set-2 pair: seconds of one call with cached references for the set of two (built
     with ``prepare_reference(..., **set_options)``), the nearest reference as a set of one, and as
     a plain Reference -> medians and the median per-pair ratio of the set of two (the faster of
-    its two calls) to the plain reference."""
+    its two calls) to the plain reference. ``query_apart``: also the set of two with the query
+    prepared per reference (``regtool.api.SHARE_QUERY_VIEWS`` off; the same poses), twice."""
     from time import perf_counter
 
     import regtool
+    import regtool.api
     from regtool.data.reference_sets import reference_set_pairs
 
+    names = ["set of 2", "set of 1", "reference", "set of 2 again"]
+    if query_apart:
+        names += ["set of 2 query apart", "set of 2 query apart again"]
     rows = []
     for pair in reference_set_pairs(2, n_pairs, seed=seed):
         refs, k = pair.meta["references"], pair.meta["nearest_reference"]
@@ -188,15 +196,20 @@ def timing(n_pairs: int, seed: int, method: str = "cvsi", set_options: dict | No
         for reference in kinds.values():
             regtool.register(pair.query, reference, method=method, seed=0)        # fills the caches
         row = {}
-        for name in ("set of 2", "set of 1", "reference", "set of 2 again"):
+        for name in names:
+            kind = name.removesuffix(" again").removesuffix(" query apart")
+            regtool.api.SHARE_QUERY_VIEWS = "query apart" not in name
             t0 = perf_counter()
-            regtool.register(pair.query, kinds[name.removesuffix(" again")], method=method, seed=0)
+            regtool.register(pair.query, kinds[kind], method=method, seed=0)
             row[name] = perf_counter() - t0
+        regtool.api.SHARE_QUERY_VIEWS = True
         rows.append(row)
         print(pair.pair_id, {n: round(v, 3) for n, v in row.items()}, flush=True)
-    return {"pairs": len(rows), "median_s": {n: float(np.median([r[n] for r in rows])) for n in rows[0]},
-            "median_ratio_set_of_2_to_reference": float(np.median(
-                [min(r["set of 2"], r["set of 2 again"]) / r["reference"] for r in rows]))}
+    out = {"pairs": len(rows), "median_s": {n: float(np.median([r[n] for r in rows])) for n in rows[0]}}
+    for label in ("set of 2",) + (("set of 2 query apart",) if query_apart else ()):
+        out[f"median_ratio_{label.replace(' ', '_')}_to_reference"] = float(np.median(
+            [min(r[label], r[f"{label} again"]) / r["reference"] for r in rows]))
+    return out
 
 
 def main(argv=None) -> int:
@@ -235,6 +248,7 @@ def main(argv=None) -> int:
     m.add_argument("--seed", type=int, default=5)
     m.add_argument("--method", default="cvsi")
     m.add_argument("--set-options", type=json.loads, default=None, help="prepare_reference options of the set of 2")
+    m.add_argument("--query-apart", action="store_true", help="also the set of 2 with the query prepared per reference")
     args = parser.parse_args(argv)
     if args.command == "plot":
         print(plot(args.reports.split(","), args.out, args.method))
@@ -243,7 +257,7 @@ def main(argv=None) -> int:
     elif args.command == "variant":
         print(json.dumps(variant(args.k, args.pairs, args.seed, args.set_options, args.method), indent=1))
     elif args.command == "timing":
-        print(json.dumps(timing(args.pairs, args.seed, args.method, args.set_options), indent=1))
+        print(json.dumps(timing(args.pairs, args.seed, args.method, args.set_options, args.query_apart), indent=1))
     elif args.command == "stop":
         print(json.dumps(stop(args.k, args.pairs, args.seed, args.stop_above, args.baseline, args.method), indent=1))
     else:

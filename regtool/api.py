@@ -14,7 +14,12 @@ from regtool.observation import Observation
 from regtool.pipeline.reference_set import register_with_set
 from regtool.pipeline.run import finish_result, recipe_for, run_list, run_method
 from regtool.pipeline.selection import SelectionStage, Verification
-from regtool.preprocess import PreprocessOptions, prepare_view, view_from_point_cloud
+from regtool.preprocess import (
+    PreprocessOptions,
+    prepare_view,
+    same_view,
+    view_from_point_cloud,
+)
 from regtool.reference import Reference, ReferenceSet, prepare_reference
 from regtool.refine import REFINE_METHODS, RefineOptions
 from regtool.result import RegistrationResult
@@ -25,6 +30,11 @@ VERIFICATION_OPTIONS = ("verifier", "score_rel", "score")   # register options o
 def methods() -> list[str]:
     """Names of the registered backends."""
     return available_backends()
+
+
+# A reference set's query views that come out equal are one view (see register's stage_for).
+# False: one per reference (the same poses; for timing only).
+SHARE_QUERY_VIEWS = True
 
 
 def _is_point_cloud(x) -> bool:
@@ -136,10 +146,19 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
     if threshold is not None and not (isinstance(threshold, numbers.Real) and np.isfinite(threshold) and threshold > 0):
         raise InputError(f"threshold: expected a positive distance in metres, got {threshold!r}")
 
+    query_views = []    # the query's views prepared in this call, one per reference of a set
+
     def stage_for(reference):
-        """-> (the SelectionStage of the query against one reference, the preparation's seconds)."""
+        """-> (the SelectionStage of the query against one reference, the preparation's seconds).
+        A query view equal to one prepared for an earlier reference of the set is that view, so
+        what is derived from it (its crop, backbone features, verifier images) is computed once."""
         t0 = perf_counter()
         query_view, ref_view = _prepare(query, reference, needs_image, method_label, preprocess)
+        earlier = next((v for v in query_views if same_view(v, query_view)), None) if SHARE_QUERY_VIEWS else None
+        if earlier is None:
+            query_views.append(query_view)
+        else:
+            query_view = earlier
         t_pre = perf_counter() - t0
         return SelectionStage(query_view, ref_view, verification), t_pre
 

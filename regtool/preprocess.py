@@ -137,6 +137,21 @@ def view_cached(view, key, build):
     return view_cache(view).get(key, build)
 
 
+def same_view(a: PreparedView, b: PreparedView) -> bool:
+    """Whether two PreparedViews hold equal arrays and scalars (every field), so that whatever is
+    derived from one (``view_cached``) holds for the other."""
+    for field in fields(PreparedView):
+        x, y = getattr(a, field.name), getattr(b, field.name)
+        if x is y:
+            continue
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            if not (isinstance(x, np.ndarray) and isinstance(y, np.ndarray) and np.array_equal(x, y)):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
 def view_cache(view) -> KeyedCache:
     """The KeyedCache kept on a PreparedView (made on first use)."""
     cache = view.__dict__.get(_VIEW_CACHE_ATTR)

@@ -1,6 +1,7 @@
 """What the speed work of issue 38 reuses gives the values it gave when rebuilt each call: the
 refinement's level clouds and the fit k-d trees kept on each view, the pool threads kept for the
-process. Values only; timing is measured by examples/profile_register.py, never asserted here."""
+process, a reference set's query view shared by its references. Values only; timing is measured
+by examples/profile_register.py, never asserted here."""
 from __future__ import annotations
 
 import threading
@@ -10,7 +11,7 @@ import pytest
 
 from regtool.geometry.se3 import make_transform, random_rotation
 from regtool.pipeline import run
-from regtool.preprocess import view_cache, view_from_point_cloud
+from regtool.preprocess import same_view, view_cache, view_from_point_cloud
 from regtool.refine import icp, refine_poses
 from regtool.verify import fit
 from tests._classical_shapes import asymmetric_mesh, moved_pair
@@ -66,3 +67,39 @@ def test_the_kept_pool_threads_are_reused_and_each_call_waits_for_its_own_tasks(
             third.submit(lambda: (threading.Event().wait(0.05), done.append("b")))
             1 / 0
     assert done == ["a", "b"]
+
+
+def test_equal_prepared_views_are_the_same_view_and_a_changed_one_is_not():
+    qv, rv, _ = _views(5)
+    copy = view_from_point_cloud(qv.point_cloud(), "query")
+    assert same_view(qv, copy) and not same_view(qv, rv)
+    moved = view_from_point_cloud(qv.point_cloud().translate((0.0, 0.0, 1e-6)), "query")
+    assert not same_view(qv, moved)
+
+
+def test_a_set_prepares_the_query_once_where_its_views_agree_and_gives_the_same_poses(monkeypatch):
+    import regtool
+    import regtool.api
+    from regtool.data.pairs import load_pairs
+    from regtool.models.backbone import FrozenBackbone
+    from tests._real_data import real_data
+
+    pair = load_pairs(real_data("ycbv_pairs"))[4]
+    # one capture twice, the second in a turned object frame: the query's two views agree
+    turn = make_transform(random_rotation(np.random.default_rng(2), 30.0, 30.0), np.array([0.01, 0.0, 0.0]))
+    poses = [pair.T_ref_m2c, pair.T_ref_m2c @ turn]
+    crops = []
+    stage_maps = FrozenBackbone.stage_maps
+    monkeypatch.setattr(FrozenBackbone, "stage_maps", lambda self, x: (crops.append(x.shape), stage_maps(self, x))[1])
+
+    def run():
+        crops.clear()
+        refs = regtool.prepare_reference([pair.ref, pair.ref], poses=poses)
+        return regtool.register(pair.query, refs, seed=0), len(crops)
+
+    shared, shared_crops = run()
+    monkeypatch.setattr(regtool.api, "SHARE_QUERY_VIEWS", False)
+    apart, apart_crops = run()
+    assert (shared_crops, apart_crops) == (3, 4)        # each reference's crop, the query's once / twice
+    np.testing.assert_array_equal(shared.object_pose, apart.object_pose)
+    assert shared.confidence == apart.confidence
