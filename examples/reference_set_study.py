@@ -21,7 +21,8 @@ a ``regtool bench --data ref-set-K`` report, with the set's early stop, against 
 ``timing``: seconds per query with CACHED references on ref-set-2 pairs: the set of both, the
 nearest reference alone as a set of one and as a plain reference (each prepared once and warmed
 by one call on the query; then timed, the set twice, in one process, interleaved per pair;
-``--query-apart`` adds the set with its query prepared per reference, as before that was shared).
+``--query-apart`` adds the set with its query prepared once per reference, as it was before a
+set shared one query view).
 ``variant``: ref-set-K pairs registered twice, interleaved, with the set as it is by default and
 with ``prepare_reference(..., **set_options)``: the paired AR difference, references run,
 seconds; ``skip`` is the variant ``{"skip_far_deg": ...}``.
