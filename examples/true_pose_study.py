@@ -1,6 +1,7 @@
 """Would the selection pick the true pose if it were a candidate? Per pair, the selection score
-(``res.info["selection_scores"]``' "total", what the pick maximises) and calibrated probability of
-the ground-truth relative pose against those of the pose the method returns.
+(``SelectionStage.score``'s "total", what the pick maximises) and calibrated probability of the
+ground-truth relative pose against those of the pose the method returns, both scored by the
+verifier the call used (``--options``' verifier, score_rel, score and preprocess apply to both).
 
     python examples/true_pose_study.py --data data_samples/real/ycbv_pairs
 
@@ -18,11 +19,11 @@ import numpy as np
 
 def main(argv=None) -> int:
     import regtool
-    from regtool.api import _prepare
+    from regtool.api import VERIFICATION_OPTIONS, _prepare
     from regtool.data.pairs import load_pairs
     from regtool.eval.bench import pose_errors
     from regtool.geometry.se3 import invert_transform
-    from regtool.pipeline.selection import SelectionStage
+    from regtool.pipeline.selection import SelectionStage, Verification
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="a pair folder (regtool render, real pairs) or a protocol name")
@@ -30,11 +31,13 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="the method's seed")
     ap.add_argument("--options", type=json.loads, default={}, help="register options, JSON")
     args = ap.parse_args(argv)
+    verification = Verification(**{k: args.options[k] for k in VERIFICATION_OPTIONS if k in args.options})
     rows = []
     for pair in load_pairs(args.data, n_pairs=args.pairs)[:args.pairs]:
         res = regtool.register(pair.query, pair.ref, seed=args.seed, **args.options)
-        query_view, ref_view = _prepare(pair.query, pair.ref, True, "cvsi", None)
-        scores = SelectionStage(query_view, ref_view).score(np.stack([pair.T_ref_from_query, res.transformation]))
+        query_view, ref_view = _prepare(pair.query, pair.ref, True, "cvsi", args.options.get("preprocess"))
+        stage = SelectionStage(query_view, ref_view, verification)
+        scores = stage.score(np.stack([pair.T_ref_from_query, res.transformation]))
         right = bool(pose_errors(invert_transform(res.transformation) @ pair.T_ref_m2c, pair)["mssd"]
                      < 0.1 * pair.diameter)
         row = {"pair": pair.pair_id, "rotation_deg": round(float(pair.rotation_deg), 1), "returned_right": right,
