@@ -43,6 +43,9 @@ def _is_point_cloud(x) -> bool:
     return isinstance(x, o3d.geometry.PointCloud)
 
 
+MAX_SEED = 2**31 - 1     # Open3D's random seed is a C int
+
+
 def _prepare(query, ref, needs_image: bool, method: str, preprocess):
     """-> (query PreparedView, reference PreparedView). ``ref`` may be a regtool.Reference; an
     Observation or PointCloud is wrapped in a fresh one, so both run the same code."""
@@ -90,7 +93,7 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
     or one of ``regtool.refine.REFINE_METHODS``: "icp" (point-to-point, also named
     "point_to_point"), "point_to_plane", "colored_icp", "gicp", applied to the pick, kept where the
     verifier scores it at least as high (``refine_options={"verify": False}``: always kept). seed:
-    same inputs and seed give the same result (to floating-point precision for the methods that
+    an integer from 0 to 2**31 - 1; same inputs and seed give the same result (to floating-point precision for the methods that
     end in ICP), except for ``open3d_reference`` and ``open3d_reference_icp``, the plain Open3D
     yardstick, which are not deterministic.
     threshold: inlier distance (m) for fitness/inlier_rmse, default 0.02 x the reference extent.
@@ -115,8 +118,8 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
     t_start = perf_counter()
     if isinstance(ref, (list, tuple)):
         raise InputError("ref: several references go through regtool.prepare_reference(refs, poses=[...]) first")
-    if not isinstance(seed, numbers.Integral) or isinstance(seed, bool) or seed < 0:
-        raise InputError(f"seed: expected a non-negative integer, got {seed!r}")
+    if not isinstance(seed, numbers.Integral) or isinstance(seed, bool) or not 0 <= seed <= MAX_SEED:
+        raise InputError(f"seed: expected an integer from 0 to {MAX_SEED} (2**31 - 1), got {seed!r}")
     if refine is not None and refine not in REFINE_METHODS:
         raise InputError(f"refine: expected None or one of {list(REFINE_METHODS)}, got {refine!r}")
     if refine_options is not None and not isinstance(refine_options, dict):

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from regtool.errors import InputError
+from regtool.scales import MAX_OBJECT_SPAN_M
 
 MIN_MASK_PIXELS = 30
 MIN_MEDIAN_DEPTH_M = 0.02
@@ -136,6 +137,14 @@ class Observation:
                 f"depth_scale: with depth_scale={self.depth_scale} the object's median depth is {z:.6g} m, "
                 f"outside [{MIN_MEDIAN_DEPTH_M}, {MAX_MEDIAN_DEPTH_M}] m. depth_scale is METRES PER UNIT: "
                 "0.001 for millimetre PNGs, 1.0 for float metres")
+        ys, xs = np.nonzero(self.mask)
+        span_x = (xs.max() - xs.min() + 1) * z / self.K[0, 0]
+        span_y = (ys.max() - ys.min() + 1) * z / self.K[1, 1]
+        if max(span_x, span_y) > MAX_OBJECT_SPAN_M:
+            raise InputError(
+                f"K: with fx={self.K[0, 0]:.6g}, fy={self.K[1, 1]:.6g} px the mask spans {span_x:.3g} x "
+                f"{span_y:.3g} m at the object's median depth {z:.3g} m (at most {MAX_OBJECT_SPAN_M:g} m): "
+                "focal lengths are in pixels")
 
     @property
     def height(self) -> int:

@@ -6,12 +6,14 @@ reference's extent around the query's robust centre. Scales derive from the REFE
 """
 from __future__ import annotations
 
+import numbers
 import threading
 from dataclasses import dataclass, fields
 
 import numpy as np
 
 from regtool.errors import InputError
+from regtool.scales import MAX_OBJECT_SPAN_M
 
 MIN_POINTS = 30
 
@@ -47,6 +49,17 @@ class PreprocessOptions:
             check_metric_options(self, ("median_gate", "gate_radius"))
         except ValueError as exc:
             raise InputError(f"preprocess: {exc}") from exc
+        if isinstance(self.erosion_px, bool) or not isinstance(self.erosion_px, numbers.Integral) or self.erosion_px < 0:
+            raise InputError(f"preprocess: erosion_px: expected a non-negative integer (0: off), got {self.erosion_px!r}")
+        for name in ("edge_threshold_rel", "median_gate_rel", "gate_radius_rel"):
+            value = getattr(self, name)
+            off_allowed = name != "gate_radius_rel"
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not np.isfinite(value) \
+                    or value < 0 or (value == 0 and not off_allowed):
+                wanted = "a non-negative number (0: off)" if off_allowed else "a positive number"
+                raise InputError(f"preprocess: {name}: expected {wanted}, got {value!r}")
+        if not isinstance(self.gate_query_to_ref, (bool, np.bool_)):
+            raise InputError(f"preprocess: gate_query_to_ref: expected True or False, got {self.gate_query_to_ref!r}")
 
     @classmethod
     def from_any(cls, value) -> "PreprocessOptions":
@@ -299,8 +312,9 @@ def view_from_point_cloud(pcd, name: str) -> PreparedView:
     extent, centre = robust_extent(points)
     if extent <= 0:
         raise InputError(f"{name}: point cloud is degenerate (zero extent)")
-    if extent > 1000.0 or extent < 1e-4:
-        raise InputError(f"{name}: point cloud extent {extent:.3g} m; expected metres (an object 1e-4 to 1000 m wide)")
+    if extent > MAX_OBJECT_SPAN_M or extent < 1e-4:
+        raise InputError(f"{name}: point cloud extent {extent:.3g} m; expected metres "
+                         f"(an object 1e-4 to {MAX_OBJECT_SPAN_M:g} m wide)")
     colors = np.asarray(pcd.colors, dtype=np.float64) if pcd.has_colors() else None
     normals = np.asarray(pcd.normals, dtype=np.float64) if pcd.has_normals() else None
     return PreparedView(points=points, colors=colors, normals=normals, extent=extent, centre=centre)

@@ -22,6 +22,7 @@ import numbers
 import numpy as np
 
 LARGE_EXTENT_M = 1.0   # references wider than this get a note when they use relative scales
+MAX_OBJECT_SPAN_M = 1000.0   # wider than this, an input's object is not in metres (or K is not in pixels)
 
 
 def check_metric_options(options, names) -> None:

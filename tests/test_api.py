@@ -120,10 +120,63 @@ def test_point_cloud_inputs_are_accepted_for_geometry_methods():
     assert np.allclose(res.transformation[:3, 3], [0.01, 0, 0], atol=3e-3)
 
 
-def test_preprocess_options_are_validated():
+@pytest.mark.parametrize("preprocess", [{"erode": 2}, {"median_gate_rel": float("nan")}, {"erosion_px": -1},
+                                        {"erosion_px": 1.5}, {"gate_radius_rel": 0.0}, {"edge_threshold_rel": -0.1},
+                                        {"gate_query_to_ref": "yes"}])
+def test_preprocess_options_are_validated(preprocess):
     q, r = _pair(_T([0, 0, 0.6]), _T([0, 0, 0.6]))
     with pytest.raises(InputError, match="preprocess"):
-        regtool.register(q, r, method="_test_oracle_centroid", preprocess={"erode": 2})
+        regtool.register(q, r, method="_test_oracle_centroid", preprocess=preprocess)
+
+
+@pytest.mark.parametrize("refine_options, field", [({"levels": "x"}, "levels"), ({"levels": [(0.04, np.inf)]}, "levels"),
+                                                   ({"levels_m": [("a", 0.01)]}, "levels_m"),
+                                                   ({"max_iterations": float("nan")}, "max_iterations"),
+                                                   ({"max_iterations": 2.5}, "max_iterations"),
+                                                   ({"relative_rmse": -1.0}, "relative_rmse")])
+def test_refine_options_are_validated(refine_options, field):
+    q, r = _pair(_T([0, 0, 0.6]), _T([0, 0, 0.6]))
+    with pytest.raises(InputError, match=field):
+        regtool.register(q, r, method="_test_oracle_centroid", refine="point_to_plane", refine_options=refine_options)
+
+
+@pytest.mark.parametrize("seed", [2**31, 2**70, -1, 1.0, True])
+def test_a_seed_outside_open3ds_range_is_an_input_error(seed):
+    q, r = _pair(_T([0, 0, 0.6]), _T([0, 0, 0.6]))
+    with pytest.raises(InputError, match="seed"):
+        regtool.register(q, r, method="_test_oracle_centroid", seed=seed)
+
+
+def test_the_largest_seed_runs():
+    q, r = _pair(_T([0, 0, 0.6]), _T([0, 0, 0.6]))
+    res = regtool.register(q, r, method="_test_oracle_centroid", seed=2**31 - 1)
+    assert np.all(np.isfinite(res.transformation))
+
+
+@pytest.mark.parametrize("content, message", [("not json", "cannot read"), ("[1, 2]", "list"),
+                                              ('{"confidence": {"kind": "linear"}}', "verifier")])
+def test_a_file_that_is_not_a_verifier_is_an_input_error(tmp_path, content, message):
+    q, r = _pair(_T([0, 0, 0.6]), _T([0, 0, 0.6]))
+    path = tmp_path / "v.json"
+    path.write_text(content)
+    with pytest.raises(InputError, match=message):
+        regtool.register(q, r, method="_test_oracle_centroid", verifier=str(path))
+
+
+def test_far_depth_outliers_are_an_input_error_where_no_gate_removes_them():
+    """Points 1e4 km off the object (a depth map's garbage inside the mask): the plain Open3D
+    yardstick has no preprocessing gates, and Open3D's voxel grid cannot index such a span; regtool's
+    own methods gate them away and return a finite pose."""
+    T = _T([0, 0, 0.6])
+    depth, mask, K = make_box_depth(T)
+    ys, xs = np.nonzero(mask)
+    far = depth.copy()
+    far[ys[:3], xs[:3]] = 1e7
+    q = regtool.Observation(depth=far, K=K, mask=mask, depth_scale=1.0)
+    r = regtool.Observation(depth=depth, K=K, mask=mask, depth_scale=1.0)
+    with pytest.raises(InputError, match="outliers"):
+        regtool.register(q, r, method="open3d_reference")
+    assert np.all(np.isfinite(regtool.register(q, r, method="icp").transformation))
 
 
 def test_query_gate_drops_far_background_but_keeps_the_object():

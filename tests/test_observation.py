@@ -66,6 +66,7 @@ def test_nan_and_inf_depth_count_as_missing():
     (dict(K=np.array([[-300.0, 0, 160], [0, 300, 120], [0, 0, 1]])), "K"),
     (dict(K=np.array([[np.nan, 0, 160], [0, 300, 120], [0, 0, 1]])), "K"),
     (dict(K=np.eye(2)), "K"),
+    (dict(K=np.array([[1e-6, 0, 160], [0, 1e-6, 120], [0, 0, 1]])), "K"),   # the object km wide: not pixels
     (dict(depth_scale=0.001), "depth_scale"),       # float metres read as millimetres
     (dict(depth_scale=1000.0), "depth_scale"),      # Open3D's inverse convention
     (dict(depth_scale=-1.0), "depth_scale"),

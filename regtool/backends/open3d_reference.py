@@ -29,6 +29,7 @@ import numpy as np
 
 from regtool._o3d import o3d
 from regtool.backends.registry import Backend, BackendFailure, BackendOutput, register_backend
+from regtool.geometry.sampling import check_voxel_grid
 from regtool.scales import check_metric_options
 
 # regtool's preprocessing switched off: the plain back-projection of the masked valid depth
@@ -44,6 +45,7 @@ def bbox_diagonal(pcd) -> float:
 
 def plain_features(pcd, voxel: float, normal_mult: float = 2.0, feature_mult: float = 5.0):
     """PointCloud -> (voxel-downsampled cloud with normals, FPFH feature), the tutorial way."""
+    check_voxel_grid(pcd, voxel)
     down = pcd.voxel_down_sample(voxel)
     down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_mult * voxel, max_nn=30))
     feature = o3d.pipelines.registration.compute_fpfh_feature(

@@ -51,6 +51,20 @@ def farthest_point_indices(points, n_samples: int, seed: int = 0) -> np.ndarray:
     return np.asarray(idx, dtype=np.int64)
 
 
+# Open3D's voxel grid indexes each axis with a C int: a cloud wider than this many cells is refused.
+MAX_VOXEL_CELLS_PER_AXIS = 2**31 - 1
+
+
+def check_voxel_grid(pcd, voxel: float) -> None:
+    """InputError where Open3D cannot voxelise ``pcd`` (metres) at ``voxel`` metres: its widest
+    axis spans more cells than the grid indexes (points far from the object: depth outliers)."""
+    span = float(np.max(pcd.get_max_bound() - pcd.get_min_bound()))
+    if span / float(voxel) >= MAX_VOXEL_CELLS_PER_AXIS:
+        raise InputError(f"points: the cloud spans {span:.3g} m, more than Open3D's voxel grid holds at "
+                         f"{voxel:.3g} m per cell; the depth has points far from the object (outliers): "
+                         "keep the preprocessing gates on or clear such depth")
+
+
 def voxel_downsample(pcd, voxel: float):
     """Open3D PointCloud (metres) -> its voxel-grid average with cell size ``voxel`` metres
     (colours and normals averaged too; normals renormalised). Open3D's ``voxel_down_sample``."""
@@ -58,6 +72,7 @@ def voxel_downsample(pcd, voxel: float):
         raise InputError(f"voxel: expected a positive size in metres, got {voxel}")
     if len(pcd.points) == 0:
         raise InputError("points: empty cloud, nothing to downsample")
+    check_voxel_grid(pcd, voxel)
     down = pcd.voxel_down_sample(float(voxel))
     if down.has_normals():
         down.normalize_normals()

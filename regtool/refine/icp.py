@@ -22,6 +22,7 @@ normals, at about a third of the earlier time.
 from __future__ import annotations
 
 import functools
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,14 +83,13 @@ class RefineOptions:
     def __post_init__(self):
         if self.kernel not in KERNELS:
             raise InputError(f"kernel: expected one of {list(KERNELS)}, got {self.kernel!r}")
-        levels = tuple(tuple(float(x) for x in level) for level in self.levels)
-        if not levels or any(len(lv) != 2 or not (lv[0] > 0 and lv[1] > 0) for lv in levels):
+        levels = _level_pairs(self.levels)
+        if levels is None:
             raise InputError(f"levels: expected (voxel_rel, max_distance_rel) pairs of positive numbers, got {self.levels!r}")
         self.levels = levels
         if self.levels_m is not None:
-            levels_m = tuple(tuple(float(x) for x in level) for level in self.levels_m)
-            if not levels_m or any(len(lv) != 2 or not (np.isfinite(lv).all() and lv[0] > 0 and lv[1] > 0)
-                                   for lv in levels_m):
+            levels_m = _level_pairs(self.levels_m)
+            if levels_m is None:
                 raise InputError(f"levels_m: expected (voxel, max_distance) pairs of positive lengths in metres, "
                                  f"got {self.levels_m!r}")
             self.levels_m = levels_m
@@ -97,8 +97,27 @@ class RefineOptions:
             check_metric_options(self, ("normal_radius",))
         except ValueError as exc:
             raise InputError(str(exc)) from exc
-        if int(self.max_iterations) < 1:
-            raise InputError(f"max_iterations: expected a positive integer, got {self.max_iterations}")
+        if isinstance(self.max_iterations, bool) or not isinstance(self.max_iterations, numbers.Integral) \
+                or self.max_iterations < 1:
+            raise InputError(f"max_iterations: expected a positive integer, got {self.max_iterations!r}")
+        for name in ("normal_radius_rel", "relative_fitness", "relative_rmse"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not np.isfinite(value) or value < 0 \
+                    or (value == 0 and name == "normal_radius_rel"):
+                raise InputError(f"{name}: expected a {'positive' if name == 'normal_radius_rel' else 'non-negative'} "
+                                 f"finite number, got {value!r}")
+
+
+def _level_pairs(levels) -> tuple | None:
+    """ICP levels as a tuple of (voxel, max_distance) float pairs, each positive and finite, or
+    None where ``levels`` is not a non-empty sequence of such pairs."""
+    try:
+        pairs = tuple(tuple(float(x) for x in level) for level in levels)
+    except (TypeError, ValueError):
+        return None
+    if not pairs or any(len(lv) != 2 or not (np.isfinite(lv).all() and lv[0] > 0 and lv[1] > 0) for lv in pairs):
+        return None
+    return pairs
 
 
 def _kernel(name: str, scale: float):

@@ -77,8 +77,12 @@ def voxelised_with_tree(view, voxel: float):
     frame; their scipy cKDTree), kept on the view; read-only."""
     from scipy.spatial import cKDTree
 
+    from regtool.geometry.sampling import check_voxel_grid
+
     def build():
-        points = np.asarray(view.point_cloud().voxel_down_sample(voxel).points)
+        pcd = view.point_cloud()
+        check_voxel_grid(pcd, voxel)
+        points = np.asarray(pcd.voxel_down_sample(voxel).points)
         return points, cKDTree(points)
 
     if not CACHE_VOXEL_TREES:

@@ -248,7 +248,18 @@ def _load(path: str) -> Verifier:
     p = Path(path)
     if not p.is_file():
         raise InputError(f"verifier: {p} does not exist (fit one with examples/calibrate_auto.py)")
-    return verifier_from_dict(json.loads(p.read_text()))
+    try:
+        data = json.loads(p.read_text())
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise InputError(f"verifier: cannot read {p} as a verifier JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise InputError(f"verifier: {p} holds a JSON {type(data).__name__}, not a verifier's object")
+    try:
+        return verifier_from_dict(data)
+    except InputError:
+        raise
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise InputError(f"verifier: {p} is not a verifier JSON: {type(exc).__name__} {exc}") from exc
 
 
 def verifier_from_dict(data: dict) -> Verifier:
