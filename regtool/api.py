@@ -75,6 +75,51 @@ def _preprocess_defaults(classes) -> dict | None:
     return defaults[0] if all(d == defaults[0] for d in defaults) else None
 
 
+def _setup_call(method, refine, threshold, preprocess, refine_options, options: dict):
+    """register's method, refinement, threshold and backend options checked (InputError) and its
+    backends built, before any view is read: options loses the verification options ->
+    (method names, {name: backend} with the pool members, their classes, the Verification,
+    the preprocessing options (a method's own defaults where none are given), seconds loading)."""
+    if refine is not None and refine not in REFINE_METHODS:
+        raise InputError(f"refine: expected None or one of {list(REFINE_METHODS)}, got {refine!r}")
+    if refine_options is not None and not isinstance(refine_options, dict):
+        raise InputError(f"refine_options: expected a dict of RefineOptions fields, got {type(refine_options).__name__}")
+    if refine_options and refine is None:
+        raise InputError("refine_options: given without refine=; name the refinement too")
+    if refine_options:
+        try:
+            RefineOptions(**{k: v for k, v in refine_options.items() if k != "verify"})
+        except TypeError as exc:
+            raise InputError(f"refine_options: {exc}") from exc
+    names = _method_names(method)
+    verification_options = {k: options.pop(k) for k in VERIFICATION_OPTIONS if k in options}
+    per_method_options = _split_options(names, options)
+    t0 = perf_counter()
+    backends = {name: get_backend(name, per_method_options[name]) for name in names}
+    for name in names:
+        for member in recipe_for(backends[name]).pool:     # pool members load once, with their defaults
+            backends.setdefault(member, get_backend(member, {}))
+    verification = _verification(verification_options, [backends[n] for n in names])
+    t_load = perf_counter() - t0
+    classes = [get_backend_class(name) for name in names]
+    if preprocess is None:
+        preprocess = _preprocess_defaults(classes)
+    if threshold is not None and not (isinstance(threshold, numbers.Real) and np.isfinite(threshold) and threshold > 0):
+        raise InputError(f"threshold: expected a positive distance in metres, got {threshold!r}")
+    return names, backends, classes, verification, preprocess, t_load
+
+
+def check_register_options(method="cvsi", refine: str | None = None, threshold: float | None = None,
+                           preprocess=None, refine_options: dict | None = None, **options) -> None:
+    """InputError where ``register(query, ref, method, refine, ..., **options)`` would raise one
+    for its options whatever the views: what register checks before it reads a view, the
+    preprocessing options and the verifier's file. For callers that run many registrations (the
+    benchmark), so that a misspelt option fails at once rather than on every pair."""
+    *_, verification, preprocess, _ = _setup_call(method, refine, threshold, preprocess, refine_options, dict(options))
+    PreprocessOptions.from_any(preprocess)
+    verification.load()
+
+
 def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0,
              threshold: float | None = None, preprocess=None, refine_options: dict | None = None,
              **options) -> RegistrationResult:
@@ -120,34 +165,10 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
         raise InputError("ref: several references go through regtool.prepare_reference(refs, poses=[...]) first")
     if not isinstance(seed, numbers.Integral) or isinstance(seed, bool) or not 0 <= seed <= MAX_SEED:
         raise InputError(f"seed: expected an integer from 0 to {MAX_SEED} (2**31 - 1), got {seed!r}")
-    if refine is not None and refine not in REFINE_METHODS:
-        raise InputError(f"refine: expected None or one of {list(REFINE_METHODS)}, got {refine!r}")
-    if refine_options is not None and not isinstance(refine_options, dict):
-        raise InputError(f"refine_options: expected a dict of RefineOptions fields, got {type(refine_options).__name__}")
-    if refine_options and refine is None:
-        raise InputError("refine_options: given without refine=; name the refinement too")
-    if refine_options:
-        try:
-            RefineOptions(**{k: v for k, v in refine_options.items() if k != "verify"})
-        except TypeError as exc:
-            raise InputError(f"refine_options: {exc}") from exc
-    names = _method_names(method)
-    verification_options = {k: options.pop(k) for k in VERIFICATION_OPTIONS if k in options}
-    per_method_options = _split_options(names, options)
-    t0 = perf_counter()   # imports, model loading and warm-up (first call only): timings["load"], not "total"
-    backends = {name: get_backend(name, per_method_options[name]) for name in names}
-    for name in names:
-        for member in recipe_for(backends[name]).pool:     # pool members load once, with their defaults
-            backends.setdefault(member, get_backend(member, {}))
-    verification = _verification(verification_options, [backends[n] for n in names])
-    t_load = perf_counter() - t0
-    classes = [get_backend_class(name) for name in names]
-    if preprocess is None:
-        preprocess = _preprocess_defaults(classes)
+    names, backends, classes, verification, preprocess, t_load = _setup_call(
+        method, refine, threshold, preprocess, refine_options, options)   # t_load: imports, model loading, warm-up
     needs_image = any(cls.needs_image for cls in classes)
     method_label = names[0] if len(names) == 1 else str(names)
-    if threshold is not None and not (isinstance(threshold, numbers.Real) and np.isfinite(threshold) and threshold > 0):
-        raise InputError(f"threshold: expected a positive distance in metres, got {threshold!r}")
 
     query_views = []    # the query's views prepared in this call, one per reference of a set
 

@@ -31,6 +31,9 @@ def test_data_is_required_unless_merging(tmp_path):
     ("{oops", "--options: not valid JSON"),
     ('{"test_centroid": 3}', '--options: expected {"method"'),
     ('{"ppf": {"voxel_rel": 0.04}}', "which --methods does not run"),
+    ('{"test_centroid": {"no_such_option": 1}}', "unknown option"),      # before any pair runs
+    ('{"test_centroid": {"preprocess": {"erosion_px": -1}}}', "erosion_px"),
+    ('{"test_centroid": {"verifier": "no_such_verifier.json"}}', "verifier"),
 ])
 def test_bad_options_are_an_input_error(tmp_path, text, message):
     args = parse(["--data", "x", "--methods", "test_centroid", "--options", text, "--out", str(tmp_path)])

@@ -47,6 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _spec_from_args(args):
     import regtool
+    from regtool.api import check_register_options
     from regtool.cli_register import parse_method_options
     from regtool.eval.bench import BenchSpec
     from regtool.refine import REFINE_METHODS
@@ -64,6 +65,8 @@ def _spec_from_args(args):
     # the methods given options only, so that a run's settings (checked on resuming) stay as given
     options = {name: opts for name, opts in parse_method_options(args.options, methods, methods_flag="--methods").items()
                if opts}
+    for name in methods:     # a misspelt option fails here, not on every pair
+        check_register_options(name, refine=args.refine, **options.get(name, {}))
     return BenchSpec(methods=methods, data=str(args.data), n_pairs=args.pairs, refine=args.refine,
                      seed=args.seed, gallery_size=args.gallery, options=options)
 
