@@ -150,6 +150,8 @@ def test_prepare_reference_checks_the_set():
     assert isinstance(regtool.prepare_reference([r1, r2], poses=[P1, P2]), ReferenceSet)
     assert isinstance(regtool.prepare_reference([r1]), regtool.Reference)       # one, no poses: today's
     assert len(regtool.prepare_reference(r1, poses=[P1])) == 1
+    stacked = regtool.prepare_reference([r1, r2], poses=np.stack([P1, P2]))      # a (K, 4, 4) array too
+    np.testing.assert_array_equal(np.stack(stacked.poses), np.stack([P1, P2]))
     bad = P2.copy()
     bad[0, 0] = np.nan
     for kwargs, match in (({"ref": [r1, r2]}, "poses"), ({"ref": [r1, r2], "poses": [P1]}, "one pose per reference"),
