@@ -221,15 +221,19 @@ def test_render_cli_default_workers_fork_only_for_enough_pairs(monkeypatch):
     assert cli._worker_count(1, 100) == 1 and cli._worker_count(3, 2) == 2
 
 
-def test_render_cli_rejects_negative_workers(tmp_path):
+@pytest.mark.parametrize("flags, named", [(["--workers", "-1"], "--workers"), (["--objects", "0"], "--objects"),
+                                          (["--pairs", "-2"], "--pairs"), (["--seed", "-5"], "--seed"),
+                                          (["--width", "8"], "--width"), (["--height", "100"], "--height")])
+def test_render_cli_rejects_counts_seeds_and_sizes_it_cannot_use(tmp_path, flags, named):
     import argparse
 
     from regtool.data import cli
 
     parser = argparse.ArgumentParser()
     cli.add_arguments(parser)
-    with pytest.raises(regtool.InputError, match="--workers"):
-        cli.run(parser.parse_args(["--out", str(tmp_path), "--workers", "-1"]))
+    with pytest.raises(regtool.InputError, match=named):
+        cli.run(parser.parse_args(["--out", str(tmp_path)] + flags))
+    assert not (tmp_path / "pairs.json").exists()
 
 
 def test_render_cli_output_does_not_depend_on_the_worker_count(tmp_path):

@@ -256,6 +256,21 @@ def _collect(pending, owners, procs, queues, stall_s: float = 900.0):
             p.join(timeout=10)
 
 
+MIN_IMAGE_SIDE = 128   # pixels: the smallest --width / --height checked to render every protocol (64 fails)
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    """InputError naming the flag for a count, seed or image size render cannot use."""
+    from regtool.errors import InputError
+
+    if args.workers is not None and args.workers < 0:
+        raise InputError(f"--workers: expected 0 (one per core), 1 (this process) or more, got {args.workers}")
+    for flag, value, low in (("--pairs", args.pairs, 0), ("--objects", args.objects, 1), ("--seed", args.seed, 0),
+                             ("--width", args.width, MIN_IMAGE_SIDE), ("--height", args.height, MIN_IMAGE_SIDE)):
+        if value < low:
+            raise InputError(f"{flag}: expected at least {low}, got {value}")
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -265,10 +280,7 @@ def run(args: argparse.Namespace) -> int:
     from regtool.data.scene import SceneConfig
     from regtool.data.sensor import SensorConfig
 
-    if args.workers is not None and args.workers < 0:
-        from regtool.errors import InputError
-
-        raise InputError(f"--workers: expected 0 (one per core), 1 (this process) or more, got {args.workers}")
+    _check_args(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     pairs_path = out / "pairs.json"
