@@ -223,7 +223,7 @@ def test_render_cli_default_workers_fork_only_for_enough_pairs(monkeypatch):
 
 @pytest.mark.parametrize("flags, named", [(["--workers", "-1"], "--workers"), (["--objects", "0"], "--objects"),
                                           (["--pairs", "-2"], "--pairs"), (["--seed", "-5"], "--seed"),
-                                          (["--width", "8"], "--width"), (["--height", "100"], "--height")])
+                                          (["--width", "8"], "--width"), (["--height", "90"], "--height")])
 def test_render_cli_rejects_counts_seeds_and_sizes_it_cannot_use(tmp_path, flags, named):
     import argparse
 

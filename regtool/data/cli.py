@@ -256,7 +256,7 @@ def _collect(pending, owners, procs, queues, stall_s: float = 900.0):
             p.join(timeout=10)
 
 
-MIN_IMAGE_SIDE = 128   # pixels: the smallest --width / --height checked to render every protocol (64 fails)
+MIN_IMAGE_SIDE = 96    # pixels: the smallest --width / --height checked to render every protocol (64 fails)
 
 
 def _check_args(args: argparse.Namespace) -> None:
