@@ -138,9 +138,9 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
     or one of ``regtool.refine.REFINE_METHODS``: "icp" (point-to-point, also named
     "point_to_point"), "point_to_plane", "colored_icp", "gicp", applied to the pick, kept where the
     verifier scores it at least as high (``refine_options={"verify": False}``: always kept). seed:
-    an integer from 0 to 2**31 - 1; same inputs and seed give the same result (to floating-point precision for the methods that
-    end in ICP), except for ``open3d_reference`` and ``open3d_reference_icp``, the plain Open3D
-    yardstick, which are not deterministic.
+    an integer from 0 to 2**31 - 1; same inputs and seed give the same result (to floating-point
+    precision for the methods that end in ICP), except for ``open3d_reference`` and
+    ``open3d_reference_icp``, the plain Open3D yardstick, which are not deterministic.
     threshold: inlier distance (m) for fitness/inlier_rmse, default 0.02 x the reference extent.
     preprocess: dict of PreprocessOptions. refine_options: dict of ``regtool.refine.RefineOptions``
     for ``refine`` (e.g. metric ICP levels ``{"levels_m": [(0.05, 0.1), (0.025, 0.025)]}`` for scenes).

@@ -168,9 +168,9 @@ def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far
 
     Several references of one object: ``prepare_reference([r1, r2, ...], poses=[T1, T2, ...])``
     -> a ``ReferenceSet``; T_k (4, 4) metres is reference k's object-to-camera pose in one common
-    object frame, a list or a (K, 4, 4) array (for an object without a model, e.g. the first reference's
-    camera frame: T_1 = identity). One reference with ``poses=[T]`` gives a set of one, whose results carry the
-    query's object pose too. ``stop_above`` (a set only): skip the references not yet run once a
+    object frame (for an object without a model, e.g. the first reference's camera frame:
+    T_1 = identity); ``poses`` a list or a (K, 4, 4) array. One reference with ``poses=[T]``
+    gives a set of one, whose results carry the query's object pose too. ``stop_above`` (a set only): skip the references not yet run once a
     candidate's set score reaches it; ``skip_far_deg`` (a set only): skip those the best candidate
     puts this far round the object from the query; ``pool_references`` (a set only): the pool runs
     on that many references, and only when the references' learned candidates leave the set unsure;
@@ -181,6 +181,8 @@ def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far
                           ("set_verifier", None if set_verifier == "default" else set_verifier)):
         if value is not None and poses is None:
             raise InputError(f"{option}: an option of a reference set (give poses=[...])")
+    if isinstance(poses, np.ndarray) and poses.ndim == 3:     # np.stack of the poses, (K, 4, 4)
+        poses = list(poses)
     if isinstance(ref, ReferenceSet):
         if poses is not None:
             raise InputError("poses: the ReferenceSet already has its poses")
@@ -193,14 +195,10 @@ def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far
                 return prepare_reference(ref[0])
             raise InputError("poses: several references need one object-to-camera pose each, in one common "
                              "object frame (poses=[T_obj_to_cam_1, ...])")
-        if isinstance(poses, np.ndarray) and poses.ndim == 3:     # np.stack of the poses, (K, 4, 4)
-            poses = list(poses)
         if not isinstance(poses, (list, tuple)):
             raise InputError(f"poses: expected a list of (4, 4) poses or a (K, 4, 4) array, got {type(poses).__name__}")
         return ReferenceSet(list(ref), list(poses), stop_above, skip_far_deg, pool_references, set_verifier)
     if poses is not None:
-        if isinstance(poses, np.ndarray) and poses.ndim == 3:
-            poses = list(poses)
         if not isinstance(poses, (list, tuple)) or len(poses) != 1:
             raise InputError("poses: one reference takes a list of one pose, poses=[T_obj_to_cam]")
         return ReferenceSet([ref], list(poses), stop_above, skip_far_deg, pool_references, set_verifier)
