@@ -67,7 +67,7 @@ import torch
 
 from regtool.backends.cvsi import CVSIRegistrar
 from regtool.eval.bench import pose_errors
-from regtool.eval.recalls import ar_mspd, ar_mssd
+from regtool.eval.recalls import ar_mssd_mspd
 from regtool.geometry.se3 import invert_transform
 from regtool.models.crops import cached_crop, sampled_token_mask
 from regtool.models.matcher import transform
@@ -277,7 +277,7 @@ def pose_measures(T_est: np.ndarray, pair) -> dict:
     T_query = invert_transform(T_est) @ pair.T_ref_m2c
     err = pose_errors(T_query, pair)
     width = pair.query.rgb.shape[1]
-    ar = 0.5 * (ar_mssd([err["mssd"]], [pair.diameter]) + ar_mspd([err["mspd"]], [width]))
+    ar = ar_mssd_mspd([err["mssd"]], [err["mspd"]], [pair.diameter], [width])
     return {"re_deg": err["re_deg"], "mssd_d": err["mssd"] / pair.diameter, "ar": ar,
             "right": bool(err["mssd"] < 0.1 * pair.diameter)}
 

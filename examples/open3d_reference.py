@@ -76,8 +76,7 @@ def main(argv=None) -> int:
     print("| method | AR (MSSD+MSPD)/2 | success MSSD<0.1d | median s/pair |")
     print("|---|---|---|---|")
     for name, r in rows.items():
-        ar = 0.5 * (recalls.ar_mssd(np.array(r["mssd"]), np.array(diam))
-                    + recalls.ar_mspd(np.array(r["mspd"]), np.array(width)))
+        ar = recalls.ar_mssd_mspd(np.array(r["mssd"]), np.array(r["mspd"]), np.array(diam), np.array(width))
         print(f"| {name} | {ar:.3f} | {np.mean(ok[name]):.3f} | {np.median(r['seconds']):.3f} |")
     return 0
 

@@ -51,11 +51,11 @@ BEFORE = "cvsi reuse-off"
 
 
 def _ar(errors: list[dict], pairs) -> float:
-    from regtool.eval.recalls import ar_mspd, ar_mssd
+    from regtool.eval.recalls import ar_mssd_mspd
 
     mssd = [e["mssd"] if e["mssd"] is not None else np.inf for e in errors]
     mspd = [e["mspd"] if e["mspd"] is not None else np.inf for e in errors]
-    return 0.5 * (ar_mssd(mssd, [p.diameter for p in pairs]) + ar_mspd(mspd, [p.query.width for p in pairs]))
+    return ar_mssd_mspd(mssd, mspd, [p.diameter for p in pairs], [p.query.width for p in pairs])
 
 
 def _row(spec: str, options: dict) -> tuple[str, dict]:

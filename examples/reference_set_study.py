@@ -98,7 +98,7 @@ def _pair_ar(res, pair) -> tuple[float, bool]:
     from regtool.eval.bench import pose_errors
 
     e = pose_errors(res.object_pose, pair)
-    ar = 0.5 * (recalls.ar_mssd([e["mssd"]], [pair.diameter]) + recalls.ar_mspd([e["mspd"]], [pair.query.width]))
+    ar = recalls.ar_mssd_mspd([e["mssd"]], [e["mspd"]], [pair.diameter], [pair.query.width])
     return float(ar), bool(e["mssd"] < 0.1 * pair.diameter)
 
 
@@ -130,7 +130,7 @@ def stop(K: int, n_pairs: int, seed: int, stop_above: float, baseline: str | Non
         for r in rows:
             b = base[r["pair_id"]]
             e = b["errors"]
-            b_ar = 0.5 * (recalls.ar_mssd([e["mssd"]], [b["diameter"]]) + recalls.ar_mspd([e["mspd"]], [b["image_width"]]))
+            b_ar = recalls.ar_mssd_mspd([e["mssd"]], [e["mspd"]], [b["diameter"]], [b["image_width"]])
             diff.append(r["ar"] - b_ar)
         diff = 100 * np.array(diff)
         rng = np.random.default_rng(0)

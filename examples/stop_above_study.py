@@ -31,13 +31,13 @@ def main(argv=None) -> int:
     import regtool
     from regtool.data.pairs import generate_pairs
     from regtool.eval.bench import pose_errors
-    from regtool.eval.recalls import ar_mspd, ar_mssd
+    from regtool.eval.recalls import ar_mssd_mspd
     from regtool.geometry import invert_transform
 
     def ar(errs, pairs):
         mssd = [e["mssd"] if e["mssd"] is not None else np.inf for e in errs]
         mspd = [e["mspd"] if e["mspd"] is not None else np.inf for e in errs]
-        return 0.5 * (ar_mssd(mssd, [p.diameter for p in pairs]) + ar_mspd(mspd, [p.query.width for p in pairs]))
+        return ar_mssd_mspd(mssd, mspd, [p.diameter for p in pairs], [p.query.width for p in pairs])
 
     out = {}
     for protocol in args.protocols.split(","):

@@ -23,6 +23,12 @@ def test_ar_mspd_scales_errors_to_a_640_pixel_wide_image():
     assert ar == pytest.approx(25 / 30)
 
 
+def test_ar_mssd_mspd_is_the_mean_of_the_two_recalls():
+    # MSSD / d 0.04 and 0.12: 10 + 8 of 20 thresholds; MSPD 3 and 30 px at 640: 10 + 4 of 20.
+    ar = R.ar_mssd_mspd([0.004, 0.012], [3.0, 30.0], [0.1, 0.1], [640, 640])
+    assert ar == pytest.approx(0.5 * (18 / 20 + 14 / 20))
+
+
 def test_ar_vsd_averages_over_taus_and_thresholds():
     # Estimate 1: 0.12 -> 8, 0.32 -> 4 thresholds passed; estimate 2: 0.6 -> 0, 0.04 -> 10.
     ar = R.ar_vsd([[0.12, 0.32], [0.6, 0.04]])

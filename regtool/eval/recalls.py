@@ -57,6 +57,12 @@ def ar_mspd(mspd_errors_px, image_widths_px, thresholds=MSPD_THRESHOLDS_PX) -> f
     return float(recall(errors * MSPD_REFERENCE_WIDTH_PX / widths, thresholds).mean())
 
 
+def ar_mssd_mspd(mssd_errors_m, mspd_errors_px, diameters_m, image_widths_px) -> float:
+    """(AR_MSSD + AR_MSPD) / 2 of N poses ((N,) errors, diameters and image widths): the AR of
+    pairs without a mesh to render for VSD, as the benchmarks' paired comparisons score it."""
+    return 0.5 * (ar_mssd(mssd_errors_m, diameters_m) + ar_mspd(mspd_errors_px, image_widths_px))
+
+
 def ar_vsd(vsd_errors, thresholds=BOP_CORRECT_THRESHOLDS) -> float:
     """AR_VSD: mean recall over every (tau, threshold) of (N, n_tau) VSD errors below 0.05..0.5."""
     errors = _errors(vsd_errors)
