@@ -137,9 +137,8 @@ class Observation:
                 f"depth_scale: with depth_scale={self.depth_scale} the object's median depth is {z:.6g} m, "
                 f"outside [{MIN_MEDIAN_DEPTH_M}, {MAX_MEDIAN_DEPTH_M}] m. depth_scale is METRES PER UNIT: "
                 "0.001 for millimetre PNGs, 1.0 for float metres")
-        ys, xs = np.nonzero(self.mask)
-        span_x = (xs.max() - xs.min() + 1) * z / self.K[0, 0]
-        span_y = (ys.max() - ys.min() + 1) * z / self.K[1, 1]
+        x0, y0, x1, y1 = self.bbox()
+        span_x, span_y = (x1 - x0) * z / self.K[0, 0], (y1 - y0) * z / self.K[1, 1]
         if max(span_x, span_y) > MAX_OBJECT_SPAN_M:
             raise InputError(
                 f"K: with fx={self.K[0, 0]:.6g}, fy={self.K[1, 1]:.6g} px the mask spans {span_x:.3g} x "

@@ -13,7 +13,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from regtool.errors import InputError
-from regtool.scales import MAX_OBJECT_SPAN_M
+from regtool.scales import MAX_OBJECT_SPAN_M, is_finite_number
 
 MIN_POINTS = 30
 
@@ -54,8 +54,7 @@ class PreprocessOptions:
         for name in ("edge_threshold_rel", "median_gate_rel", "gate_radius_rel"):
             value = getattr(self, name)
             off_allowed = name != "gate_radius_rel"
-            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not np.isfinite(value) \
-                    or value < 0 or (value == 0 and not off_allowed):
+            if not is_finite_number(value) or value < 0 or (value == 0 and not off_allowed):
                 wanted = "a non-negative number (0: off)" if off_allowed else "a positive number"
                 raise InputError(f"preprocess: {name}: expected {wanted}, got {value!r}")
         if not isinstance(self.gate_query_to_ref, (bool, np.bool_)):

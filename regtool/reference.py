@@ -170,8 +170,8 @@ def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far
     -> a ``ReferenceSet``; T_k (4, 4) metres is reference k's object-to-camera pose in one common
     object frame (for an object without a model, e.g. the first reference's camera frame:
     T_1 = identity); ``poses`` a list or a (K, 4, 4) array. One reference with ``poses=[T]``
-    gives a set of one, whose results carry the query's object pose too. ``stop_above`` (a set only): skip the references not yet run once a
-    candidate's set score reaches it; ``skip_far_deg`` (a set only): skip those the best candidate
+    gives a set of one, whose results carry the query's object pose too. ``stop_above`` (a set
+    only): skip the references not yet run once a candidate's set score reaches it; ``skip_far_deg`` (a set only): skip those the best candidate
     puts this far round the object from the query; ``pool_references`` (a set only): the pool runs
     on that many references, and only when the references' learned candidates leave the set unsure;
     ``set_verifier`` (a set only): what picks the set's pose and gives its confidence

@@ -25,13 +25,18 @@ LARGE_EXTENT_M = 1.0   # references wider than this get a note when they use rel
 MAX_OBJECT_SPAN_M = 1000.0   # wider than this, an input's object is not in metres (or K is not in pixels)
 
 
+def is_finite_number(value) -> bool:
+    """A finite real number, not a bool."""
+    return not isinstance(value, bool) and isinstance(value, numbers.Real) and bool(np.isfinite(value))
+
+
 def check_metric_options(options, names) -> None:
     """Raise ValueError unless each ``options.<name>`` is None or a positive finite number (m)."""
     for name in names:
         value = getattr(options, name)
         if value is None:
             continue
-        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not np.isfinite(value) or value <= 0:
+        if not is_finite_number(value) or value <= 0:
             raise ValueError(f"{name}: expected None or a positive length in metres, got {value!r}")
 
 

@@ -30,7 +30,7 @@ import numpy as np
 from regtool._threads import open3d_threads
 from regtool.errors import InputError
 from regtool.geometry.normals import downsample_with_normals
-from regtool.scales import check_metric_options
+from regtool.scales import check_metric_options, is_finite_number
 
 REFINE_METHODS = ("icp", "point_to_point", "point_to_plane", "colored_icp", "gicp")
 KERNELS = ("tukey", "huber", "none")
@@ -102,8 +102,7 @@ class RefineOptions:
             raise InputError(f"max_iterations: expected a positive integer, got {self.max_iterations!r}")
         for name in ("normal_radius_rel", "relative_fitness", "relative_rmse"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not np.isfinite(value) or value < 0 \
-                    or (value == 0 and name == "normal_radius_rel"):
+            if not is_finite_number(value) or value < 0 or (value == 0 and name == "normal_radius_rel"):
                 raise InputError(f"{name}: expected a {'positive' if name == 'normal_radius_rel' else 'non-negative'} "
                                  f"finite number, got {value!r}")
 

@@ -77,12 +77,10 @@ def voxelised_with_tree(view, voxel: float):
     frame; their scipy cKDTree), kept on the view; read-only."""
     from scipy.spatial import cKDTree
 
-    from regtool.geometry.sampling import check_voxel_grid
+    from regtool.geometry.sampling import voxel_downsample
 
     def build():
-        pcd = view.point_cloud()
-        check_voxel_grid(pcd, voxel)
-        points = np.asarray(pcd.voxel_down_sample(voxel).points)
+        points = np.asarray(voxel_downsample(view.point_cloud(), voxel).points)
         return points, cKDTree(points)
 
     if not CACHE_VOXEL_TREES:
