@@ -58,6 +58,12 @@ class Backend:
 
     name: str = ""
     needs_image: bool = False   # needs rgb + pixels (image-backbone methods)
+    # In cvsi's pool: every candidate of ``propose`` competes (several poses only the selection
+    # can tell apart), not the first alone.
+    pool_candidates: bool = False
+    # Its candidates come refined under constraints of the backend's own that the selection's ICP
+    # would drop: the selection leaves them as they are.
+    refined_candidates: bool = False
 
     @dataclass
     class Options:
@@ -98,6 +104,7 @@ BUILTIN_BACKENDS = {
     "ppf_icp": "ppf",
     "icp": "icp",
     "vfm_fpfh": "vfm_fpfh",
+    "support_turns": "support_turns",
     "cvsi": "cvsi",
     "auto": "auto",
     "open3d_reference": "open3d_reference",

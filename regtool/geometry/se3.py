@@ -50,6 +50,12 @@ def translation_error(T_est: np.ndarray, T_gt: np.ndarray) -> float:
     return float(np.linalg.norm(np.asarray(T_est)[:3, 3] - np.asarray(T_gt)[:3, 3]))
 
 
+def rotations_about_axis(axis: np.ndarray, angles_rad) -> np.ndarray:
+    """unit axis (3,), angles (C,) radians -> (C, 3, 3) right-handed rotations about the axis."""
+    angles = np.atleast_1d(np.asarray(angles_rad, dtype=np.float64))
+    return Rotation.from_rotvec(angles[:, None] * np.asarray(axis, dtype=np.float64)[None]).as_matrix()
+
+
 def random_rotation(rng: np.random.Generator, max_angle_deg: float | None = None,
                     min_angle_deg: float = 0.0) -> np.ndarray:
     """(3, 3) rotation: uniform on SO(3), or a uniform axis with angle uniform in [min, max] deg."""

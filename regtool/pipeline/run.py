@@ -139,7 +139,7 @@ def _run_learned(name, backend, recipe: Recipe, backends: dict, stage: Selection
         if early and not stopped:
             futures = _start_pool(executor, pool_backends, query_view, ref_view, seed)
         t1 = perf_counter()
-        pool, pool_t = _collect_pool(futures)
+        pool, pool_t, unrefined = _collect_pool(futures, pool_backends)
         t_pool = perf_counter() - t1
         if stopped:
             selection, names, pooled = first, [c.source for c in learned], {}
@@ -153,7 +153,8 @@ def _run_learned(name, backend, recipe: Recipe, backends: dict, stage: Selection
                           stage.score(Ts[len(learned):]).items()}
             else:
                 scores = learned_scores
-            selection = stage.select(Ts, names, recipe.refine_top, scores)
+            selection = stage.select(Ts, names, recipe.refine_top, scores,
+                                     np.array([n in unrefined for n in names]))
             timings["select"] = timings.get("select", 0.0) + perf_counter() - t0
             if first is None and selection.scores is not None:
                 p_learned = _best_learned_probability(selection, len(learned))
@@ -211,25 +212,47 @@ class _Submitted:
         return future
 
 
-def _start_pool(executor, pool_backends: dict, query_view, ref_view, seed: int) -> dict:
-    """name -> Future of (its first candidate's BackendOutput or None when it failed, seconds)."""
-    def run(backend):
-        t0 = perf_counter()
+def _member_outputs(name: str, backend, query_view, ref_view, seed: int) -> dict:
+    """A pool member's poses -> {candidate name: BackendOutput (its pose in transformation)}:
+    its first finite candidate under the member's name, or, for a backend with
+    ``pool_candidates`` (several poses that only the selection can tell apart), every finite
+    candidate under its own source name; {} when it found none."""
+    if not getattr(backend, "pool_candidates", False):
         out, _ = _first_output(backend, query_view, ref_view, seed)
-        return out, perf_counter() - t0
+        return {} if out is None else {name: out}
+    try:
+        candidates = backend.propose(query_view, ref_view, seed)
+    except BackendFailure:
+        return {}
+    outputs = {}
+    for c in candidates:
+        if np.all(np.isfinite(c.pose)):
+            c.output.transformation = c.pose
+            outputs[c.source] = c.output
+    return outputs
 
-    return {name: executor.submit(run, backend) for name, backend in pool_backends.items()}
+
+def _start_pool(executor, pool_backends: dict, query_view, ref_view, seed: int) -> dict:
+    """name -> Future of ({candidate name: BackendOutput} of the member, seconds)."""
+    def run(name, backend):
+        t0 = perf_counter()
+        outputs = _member_outputs(name, backend, query_view, ref_view, seed)
+        return outputs, perf_counter() - t0
+
+    return {name: executor.submit(run, name, backend) for name, backend in pool_backends.items()}
 
 
-def _collect_pool(futures: dict) -> tuple[dict, dict]:
-    """-> ({name: BackendOutput} of the members that found a pose, in pool order; {f"pool_{name}": s})."""
-    pool, timings = {}, {}
+def _collect_pool(futures: dict, pool_backends: dict) -> tuple[dict, dict, set]:
+    """-> ({candidate name: BackendOutput} of the members' poses, in pool order; {f"pool_{name}": s};
+    the candidate names the selection leaves unrefined: those of ``refined_candidates`` members)."""
+    pool, timings, unrefined = {}, {}, set()
     for name, future in futures.items():
-        output, seconds = future.result()
+        outputs, seconds = future.result()
         timings[f"pool_{name}"] = seconds
-        if output is not None:
-            pool[name] = output
-    return pool, timings
+        pool.update(outputs)
+        if getattr(pool_backends[name], "refined_candidates", False):
+            unrefined.update(outputs)
+    return pool, timings, unrefined
 
 
 def _best_learned_probability(selection: Selection, n_learned: int) -> float:

@@ -126,20 +126,25 @@ class SelectionStage:
         return scores
 
     # ------------------------------------------------------------- refinement
-    def refine_best(self, Ts: np.ndarray, scores: dict, top: int) -> tuple[np.ndarray, dict, dict]:
+    def refine_best(self, Ts: np.ndarray, scores: dict, top: int,
+                    unrefined: np.ndarray | None = None) -> tuple[np.ndarray, dict, dict]:
         """Point-to-plane ICP of the best candidates, in two steps: the ``top`` best by total that
         differ from every better one by more than REFINE_DISTINCT_DEG or REFINE_DISTINCT_REL x the
         reference extent, at CANDIDATE_REFINE_LEVELS; then the best after that at
         PICK_REFINE_LEVELS. A refined pose replaces its candidate (pose and scores) where its total
         is at least the candidate's. -> (new Ts, new scores: copies; info {indices, kept, fine_kept}).
-        A pose refined at the same levels before, in this stage, is not refined again."""
+        A pose refined at the same levels before, in this stage, is not refined again.
+        ``unrefined`` (K,) bool: candidates left as they are (in neither step; they still compete)."""
+        unrefined = np.zeros(len(Ts), bool) if unrefined is None else np.asarray(unrefined, bool)
         order = np.argsort(-scores["total"], kind="stable")
+        order = order[~unrefined[order]]
         chosen = [int(order[i]) for i in distinct_poses(Ts[order], int(top), REFINE_DISTINCT_DEG,
                                                         REFINE_DISTINCT_REL * float(self.ref_view.extent))]
         Ts, scores = Ts.copy(), {k: np.array(v, copy=True) for k, v in scores.items()}
         kept = self._replace_if_better(Ts, scores, chosen, CANDIDATE_REFINE_LEVELS, CANDIDATE_REFINE_ITERATIONS)
         best = int(np.argmax(scores["total"]))
-        fine_kept = self._replace_if_better(Ts, scores, [best], PICK_REFINE_LEVELS, PICK_REFINE_ITERATIONS)
+        fine_kept = [False] if unrefined[best] else \
+            self._replace_if_better(Ts, scores, [best], PICK_REFINE_LEVELS, PICK_REFINE_ITERATIONS)
         return Ts, scores, {"indices": chosen, "kept": kept, "fine_kept": fine_kept[0]}
 
     def _replace_if_better(self, Ts, scores, indices, levels, iterations: int) -> list:
@@ -169,10 +174,13 @@ class SelectionStage:
         return refine_checked(self.query_view, self.ref_view, T, method, self.verifier, self.tau_rel, **refine_options)
 
     # ------------------------------------------------------------------ pick
-    def select(self, Ts: np.ndarray, names: list[str], refine_top: int, scores: dict | None = None) -> Selection:
+    def select(self, Ts: np.ndarray, names: list[str], refine_top: int, scores: dict | None = None,
+               unrefined: np.ndarray | None = None) -> Selection:
         """The pick among candidates Ts (K, 4, 4) named ``names``: the best ``refine_top`` refined
         first (``refine_best``), then the highest total (the first of equal maxima), its consensus
-        terms and in-set probability. One candidate: no scores; with refine_top it gets
+        terms and in-set probability. ``unrefined`` (K,) bool: candidates that came refined under
+        their backend's own constraints, which the ICP here would drop (``Backend.refined_candidates``):
+        they compete as they are. One candidate: no scores; with refine_top it gets
         ``refine_checked`` at regtool.refine's default levels."""
         Ts = np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4)
         if len(Ts) == 1:
@@ -186,7 +194,7 @@ class SelectionStage:
         refine = {}
         if refine_top:
             t0 = perf_counter()
-            Ts, scores, refine = self.refine_best(Ts, scores, refine_top)
+            Ts, scores, refine = self.refine_best(Ts, scores, refine_top, unrefined)
             refine["refined"] = [names[i] for i in refine["indices"]]
             refine["seconds"] = perf_counter() - t0
         pick = int(np.argmax(scores["total"]))
