@@ -51,6 +51,7 @@ def test_sources_count_the_best_candidate_of_each_source():
     c = consensus_terms(poses, np.array([2.0, 1.0, 1.5, 0.0]), 0, POINTS, 0.1, names)
     assert c["sources"] == pytest.approx(2 / 3)
     assert source_of("learned_12") == "learned" and source_of("ppf") == "ppf"
+    assert source_of("support_turns_2") == "support_turns" and source_of("vfm_fpfh") == "vfm_fpfh"
 
 
 ZERO_TERMS = {"fitness": 0.0, "coverage": 0.0}     # a pick's terms: hand confidence score 0

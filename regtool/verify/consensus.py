@@ -13,7 +13,7 @@ candidate k, relative to the reference extent:
   margin      s_pick - max s_k over the candidates with d_k >= NEAR_REL, capped at ``MARGIN_CAP``
               (the cap when every candidate agrees)
   sources     fraction of the independent sources (the best of each source) that agree with the
-              pick (d < NEAR_REL); sources are named by their prefix before "_" for learned ones
+              pick (d < NEAR_REL); numbered candidates ("learned_3") are their backend's
 
 Everything is a function of the candidates and their scores: no ground truth.
 """
@@ -39,8 +39,11 @@ def pose_displacement(poses: np.ndarray, T: np.ndarray, points: np.ndarray) -> n
 
 
 def source_of(name: str) -> str:
-    """Candidate name -> its source: "learned_3" -> "learned"; a backend name is its own source."""
-    return "learned" if name.startswith("learned_") else name
+    """Candidate name -> its source: a numbered candidate of a backend that gives several
+    ("learned_3", "support_turns_2") -> the backend ("learned", "support_turns"); a backend name
+    is its own source."""
+    stem, _, number = name.rpartition("_")
+    return stem if stem and number.isdigit() else name
 
 
 def consensus_terms(poses, scores, pick: int, points, extent: float, names=None) -> dict:
