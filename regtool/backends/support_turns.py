@@ -66,8 +66,8 @@ class SupportTurnsOptions:
     voxel_rel: float = 0.02
     coarse_distance_rel: float = 0.08
     fine_distance_rel: float = 0.04
-    iterations: int = 10
-    max_query_points: int = 300
+    iterations: int = 6
+    max_query_points: int = 200
 
     def __post_init__(self):
         for name in ("step_deg", "voxel_rel", "coarse_distance_rel", "fine_distance_rel"):
