@@ -129,9 +129,16 @@ class SupportTurns(Backend):
     refined_candidates = True    # refined on the plane; a free 6-DoF ICP would tilt them off it
 
     def estimate(self, query, ref, seed: int) -> BackendOutput:
+        """The best-fitting turn (on symmetric geometry any of several: colour is the selection's)."""
         return self.propose(query, ref, seed)[0].output
 
     def propose(self, query, ref, seed: int) -> list[Candidate]:
+        """PreparedViews query, ref (with depth images) -> one Candidate per basin the turns ended
+        in, T_ref_from_query, best fit first, named "support_turns_0", ...; each output's
+        confidence is its fit (share of the sampled query points within fine_distance_rel x
+        extent), its info the planes' inlier shares and ``turn_deg``, the turn it started from
+        (deg about the reference's plane normal, after the normals were aligned); no
+        correspondences. BackendFailure where either view has no supporting plane."""
         opts = self.options
         t0 = perf_counter()
         plane_q, plane_r = _plane(query, seed), _plane(ref, seed)
