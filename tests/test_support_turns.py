@@ -184,3 +184,24 @@ def test_pool_member_candidates_compete_unrefined(table_pair):
     assert "support_turns_0" in names and sum(n.startswith("support_turns_") for n in names) >= 2
     assert not any(n.startswith("support_turns") for n in res.info["candidate_refine"]["refined"])
     assert res.info["pool_run"]
+
+
+def test_default_registers_the_upright_mustard_bottle_of_two_real_captures():
+    """The four real-vs-real YCB-Video pairs of a mustard bottle standing on a table 48 deg apart
+    (data_samples/real/ycbv_pairs): the default before support_turns was wrong on all of them
+    (MSSD 0.18-1.17 d over seeds 0-2); now most are right. A rate over two method seeds with a
+    margin of two pairs (3 of 4 per seed on the machine that set the default)."""
+    from regtool.data.real_pairs import real_reference_pairs
+    from regtool.eval.bench import pose_errors
+    from tests._real_data import real_data
+
+    pairs = [p for p in real_reference_pairs(real_data("ycbv_pairs"))
+             if "mustard" in p.pair_id and p.rotation_deg < 60]
+    assert len(pairs) == 4
+    right = 0
+    for seed in (0, 1):
+        for pair in pairs:
+            res = regtool.register(pair.query, pair.ref, seed=seed)
+            T_query_obj = regtool.absolute_pose(res, pair.T_ref_m2c)
+            right += pose_errors(T_query_obj, pair)["mssd"] < 0.1 * pair.diameter
+    assert right >= 4
