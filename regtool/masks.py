@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 from regtool.errors import InputError
-from regtool.preprocess import backproject, depth_edge_mask
+from regtool.geometry.camera import backproject
+from regtool.preprocess import depth_edge_mask
 
 
 def _check_box(box, width: int, height: int) -> tuple[int, int, int, int]:

@@ -205,7 +205,7 @@ class Observation:
     def to_point_cloud(self, mask: np.ndarray | None = None):
         """Back-project the masked valid depth to an Open3D PointCloud (metres, camera frame), colours in [0, 1]."""
         from regtool._o3d import o3d
-        from regtool.preprocess import backproject
+        from regtool.geometry.camera import backproject
 
         sel = self.valid_depth() & (self.mask if mask is None else mask)
         points, pixels = backproject(self.depth_m, self.K, sel)

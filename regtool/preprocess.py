@@ -13,6 +13,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from regtool.errors import InputError
+from regtool.geometry.camera import backproject
 from regtool.scales import MAX_OBJECT_SPAN_M, is_finite_number
 
 MIN_POINTS = 30
@@ -171,16 +172,6 @@ def view_cache(view) -> KeyedCache:
         with _VIEW_CACHE_LOCK:
             cache = view.__dict__.setdefault(_VIEW_CACHE_ATTR, KeyedCache())
     return cache
-
-
-def backproject(depth_m: np.ndarray, K: np.ndarray, select: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Back-project selected pixels. depth_m (H, W) metres, K (3, 3), select (H, W) bool ->
-    (points (N, 3) metres camera frame, pixels (N, 2) (u, v) of pixel centres' integer coords)."""
-    v, u = np.nonzero(select)
-    z = depth_m[v, u]
-    x = (u - K[0, 2]) * z / K[0, 0]
-    y = (v - K[1, 2]) * z / K[1, 1]
-    return np.stack([x, y, z], axis=1), np.stack([u, v], axis=1).astype(np.float64)
 
 
 def robust_extent(points: np.ndarray) -> tuple[float, np.ndarray]:

@@ -25,16 +25,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from regtool.backends.ppf import MIN_POINTS, ppf_cloud
 from regtool.backends.registry import (
     Backend,
     BackendFailure,
     BackendOutput,
     Candidate,
     register_backend,
-)
-from regtool.geometry.normals import (
-    downsample_with_normals,
-    estimate_normals_towards_camera,
 )
 from regtool.geometry.sampling import random_indices, voxel_downsample
 from regtool.geometry.se3 import distinct_poses, rotations_about_axis
@@ -43,7 +40,6 @@ from regtool.preprocess import view_cached
 from regtool.refine.support_icp import support_icp
 from regtool.scales import is_finite_number
 
-MIN_POINTS = 10
 NORMAL_RADIUS_REL = 0.08     # normals of the reference cloud: x its extent (as regtool.refine's levels)
 DISTINCT_TURN_DEG = 5.0      # refined turns closer than this and DISTINCT_SHIFT_REL x extent are one candidate
 DISTINCT_SHIFT_REL = 0.05
@@ -93,14 +89,7 @@ def _plane(view, seed: int):
 def _reference_cloud(view, voxel: float):
     """The reference's voxelised points (M, 3), unit normals (M, 3) and their cKDTree (kept on the view)."""
     def build():
-        pcd = view.point_cloud()
-        radius = NORMAL_RADIUS_REL * view.extent
-        if not pcd.has_normals():
-            estimate_normals_towards_camera(pcd, radius)
-        down = downsample_with_normals(pcd, voxel, radius)
-        points, normals = np.asarray(down.points), np.asarray(down.normals)
-        if len(points) < MIN_POINTS:
-            raise BackendFailure(f"only {len(points)} reference points after voxelising at {voxel:.4g} m")
+        points, normals = ppf_cloud(view, voxel, NORMAL_RADIUS_REL * view.extent)
         return points, normals, cKDTree(points)
 
     return view_cached(view, ("support_turns_cloud", float(voxel)), build)

@@ -107,9 +107,9 @@ def real_frame_pairs(folder, n_pairs: int = 12, seed: int = 0) -> list:
     """``n_pairs`` real-depth Pairs (objects taken in turn) from the frame in ``folder``; pair k is
     a pure function of (seed, k). See the module docstring."""
     from regtool.data.pair_types import Pair
+    from regtool.geometry.camera import backproject
     from regtool.geometry.se3 import make_transform, random_rotation, rotation_angle_deg
     from regtool.observation import Observation
-    from regtool.preprocess import backproject
     from scipy.spatial.distance import pdist
 
     frame = load_real_frame(folder)

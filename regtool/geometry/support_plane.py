@@ -2,9 +2,10 @@
 
 An object that rests on a surface in two captures, on the same face, turned between them, has
 one direction in common: the surface normal. ``estimate_support_plane`` finds that surface in the
-depth just outside the object's mask (a ring as wide as ``ring_rel`` x the mask's box), by a
+depth just outside the object's mask (a ring as wide as ``RING_REL`` x the mask's box), by a
 seeded RANSAC plane fit, and keeps it only where the object stands on it: most of the ring on
-the plane, the object's points above it, its lowest ones touching it. Frames: camera, metres.
+the plane, the object's points above it, its lowest ones within ``MAX_CONTACT_REL`` x its extent
+of it (an occluded bottom passes). Frames: camera, metres.
 """
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from regtool.geometry.camera import backproject
 
 RING_REL = 0.5            # ring width around the mask, x the larger side of the mask's box
 GAP_REL = 0.05            # pixels this close to the mask (x the box side) are left out: its edge
@@ -44,9 +47,7 @@ def _ring_points(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray) -> np.nda
     side = max(int(rows.max() - rows.min()), int(cols.max() - cols.min()), 1)
     to_mask = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5)     # px to the nearest mask pixel
     ring = (to_mask > max(1.0, GAP_REL * side)) & (to_mask <= RING_REL * side) & np.isfinite(depth_m) & (depth_m > 0)
-    v, u = np.nonzero(ring)
-    z = depth_m[v, u]
-    return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+    return backproject(depth_m, K, ring)[0]
 
 
 def fit_plane_ransac(points: np.ndarray, threshold: float, iterations: int, seed: int) -> tuple[np.ndarray, float, np.ndarray]:

@@ -78,19 +78,26 @@ def failure_output(query_view, ref_view, reason: str) -> BackendOutput:
                          0.0, info={"failure": reason})
 
 
-def _first_output(backend, query_view, ref_view, seed: int) -> tuple[BackendOutput | None, str | None]:
-    """(the BackendOutput of the backend's first finite candidate, its pose in transformation,
-    None) or (None, why there is none)."""
+def _finite_candidates(backend, query_view, ref_view, seed: int) -> tuple[list[Candidate], str | None]:
+    """(the backend's candidates with a finite pose, each output's transformation set to its pose,
+    None) or ([], why there are none)."""
     try:
         candidates = backend.propose(query_view, ref_view, seed)
     except BackendFailure as exc:
-        return None, str(exc)
+        return [], str(exc)
     candidates = [c for c in candidates if np.all(np.isfinite(c.pose))]
     if not candidates:
-        return None, "backend returned a non-finite pose"
-    out = candidates[0].output
-    out.transformation = candidates[0].pose
-    return out, None
+        return [], "backend returned a non-finite pose"
+    for c in candidates:
+        c.output.transformation = c.pose
+    return candidates, None
+
+
+def _first_output(backend, query_view, ref_view, seed: int) -> tuple[BackendOutput | None, str | None]:
+    """(the BackendOutput of the backend's first finite candidate, its pose in transformation,
+    None) or (None, why there is none)."""
+    candidates, failure = _finite_candidates(backend, query_view, ref_view, seed)
+    return (candidates[0].output, None) if candidates else (None, failure)
 
 
 def run_method(name: str, backend, backends: dict, stage: SelectionStage, query_view, ref_view,
@@ -217,19 +224,10 @@ def _member_outputs(name: str, backend, query_view, ref_view, seed: int) -> dict
     its first finite candidate under the member's name, or, for a backend with
     ``pool_candidates`` (several poses that only the selection can tell apart), every finite
     candidate under its own source name; {} when it found none."""
+    candidates, _ = _finite_candidates(backend, query_view, ref_view, seed)
     if not getattr(backend, "pool_candidates", False):
-        out, _ = _first_output(backend, query_view, ref_view, seed)
-        return {} if out is None else {name: out}
-    try:
-        candidates = backend.propose(query_view, ref_view, seed)
-    except BackendFailure:
-        return {}
-    outputs = {}
-    for c in candidates:
-        if np.all(np.isfinite(c.pose)):
-            c.output.transformation = c.pose
-            outputs[c.source] = c.output
-    return outputs
+        return {name: candidates[0].output} if candidates else {}
+    return {c.source: c.output for c in candidates}
 
 
 def _start_pool(executor, pool_backends: dict, query_view, ref_view, seed: int) -> dict:
