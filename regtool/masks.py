@@ -10,7 +10,11 @@ import numpy as np
 
 from regtool.errors import InputError
 from regtool.geometry.camera import backproject
+from regtool.geometry.support_plane import fit_plane_ransac
 from regtool.preprocess import depth_edge_mask
+
+MAX_RING_POINTS = 4000    # ring points the plane fit samples (seeded), at most
+RANSAC_ITERATIONS = 300
 
 
 def _check_box(box, width: int, height: int) -> tuple[int, int, int, int]:
@@ -23,36 +27,6 @@ def _check_box(box, width: int, height: int) -> tuple[int, int, int, int]:
     if x1 - x0 < 4 or y1 - y0 < 4:
         raise InputError(f"box: ({x0}, {y0}, {x1}, {y1}) is empty or smaller than 4 px inside the {width}x{height} image")
     return x0, y0, x1, y1
-
-
-def fit_plane_ransac(points: np.ndarray, threshold: float, iterations: int = 300,
-                     seed: int = 0) -> tuple[np.ndarray, float] | None:
-    """points (N, 3) metres -> ((4,) plane [n, d] with n.p + d = 0, |n| = 1, inlier fraction),
-    deterministic for a seed; None when fewer than 3 points."""
-    if len(points) < 3:
-        return None
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, len(points), size=(iterations, 3))
-    a, b, c = points[idx[:, 0]], points[idx[:, 1]], points[idx[:, 2]]
-    n = np.cross(b - a, c - a)
-    norm = np.linalg.norm(n, axis=1)
-    ok = norm > 1e-12
-    if not ok.any():
-        return None
-    n = n[ok] / norm[ok, None]
-    d = -np.sum(n * a[ok], axis=1)
-    sample = points if len(points) <= 4000 else points[rng.choice(len(points), 4000, replace=False)]
-    inliers = np.abs(sample @ n.T + d) < threshold
-    best = int(np.argmax(inliers.sum(axis=0)))
-    plane_n, plane_d = n[best], d[best]
-    # least-squares polish on the inliers of the best hypothesis
-    sel = np.abs(points @ plane_n + plane_d) < threshold
-    if sel.sum() >= 3:
-        centre = points[sel].mean(axis=0)
-        plane_n = np.linalg.svd(points[sel] - centre, full_matrices=False)[2][2]
-        plane_d = -plane_n @ centre
-    frac = float((np.abs(points @ plane_n + plane_d) < threshold).mean())
-    return np.append(plane_n, plane_d), frac
 
 
 def mask_from_box(obs, box, grabcut: bool = False, ring_rel: float = 0.15,
@@ -81,9 +55,11 @@ def mask_from_box(obs, box, grabcut: bool = False, ring_rel: float = 0.15,
     keep = valid & in_box
     if ring.sum() >= 30:
         ring_pts, _ = backproject(depth_m, obs.K, ring)
-        fit = fit_plane_ransac(ring_pts, threshold, seed=seed)
-        if fit is not None and fit[1] > 0.3:
-            plane = fit[0]
+        if len(ring_pts) > MAX_RING_POINTS:
+            ring_pts = ring_pts[np.random.default_rng(seed).choice(len(ring_pts), MAX_RING_POINTS, replace=False)]
+        normal, offset, inliers = fit_plane_ransac(ring_pts, threshold, RANSAC_ITERATIONS, seed)
+        if inliers.mean() > 0.3:
+            plane = np.append(normal, offset)
             if plane[3] < 0:      # orient the normal towards the camera (origin on the + side)
                 plane = -plane
             box_pts, box_px = backproject(depth_m, obs.K, keep)

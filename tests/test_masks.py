@@ -3,7 +3,6 @@ import pytest
 
 import regtool
 from regtool.errors import InputError
-from regtool.masks import fit_plane_ransac
 from tests.conftest import make_box_depth
 
 
@@ -14,17 +13,6 @@ def _iou(a, b):
 def _box_of(mask, pad=5):
     ys, xs = np.nonzero(mask)
     return xs.min() - pad, ys.min() - pad, xs.max() + 1 + pad, ys.max() + 1 + pad
-
-
-def test_plane_fit_recovers_a_known_plane():
-    rng = np.random.default_rng(0)
-    xy = rng.uniform(-1, 1, size=(500, 2))
-    pts = np.c_[xy, 0.5 + 0.2 * xy[:, 0]]              # z = 0.5 + 0.2 x
-    pts[:100] += rng.normal(scale=0.3, size=(100, 3))    # 20% outliers
-    plane, frac = fit_plane_ransac(pts, 0.005)
-    n = np.array([-0.2, 0, 1]) / np.linalg.norm([-0.2, 0, 1])
-    assert abs(abs(plane[:3] @ n) - 1) < 1e-3
-    assert frac == pytest.approx(0.8, abs=0.03)
 
 
 def test_mask_from_box_finds_a_rendered_box_in_front_of_a_plane():
