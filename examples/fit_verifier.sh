@@ -6,8 +6,8 @@
 #
 # The shipped regtool/weights/verifier.json (and training_checkpoints/full_B3_sep_l01_verifier.json) come from regtool 0.2.0's
 # scripts (examples/evaluate_weights.sh, then recalibrate_consensus.py, in the git history);
-# verifier_real_reference.json is verifier.json with cvsi's confidence refitted with
-# real-reference pairs in the mix, every returned pose kept (examples/refit_confidence.sh).
+# Its cvsi confidence (the consensus scorer and map) is refitted on what the default
+# returns, real-reference pairs in the mix, every returned pose kept (examples/refit_confidence.sh).
 # This recipe's verifier for the default weights, with KEEP_SELECTION=that verifier.json, was
 # measured against it on fresh pairs and real queries and not shipped (docs/design/choosing_defaults.md).
 # 1. Renders (once) pairs of TRAINING objects (view pairs, challenging, mild, real-like: the

@@ -30,6 +30,11 @@ terms, extended terms included, and its ground truth), per pair:
    as its ``early_stop`` block, so cvsi's early stop (and with it every returned pose) is
    unchanged; ``res.confidence`` of cvsi is the new consensus map's.
 
+With ``--returns R.jsonl ...`` (``examples/collect_returns.py``) instead of ``--cache``, step 1 is
+not emulated: the rows are what the default RETURNED on each pair (one per pair, every pool
+member's pick as it came, ``support_turns``' unrefined turns included), ``--train`` / ``--tune``
+name their sets, and the scorer learns on the training pairs' returns.
+
 The per-protocol and per-gap AUROC of the tuning returns, old and new, are printed. The reported
 validation pairs are never used here.
 """
@@ -90,6 +95,23 @@ def pick_rows(recs, verifier: Verifier, features, mode: str, threshold: float):
     return np.array(X, float), np.array(ok), owners
 
 
+def returned_rows(recs, verifier: Verifier, features):
+    """(X (P, F), (P,) successes, recs) of ``examples/collect_returns.py`` records: each pair's
+    returned pose as the default returned it, its features as ``verifier`` computes them."""
+    X = [feature_matrix(verifier.pick_features(r["terms"], r["terms"]), features)[0] for r in recs]
+    return np.array(X, float), np.array([r["mssd_d"] < 0.1 for r in recs]), list(recs)
+
+
+def read_returns(paths) -> dict:
+    """JSON-lines files of collect_returns.py -> {set name: its records}."""
+    sets = {}
+    for path in paths:
+        for line in Path(path).read_text().splitlines():
+            r = json.loads(line)
+            sets.setdefault(r["set"], []).append(r)
+    return sets
+
+
 def records(path) -> list[dict]:
     """A candidate cache's records, one per pair (the first, where collectors wrote a pair twice)."""
     seen, out = set(), []
@@ -130,7 +152,9 @@ def main(argv=None) -> int:
     from regtool.eval.recalls import auroc
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cache", required=True, help="folder of selection_study.py candidate records")
+    source = ap.add_mutually_exclusive_group(required=True)
+    source.add_argument("--cache", help="folder of selection_study.py candidate records (returns emulated)")
+    source.add_argument("--returns", nargs="+", help="collect_returns.py records (the default's returns)")
     ap.add_argument("--train", nargs="+", required=True, help="record sets of TRAINING-object pairs")
     ap.add_argument("--tune", nargs="+", required=True, help="record sets of tuning pairs (validation objects)")
     ap.add_argument("--data-root", default=None, help="folder holding the rendered sets (their gaps for the breakdown)")
@@ -143,29 +167,41 @@ def main(argv=None) -> int:
                     help="fit the map on the tuning returns as they come (default: each protocol weighted the same)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
-    cache = Path(a.cache)
     a.clip = a.clip or None
     data = json.loads(Path(a.verifier).read_text())
     kept = verifier_from_dict(data)
     threshold = stop_above()
-    train = [r for n in a.train for r in records(cache / f"{n}.jsonl")]
-    tune = [r for n in a.tune for r in records(cache / f"{n}.jsonl")]
-    gaps = read_gaps([Path(a.data_root) / n for n in a.train + a.tune]) if a.data_root else {}
+    if a.returns:
+        sets = read_returns(a.returns)
+        train = [r for n in a.train for r in sets[n]]
+        tune = [r for n in a.tune for r in sets[n]]
+        gaps = {r["pair_id"]: r["rotation_deg"] for r in train + tune}
+        train_rows = lambda features: returned_rows(train, kept, features)  # noqa: E731
+        tune_rows = lambda features: returned_rows(tune, kept, features)  # noqa: E731
+        old = np.array([kept.probability_in_set(r["terms"], r["terms"]) for r in tune])
+    else:
+        cache = Path(a.cache)
+        train = [r for n in a.train for r in records(cache / f"{n}.jsonl")]
+        tune = [r for n in a.tune for r in records(cache / f"{n}.jsonl")]
+        gaps = read_gaps([Path(a.data_root) / n for n in a.train + a.tune]) if a.data_root else {}
+        train_rows = lambda features: pick_rows(train, kept, features, "both", threshold)  # noqa: E731
+        tune_rows = lambda features: pick_rows(tune, kept, features, "returned", threshold)  # noqa: E731
+        old = np.array([kept.probability_in_set(terms_of(r, i), c)
+                        for r in tune for i, c in [returned_pick(r, kept, threshold)]])
     missing = sorted(set(EXTENDED_TERM_NAMES) - set(train[0]["terms"]))
     if "extended" in a.features and missing:
-        raise SystemExit(f"the cache lacks {missing}: rerun selection_study.py --refresh-terms --collect-only")
+        raise SystemExit(f"the records lack {missing}: collect them again (selection_study.py --refresh-terms "
+                         "--collect-only; collect_returns.py --verifier with a verifier that reads them)")
     # the kept verifier's own confidence of the tuning returns
-    _, ok_tune, owners = pick_rows(tune, kept, ["confidence_score"], "returned", threshold)
-    old = np.array([kept.probability_in_set(terms_of(r, i), c)
-                    for r in tune for i, c in [returned_pick(r, kept, threshold)]])
+    _, ok_tune, owners = tune_rows(["confidence_score"])
     summary = {"kept": {"auroc": auroc(old, ok_tune)}}
     print(f"kept verifier: AUROC of the {len(ok_tune)} tuning returns {auroc(old, ok_tune):.3f}: "
           + breakdown(owners, old, ok_tune, gaps))
     best = None
     for name in a.features:
         features = FEATURE_SETS[name]
-        X, ok, _ = pick_rows(train, kept, features, "both", threshold)
-        X_tune, _, _ = pick_rows(tune, kept, features, "returned", threshold)
+        X, ok, _ = train_rows(features)
+        X_tune, _, _ = tune_rows(features)
         for l2 in a.l2:
             scorer = logistic_scorer(X, ok, features, l2, a.clip)
             score = scorer.linear({f: X_tune[:, k] for k, f in enumerate(features)})
@@ -185,7 +221,8 @@ def main(argv=None) -> int:
     out["early_stop"] = data.get("early_stop") or {k: data[k] for k in ("confidence", "calibration", "consensus")
                                                    if k in data}
     out["consensus"] = {"scorer": scorer.to_dict(), "calibration": calibration.to_dict()}
-    out["consensus_refit"] = {"chosen": chosen, "clip": a.clip, "trained_on": list(a.train), "calibrated_on": list(a.tune),
+    out["consensus_refit"] = {"chosen": chosen, "clip": a.clip, "rows": "returned" if a.returns else "emulated returns",
+                              "trained_on": list(a.train), "calibrated_on": list(a.tune),
                               "calibration_weights": "pooled" if a.pooled_calibration else "each protocol the same",
                               "n_tuning_returns": int(len(ok_tune)), "tuning": summary,
                               "early_stop": "the kept verifier's confidence, calibration and consensus: same poses"}

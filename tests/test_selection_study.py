@@ -250,3 +250,54 @@ def test_refit_confidence_learns_the_visible_overlap_and_keeps_the_early_stop(tm
     before = [old.probability_in_set(t, c) for t, (_, c) in zip(terms, picks)]
     assert auroc(new, ok) > auroc(before, ok) + 0.1
     assert all(verifier.stop_probability(t, c) == pytest.approx(b) for t, (_, c), b in zip(terms, picks, before))
+
+
+def test_refit_confidence_on_returned_poses_learns_what_makes_them_right(tmp_path):
+    """Synthetic collect_returns.py records (no registration runs): each pair's returned pose is
+    right with probability q2r_colour (every other term is noise), so the consensus scorer refitted
+    with --returns must read q2r_colour with a positive weight and rank the tuning returns better
+    than the kept verifier, whose early stop it keeps."""
+    import json
+
+    from regtool.eval.recalls import auroc
+    from regtool.verify import TERM_NAMES, Verifier
+
+    refit = _example("refit_confidence")
+    rng = np.random.default_rng(1)
+
+    def records(n, name):
+        out = []
+        for k in range(n):
+            terms = {t: float(rng.random()) for t in TERM_NAMES}
+            terms.update(mode_mass=float(rng.random()), margin=float(rng.normal()), sources=0.5)
+            right = rng.random() < terms["q2r_colour"]
+            out.append({"set": name, "pair_id": f"{name}{k}", "group": "real-reference",
+                        "rotation_deg": float(rng.uniform(0, 180)), "mssd_d": 0.02 if right else 0.4,
+                        "confidence": 0.5, "selected": "learned_0", "seed": 0, "terms": terms})
+        return out
+
+    returns = tmp_path / "returns.jsonl"
+    returns.write_text("".join(json.dumps(r) + "\n" for name, n in (("train", 400), ("tune", 200))
+                               for r in records(n, name)))
+    line = {"x": [-5.0, 5.0], "y": [0.0, 1.0]}
+    kept = {"selection": {"kind": "hand"},
+            "confidence": {"kind": "linear", "features": ["fitness"], "mean": [0.5], "std": [0.3], "weights": [1.0],
+                           "bias": 0.0},
+            "calibration": line,
+            "consensus": {"scorer": {"kind": "linear", "features": ["mode_mass"], "mean": [0.0], "std": [1.0],
+                                     "weights": [1.0], "bias": 0.0}, "calibration": line}}
+    (tmp_path / "kept.json").write_text(json.dumps(kept))
+    out = tmp_path / "verifier.json"
+    assert refit.main(["--returns", str(returns), "--train", "train", "--tune", "tune", "--verifier",
+                       str(tmp_path / "kept.json"), "--features", "pick", "--l2", "1", "--out", str(out)]) == 0
+    written = json.loads(out.read_text())
+    assert written["consensus_refit"]["rows"] == "returned"
+    assert written["early_stop"] == {k: kept[k] for k in ("confidence", "calibration", "consensus")}
+    verifier, old = Verifier.load(out), Verifier.load(tmp_path / "kept.json")
+    scorer = verifier.consensus_scorer
+    assert scorer.weights[scorer.features.index("q2r_colour")] > 0
+    tune = [r for r in map(json.loads, returns.read_text().splitlines()) if r["set"] == "tune"]
+    ok = [r["mssd_d"] < 0.1 for r in tune]
+    new = [verifier.probability_in_set(r["terms"], r["terms"]) for r in tune]
+    before = [old.probability_in_set(r["terms"], r["terms"]) for r in tune]
+    assert auroc(new, ok) > auroc(before, ok) + 0.1

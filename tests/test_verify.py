@@ -354,22 +354,25 @@ def test_the_early_stop_reads_its_own_verifier_and_survives_json(tmp_path):
         Verifier.load(tmp_path / "nested.json")
 
 
-def test_the_real_reference_verifier_returns_the_default_s_poses_with_its_own_confidence():
-    """regtool/weights/verifier_real_reference.json loads, reads the visible overlap of the pick
-    only, and keeps the default's early stop: on rendered real-reference pairs cvsi returns the
-    same pose with it as with the shipped verifier, the overlap terms in its verification."""
+def test_the_shipped_confidence_refit_keeps_the_poses_of_its_early_stop_verifier(tmp_path):
+    """regtool/weights/verifier.json: cvsi's confidence (consensus scorer) was refitted on the
+    default's returns (examples/refit_confidence.sh), reading the visible overlap of the pick only,
+    with the verifier it replaced kept as its early_stop block. cvsi returns the same poses with
+    it as with that earlier verifier (its selection and early_stop block as a verifier of its
+    own) on rendered real-reference pairs, the overlap terms in its verification."""
     from regtool.data.pairs import generate_pairs
-    from regtool.verify.scoring import DEFAULT_VERIFIER, REAL_REFERENCE_VERIFIER
+    from regtool.verify.scoring import DEFAULT_VERIFIER
 
-    verifier = Verifier.load(REAL_REFERENCE_VERIFIER)
     shipped = json.loads(DEFAULT_VERIFIER.read_text())
+    verifier = Verifier.load(DEFAULT_VERIFIER)
     assert verifier.early_stop is not None and verifier.extended_terms and not verifier.extended_per_candidate
     assert "q2r_facing" in verifier.consensus_scorer.features
-    assert json.loads(REAL_REFERENCE_VERIFIER.read_text())["selection"] == shipped["selection"]
+    earlier = tmp_path / "earlier.json"
+    earlier.write_text(json.dumps({"selection": shipped["selection"], **shipped["early_stop"]}))
     for pair in generate_pairs("real-reference", 2, seed=11):
         default = regtool.register(pair.query, pair.ref, method="cvsi")
-        refitted = regtool.register(pair.query, pair.ref, method="cvsi", verifier=str(REAL_REFERENCE_VERIFIER))
-        np.testing.assert_array_equal(default.transformation, refitted.transformation)
-        assert default.info["pool_run"] == refitted.info["pool_run"]
-        assert "q2r_facing" in refitted.info["verification"] and "q2r_facing" not in default.info["verification"]
-        assert 0.0 <= refitted.confidence <= 1.0
+        before = regtool.register(pair.query, pair.ref, method="cvsi", verifier=str(earlier))
+        np.testing.assert_array_equal(default.transformation, before.transformation)
+        assert default.info["pool_run"] == before.info["pool_run"]
+        assert "q2r_facing" in default.info["verification"] and "q2r_facing" not in before.info["verification"]
+        assert 0.0 <= default.confidence <= 1.0

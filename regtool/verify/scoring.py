@@ -45,9 +45,6 @@ from regtool.verify.consensus import CONSENSUS_TERMS
 from regtool.verify.render_compare import DIRECTIONS, EXTENDED_TERM_NAMES, TAU_REL, TERM_NAMES, PoseVerifier
 
 DEFAULT_VERIFIER = Path(__file__).resolve().parents[1] / "weights" / "verifier.json"
-# the default's confidence refitted with real-reference pairs (examples/refit_confidence.sh): the
-# same poses as the default, another res.confidence; opt in with register(..., verifier=this)
-REAL_REFERENCE_VERIFIER = DEFAULT_VERIFIER.with_name("verifier_real_reference.json")
 HAND_DIRECTION_WEIGHTS = {"consistent": 1.0, "tight": 0.5, "violation": -2.0, "outside_mask": -0.5,
                           "out_of_image": -0.5, "silhouette": 0.5}
 HAND_COLOUR_WEIGHT = 0.5      # on consistent x colour
