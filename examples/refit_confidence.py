@@ -191,7 +191,7 @@ def main(argv=None) -> int:
     missing = sorted(set(EXTENDED_TERM_NAMES) - set(train[0]["terms"]))
     if "extended" in a.features and missing:
         raise SystemExit(f"the records lack {missing}: collect them again (selection_study.py --refresh-terms "
-                         "--collect-only; collect_returns.py --verifier with a verifier that reads them)")
+                         "--collect-only; collect_returns.py records every term)")
     # the kept verifier's own confidence of the tuning returns
     _, ok_tune, owners = tune_rows(["confidence_score"])
     summary = {"kept": {"auroc": auroc(old, ok_tune)}}

@@ -1,14 +1,15 @@
 """The README's results table, every row from this one command on one machine:
 
     python examples/results_table.py --out reports/results_table \
-        [--view DIR_OR_PROTOCOL] [--challenging DIR_OR_PROTOCOL] [--real FOLDER,FOLDER] [--seeds 0,1,2]
-        [--pairs N]
+        [--view DIR_OR_PROTOCOL] [--challenging DIR_OR_PROTOCOL] [--real FOLDER,FOLDER]
+        [--real-pairs PAIR_LIST] [--seeds 0,1,2] [--pairs N]
 
 Rows: plain Open3D (``open3d_reference`` and its ICP), each classical method raw and with
 ``refine="point_to_plane"``, ``vfm_fpfh``, ``cvsi`` learned-only (``pool=None``, raw and refined),
 and the default ``cvsi``. Columns: (AR_MSSD+AR_MSPD)/2 and median s/pair on rendered view pairs and challenging
-pairs of validation objects (method seed 0), and AR on the real queries (mean over ``--seeds``
-and the spread between seeds). Every bench resumes, so an interrupted run continues. Writes
+pairs of validation objects (method seed 0), AR on the real queries against rendered references
+and AR on the real-vs-real pairs of ``--real-pairs`` (each the mean over ``--seeds`` and the
+spread between seeds). Every bench resumes, so an interrupted run continues. Writes
 OUT/results_table.md, stamped with the machine, the regtool version and this command.
 """
 from __future__ import annotations
@@ -59,7 +60,8 @@ def _records(report: Path) -> list[dict]:
 
 
 def _real_cell(out: Path, data: str, seeds: list[int], row, n_pairs: int | None) -> tuple[float, float]:
-    """(AR %, spread %) of one row on the real queries over the method seeds."""
+    """(AR %, spread %) of one row on real pairs (``data``: frame folders, comma-separated, or a
+    real-reference pair list) over the method seeds."""
     from regtool.eval.bench import BenchSpec
     from regtool.eval.seeds import run_seeds, seed_summary
 
@@ -83,6 +85,8 @@ def main(argv=None) -> int:
                              "--protocol view-pairs --seed 100)")
     parser.add_argument("--challenging", default="reports/readme_pairs/ch", help="rendered challenging pairs (seed 200)")
     parser.add_argument("--real", default="data_samples/real/ycbv_000629,data_samples/real/ycbv_000001")
+    parser.add_argument("--real-pairs", default="data_samples/real/ycbv_pairs",
+                        help="a real-reference pair list: real query against real reference")
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--pairs", type=int, default=None, help="the first N pairs of each set (default: all)")
     args = parser.parse_args(argv)
@@ -92,15 +96,16 @@ def main(argv=None) -> int:
         view_ar, view_s = _rendered_cell(out / "view", args.view, row, args.pairs)
         ch_ar, ch_s = _rendered_cell(out / "challenging", args.challenging, row, args.pairs)
         real_ar, real_spread = _real_cell(out / "real", args.real, seeds, row, args.pairs)
+        pairs_ar, pairs_spread = _real_cell(out / "real_pairs", args.real_pairs, seeds, row, args.pairs)
         lines.append(f"| {row[0]} | {view_ar:.1f} | {view_s:.2f} | {ch_ar:.1f} | {ch_s:.2f} | "
-                     f"{real_ar:.1f} ({real_spread:.1f}) |")
+                     f"{real_ar:.1f} ({real_spread:.1f}) | {pairs_ar:.1f} ({pairs_spread:.1f}) |")
         print(lines[-1], flush=True)
     machine = describe_machine()
     stamp = (f"regtool {regtool.__version__}; {machine.get('cpu', 'unknown CPU')}, {machine.get('usable_cores', '?')} cores; "
              f"`python {' '.join(['examples/results_table.py'] + sys.argv[1:])}`")
-    table = "\n".join([
-        "| method | view pairs: (AR_MSSD+AR_MSPD)/2 | s/pair | challenging: (AR_MSSD+AR_MSPD)/2 | s/pair | "
-        "real queries: AR (spread) |", "|---|---|---|---|---|---|", *lines, "", stamp])
+    header = ("| method | view pairs: (AR_MSSD+AR_MSPD)/2 | s/pair | challenging: (AR_MSSD+AR_MSPD)/2 | s/pair | "
+              "real queries: AR (spread) | real references: AR (spread) |")
+    table = "\n".join([header, "|---|---|---|---|---|---|---|", *lines, "", stamp])
     (out / "results_table.md").write_text(table + "\n")
     print(table)
     return 0
