@@ -188,6 +188,18 @@ def test_recalibrate_refits_the_consensus_scorer_on_returned_picks_and_maps_each
     assert verifier.probability([50.0], "ppf")[0] < 0.1 and verifier.probability([150.0], "ppf")[0] > 0.9
 
 
+def _kept_verifier(selection: dict) -> dict:
+    """A small verifier JSON for the refit tests: ``selection``, a confidence of fitness, a
+    consensus of mode_mass, both mapped by one straight line."""
+    line = {"x": [-5.0, 5.0], "y": [0.0, 1.0]}
+    return {"selection": selection,
+            "confidence": {"kind": "linear", "features": ["fitness"], "mean": [0.5], "std": [0.3], "weights": [1.0],
+                           "bias": 0.0},
+            "calibration": line,
+            "consensus": {"scorer": {"kind": "linear", "features": ["mode_mass"], "mean": [0.0], "std": [1.0],
+                                     "weights": [1.0], "bias": 0.0}, "calibration": line}}
+
+
 def test_refit_confidence_learns_the_visible_overlap_and_keeps_the_early_stop(tmp_path):
     """Synthetic candidate records (no registration runs): the pick is the candidate of highest
     fitness, and it is right with probability q2r_facing (every other term is noise), so the
@@ -224,14 +236,8 @@ def test_refit_confidence_learns_the_visible_overlap_and_keeps_the_early_stop(tm
 
     for name, n in (("train", 400), ("tune", 200)):
         (cache / f"{name}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records(n, name)))
-    line = {"x": [-5.0, 5.0], "y": [0.0, 1.0]}
-    kept = {"selection": {"kind": "linear", "features": ["fitness"], "mean": [0.0], "std": [1.0], "weights": [1.0],
-                          "bias": 0.0},
-            "confidence": {"kind": "linear", "features": ["fitness"], "mean": [0.5], "std": [0.3], "weights": [1.0],
-                           "bias": 0.0},
-            "calibration": line,
-            "consensus": {"scorer": {"kind": "linear", "features": ["mode_mass"], "mean": [0.0], "std": [1.0],
-                                     "weights": [1.0], "bias": 0.0}, "calibration": line}}
+    kept = _kept_verifier({"kind": "linear", "features": ["fitness"], "mean": [0.0], "std": [1.0], "weights": [1.0],
+                           "bias": 0.0})
     (tmp_path / "kept.json").write_text(json.dumps(kept))
     out = tmp_path / "verifier.json"
     assert refit.main(["--cache", str(cache), "--train", "train", "--tune", "tune", "--verifier",
@@ -279,13 +285,7 @@ def test_refit_confidence_on_returned_poses_learns_what_makes_them_right(tmp_pat
     returns = tmp_path / "returns.jsonl"
     returns.write_text("".join(json.dumps(r) + "\n" for name, n in (("train", 400), ("tune", 200))
                                for r in records(n, name)))
-    line = {"x": [-5.0, 5.0], "y": [0.0, 1.0]}
-    kept = {"selection": {"kind": "hand"},
-            "confidence": {"kind": "linear", "features": ["fitness"], "mean": [0.5], "std": [0.3], "weights": [1.0],
-                           "bias": 0.0},
-            "calibration": line,
-            "consensus": {"scorer": {"kind": "linear", "features": ["mode_mass"], "mean": [0.0], "std": [1.0],
-                                     "weights": [1.0], "bias": 0.0}, "calibration": line}}
+    kept = _kept_verifier({"kind": "hand"})
     (tmp_path / "kept.json").write_text(json.dumps(kept))
     out = tmp_path / "verifier.json"
     assert refit.main(["--returns", str(returns), "--train", "train", "--tune", "tune", "--verifier",
