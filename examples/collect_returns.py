@@ -58,13 +58,13 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     keep_data = json.loads(Path(a.keep).read_text())
     keep = Verifier.load(a.keep)
-    recording = Path(tempfile.mkdtemp()) / "recording_verifier.json"
-    recording.write_text(json.dumps(recording_verifier(keep_data)))
     out = Path(a.out)
     done = set()
     if out.exists():
         done = {(r["set"], r["pair_id"], r["seed"]) for r in map(json.loads, out.read_text().splitlines())}
-    with out.open("a") as f:
+    with tempfile.TemporaryDirectory() as folder, out.open("a") as f:
+        recording = Path(folder) / "recording_verifier.json"
+        recording.write_text(json.dumps(recording_verifier(keep_data)))
         for data in a.data:
             name = Path(data).name
             for pair in load_pairs(data):
