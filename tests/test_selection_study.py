@@ -303,17 +303,16 @@ def test_refit_confidence_on_returned_poses_learns_what_makes_them_right(tmp_pat
     assert auroc(new, ok) > auroc(before, ok) + 0.1
 
 
-def test_collect_returns_records_the_default_pose_and_every_term_and_time_verifiers_finds_it_unchanged(tmp_path, capsys):
+def test_collect_returns_records_the_default_pose_and_every_term(tmp_path):
     """examples/collect_returns.py on one rendered pair of data_samples: the record's error is the
     default's own pose's (registered again here), its terms include the extended ones the
-    recording verifier asks for, and its confidence is the shipped one's; time_verifiers.py finds
-    the shipped verifier's poses identical to those of its own early_stop block."""
+    recording verifier asks for, and its confidence is the shipped one's (that the shipped
+    verifier's poses are its early_stop block's: tests/test_verify.py)."""
     import json
 
     import regtool
     from regtool.data.pairs import load_pairs
     from regtool.eval.metrics import mssd
-    from regtool.verify.scoring import DEFAULT_VERIFIER
 
     data = Path(__file__).resolve().parents[1] / "data_samples"
     out = tmp_path / "returns.jsonl"
@@ -326,8 +325,3 @@ def test_collect_returns_records_the_default_pose_and_every_term_and_time_verifi
     assert record["pair_id"] == pair.pair_id and record["mssd_d"] == pytest.approx(error / pair.diameter)
     assert record["confidence"] == pytest.approx(res.confidence)
     assert {"q2r_facing", "r2q_normal", "mode_mass"} <= set(record["terms"])
-    shipped = json.loads(DEFAULT_VERIFIER.read_text())
-    earlier = tmp_path / "earlier.json"
-    earlier.write_text(json.dumps({"selection": shipped["selection"], **shipped["early_stop"]}))
-    assert _example("time_verifiers").main(["--data", str(data), "--pairs", "1", "--other", str(earlier)]) == 0
-    assert "identical poses 1 / 1" in capsys.readouterr().out
