@@ -26,8 +26,10 @@ class PreprocessOptions:
     ``gate_radius``), which win (regtool.scales).
 
     Attributes:
-        erosion_px: erode the mask by this many pixels (0: off)
+        erosion_px: erode the mask by this many pixels (0: off); not applied where it would
+            leave fewer than MIN_POINTS pixels with depth (a thin or small object)
         edge_threshold_rel: reject pixels whose depth jumps by > this x depth to a neighbour
+            (not applied where it would leave fewer than MIN_POINTS pixels)
         median_gate_rel: keep |z - median z| < this x reference extent
         median_gate: the same in metres
         gate_query_to_ref: keep query points within gate_radius_rel x ref extent of its centre
