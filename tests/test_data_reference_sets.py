@@ -7,6 +7,7 @@ from regtool.data.reference_sets import (SET_SIZES, parse_source, reference_set_
                                          set_directions)
 from regtool.data.symmetry import symmetry_reduced_angle_deg
 from regtool.errors import InputError
+from tests._examples import load_example
 
 
 def test_the_set_directions_are_spread_evenly():
@@ -54,14 +55,9 @@ def test_bench_sources_name_a_set_size():
 
 
 def test_the_study_plots_ar_per_gap_bin_from_bench_reports(tmp_path):
-    import importlib.util
     import json
-    from pathlib import Path
 
-    script = Path(__file__).resolve().parents[1] / "examples" / "reference_set_study.py"
-    spec = importlib.util.spec_from_file_location("reference_set_study", script)
-    study = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(study)
+    study = load_example("reference_set_study")
     folders = []
     for K in (1, 2):
         folder = tmp_path / f"k{K}"

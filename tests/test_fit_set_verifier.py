@@ -1,22 +1,12 @@
 """examples/fit_set_verifier.py fit: on synthetic candidates whose success follows one feature, the
 fit weighs that feature, its probability rises with it, and the pick stays the noisy-or's unless
 the score's picks are better on the fitting pairs."""
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 
 from regtool.verify.set_scoring import SET_FEATURES
-
-SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "fit_set_verifier.py"
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("fit_set_verifier", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from tests._examples import load_example
 
 
 def _rows(rng, n_pairs, noisy_or_picks_right: bool):
@@ -33,7 +23,7 @@ def _rows(rng, n_pairs, noisy_or_picks_right: bool):
 
 def test_fit_weighs_the_feature_success_follows_and_keeps_the_better_pick(tmp_path):
     rng = np.random.default_rng(0)
-    study = _script()
+    study = load_example("fit_set_verifier")
     for noisy_or_good, expect_picks in ((True, False), (False, True)):
         data = tmp_path / f"rows_{noisy_or_good}.jsonl"
         data.write_text("\n".join(json.dumps(r) for r in _rows(rng, 150, noisy_or_good)))

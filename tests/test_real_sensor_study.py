@@ -1,20 +1,14 @@
 """examples/real_sensor_study.py: the residual measures on hand-made depth images, and the study
 running on the shared real frames."""
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "real_sensor_study.py"
+from tests._examples import load_example
 
 
 @pytest.fixture(scope="module")
 def study():
-    spec = importlib.util.spec_from_file_location("real_sensor_study", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_example("real_sensor_study")
 
 
 def _plane_with_box(shape=(60, 80)):

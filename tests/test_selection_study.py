@@ -1,24 +1,15 @@
 """examples/selection_study.py: picks by each rule among the candidates a pool allows, emulated
 method poses, and ground-truth errors of candidates that agree with regtool.eval.metrics."""
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "selection_study.py"
-
-
-def _example(name):
-    """examples/NAME.py as a module."""
-    spec = importlib.util.spec_from_file_location(name, SCRIPT.parent / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from tests._examples import load_example
 
 
 def _study():
-    return _example("selection_study")
+    return load_example("selection_study")
 
 
 def _record(group, ar, fitness, agreement, names=("learned_0", "learned_1", "ppf")):
@@ -88,7 +79,7 @@ def test_selection_misses_classifies_a_wrong_pick_beside_a_right_candidate():
 
     from regtool.geometry.se3 import make_transform, random_rotation
 
-    misses_mod = _example("selection_misses")
+    misses_mod = load_example("selection_misses")
     T_q = make_transform(np.eye(3), [0.0, 0.0, 0.8])
     T_r = make_transform(random_rotation(np.random.default_rng(0), 40.0, 40.0), [0.1, 0.0, 0.9])
     pair = SimpleNamespace(T_query_m2c=T_q, T_ref_m2c=T_r, symmetries=np.eye(4)[None])
@@ -106,7 +97,7 @@ def test_selection_misses_classifies_a_wrong_pick_beside_a_right_candidate():
 
 
 def test_the_weights_decision_rule_is_non_inferiority_in_points():
-    compare = _example("decide_weights").compare
+    compare = load_example("decide_weights").compare
     rng = np.random.default_rng(0)
     a = rng.uniform(0.3, 0.9, 400)
     same = compare(a, a, -1.0, -3.0)                      # identical runs: diff 0, interval [0, 0]
@@ -119,7 +110,7 @@ def test_the_weights_decision_rule_is_non_inferiority_in_points():
 
 
 def test_training_curves_join_a_resumed_runs_logs_in_step_order(tmp_path):
-    read_curve = _example("plot_training_curves").read_curve
+    read_curve = load_example("plot_training_curves").read_curve
     first, second = tmp_path / "a.csv", tmp_path / "b.csv"
     first.write_text("step,ar\n500,0.5\n1000,0.6\n1500,0.55\n")
     second.write_text("step,ar\n1500,0.58\n2000,0.7\n2500,\n")   # the resumed run re-validates 1500
@@ -127,7 +118,7 @@ def test_training_curves_join_a_resumed_runs_logs_in_step_order(tmp_path):
 
 
 def test_the_confidence_flag_counts_precision_and_recall_by_hand():
-    flag_precision_recall = _example("plot_reliability").flag_precision_recall
+    flag_precision_recall = load_example("plot_reliability").flag_precision_recall
     right = {"errors": {"mssd": 0.01}, "diameter": 1.0}
     wrong = {"errors": {"mssd": 0.5}, "diameter": 1.0}
     records = [dict(right, confidence=0.9), dict(wrong, confidence=0.8), dict(right, confidence=0.3),
@@ -147,7 +138,7 @@ def test_recalibrate_refits_the_consensus_scorer_on_returned_picks_and_maps_each
     from regtool.eval.recalls import auroc
     from regtool.verify import TERM_NAMES, Verifier
 
-    recal = _example("recalibrate")
+    recal = load_example("recalibrate")
     rng = np.random.default_rng(0)
     cache = tmp_path / "cache"
     cache.mkdir()
@@ -211,7 +202,7 @@ def test_refit_confidence_learns_the_visible_overlap_and_keeps_the_early_stop(tm
     from regtool.eval.recalls import auroc
     from regtool.verify import TERM_NAMES, Verifier
 
-    refit = _example("refit_confidence")
+    refit = load_example("refit_confidence")
     rng = np.random.default_rng(0)
     cache = tmp_path / "cache"
     cache.mkdir()
@@ -268,7 +259,7 @@ def test_refit_confidence_on_returned_poses_learns_what_makes_them_right(tmp_pat
     from regtool.eval.recalls import auroc
     from regtool.verify import TERM_NAMES, Verifier
 
-    refit = _example("refit_confidence")
+    refit = load_example("refit_confidence")
     rng = np.random.default_rng(1)
 
     def records(n, name):
@@ -316,7 +307,7 @@ def test_collect_returns_records_the_default_pose_and_every_term(tmp_path):
 
     data = Path(__file__).resolve().parents[1] / "data_samples"
     out = tmp_path / "returns.jsonl"
-    collect = _example("collect_returns")
+    collect = load_example("collect_returns")
     pair = load_pairs(data)[0]
     assert collect.main(["--out", str(out), "--data", str(data)]) == 0
     record = json.loads(out.read_text().splitlines()[0])

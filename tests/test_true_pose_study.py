@@ -1,19 +1,16 @@
 """examples/true_pose_study.py: the true pose refined by ICP, on the rendered sample pairs."""
-import importlib.util
 from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "true_pose_study.py"
+from tests._examples import load_example
+
 DATA = Path(__file__).resolve().parents[1] / "data_samples"
 
 
 @pytest.fixture(scope="module")
 def study():
-    spec = importlib.util.spec_from_file_location("true_pose_study", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_example("true_pose_study")
 
 
 def test_the_refined_truth_stays_right_on_clean_view_pairs_and_is_reported_per_pair(study, capsys):
