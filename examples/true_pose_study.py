@@ -64,7 +64,7 @@ def study(data: str, n_pairs: int | None = None, seed: int = 0, options: dict | 
 
 
 def main(argv=None) -> int:
-    from regtool.eval.report import GAP_BINS_DEG
+    from regtool.eval.report import records_per_gap_bin
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="a pair folder (regtool render, real pairs) or a protocol name")
@@ -74,12 +74,10 @@ def main(argv=None) -> int:
     ap.add_argument("--truth-only", action="store_true", help="only refine and score the true pose (no registration)")
     args = ap.parse_args(argv)
     rows = study(args.data, args.pairs, args.seed, args.options, args.truth_only)
-    for lo, hi in GAP_BINS_DEG:
-        in_bin = [r for r in rows if lo <= r["rotation_deg"] < hi or (hi == GAP_BINS_DEG[-1][1] and r["rotation_deg"] == hi)]
-        if in_bin:
-            kept = sum(r["refined_truth_right"] for r in in_bin)
-            print(f"{lo:g}-{hi:g} deg: the refined truth stays right on {kept} of {len(in_bin)} pairs "
-                  f"({100 * kept / len(in_bin):.0f}%), median MSSD {np.median([r['refined_truth_mssd_d'] for r in in_bin]):.3f} d")
+    for lo, hi, in_bin in records_per_gap_bin(rows):
+        kept = sum(r["refined_truth_right"] for r in in_bin)
+        print(f"{lo:g}-{hi:g} deg: the refined truth stays right on {kept} of {len(in_bin)} pairs "
+              f"({100 * kept / len(in_bin):.0f}%), median MSSD {np.median([r['refined_truth_mssd_d'] for r in in_bin]):.3f} d")
     if not args.truth_only:
         wrong = [r for r in rows if not r["returned_right"]]
         above = sum(r["true_total"] > r["returned_total"] for r in wrong)

@@ -10,10 +10,9 @@ import numpy as np
 
 from regtool.errors import InputError
 from regtool.geometry.camera import backproject
-from regtool.geometry.support_plane import fit_plane_ransac
+from regtool.geometry.support_plane import MAX_RING_POINTS, fit_plane_ransac, sample_points
 from regtool.preprocess import depth_edge_mask
 
-MAX_RING_POINTS = 4000    # ring points the plane fit samples (seeded), at most
 RANSAC_ITERATIONS = 300
 
 
@@ -55,8 +54,7 @@ def mask_from_box(obs, box, grabcut: bool = False, ring_rel: float = 0.15,
     keep = valid & in_box
     if ring.sum() >= 30:
         ring_pts, _ = backproject(depth_m, obs.K, ring)
-        if len(ring_pts) > MAX_RING_POINTS:
-            ring_pts = ring_pts[np.random.default_rng(seed).choice(len(ring_pts), MAX_RING_POINTS, replace=False)]
+        ring_pts = sample_points(ring_pts, MAX_RING_POINTS, seed)
         normal, offset, inliers = fit_plane_ransac(ring_pts, threshold, RANSAC_ITERATIONS, seed)
         if inliers.mean() > 0.3:
             plane = np.append(normal, offset)

@@ -122,17 +122,21 @@ def rotation_bins(records: list[dict], bin_deg: float = ROTATION_BIN_DEG) -> lis
     return bins
 
 
+def records_per_gap_bin(records: list[dict], bins=GAP_BINS_DEG):
+    """Yields (lo, hi, the records with ``rotation_deg`` in [lo, hi), the last bin closed) per bin that holds any."""
+    for i, (lo, hi) in enumerate(bins):
+        sel = [r for r in records if r.get("rotation_deg") is not None and lo <= r["rotation_deg"]
+               and (r["rotation_deg"] < hi or (i == len(bins) - 1 and r["rotation_deg"] <= hi))]
+        if sel:
+            yield lo, hi, sel
+
+
 def gap_bins(records: list[dict], bins=GAP_BINS_DEG) -> list[dict]:
     """Per viewpoint-gap bin of ``rotation_deg``: n, AR, the success rate (MSSD < 0.1 d), the mean
     confidence, its AUROC, the share of wrong poses below WRONG_LOW_CONFIDENCE and the number of
     right poses below RIGHT_LOW_CONFIDENCE. Bins without records are left out."""
     out = []
-    for i, (lo, hi) in enumerate(bins):
-        last = i == len(bins) - 1
-        sel = [r for r in records if r.get("rotation_deg") is not None
-               and lo <= r["rotation_deg"] and (r["rotation_deg"] < hi or (last and r["rotation_deg"] <= hi))]
-        if not sel:
-            continue
+    for lo, hi, sel in records_per_gap_bin(records, bins):
         conf = np.array([r.get("confidence") or 0.0 for r in sel], dtype=float)
         ok = np.array([is_success(r) for r in sel], dtype=bool)
         out.append({"lo_deg": lo, "hi_deg": hi, "n": len(sel), "AR": accuracy_stats(sel)["AR"],

@@ -50,6 +50,14 @@ def _ring_points(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray) -> np.nda
     return backproject(depth_m, K, ring)[0]
 
 
+def sample_points(points: np.ndarray, max_points: int, seed: int) -> np.ndarray:
+    """points (N, 3) -> all of them where N <= max_points, else max_points of them drawn without
+    replacement (seeded; in the order drawn)."""
+    if len(points) <= max_points:
+        return points
+    return points[np.random.default_rng(seed).choice(len(points), max_points, replace=False)]
+
+
 def fit_plane_ransac(points: np.ndarray, threshold: float, iterations: int, seed: int) -> tuple[np.ndarray, float, np.ndarray]:
     """points (N >= 3, 3) -> (unit normal (3,), offset, inlier mask (N,)) of the plane with most
     points within ``threshold`` m (seeded 3-point samples), refitted to its inliers by least squares."""
@@ -81,8 +89,7 @@ def estimate_support_plane(view, seed: int = 0) -> SupportPlane | None:
     ring = _ring_points(view.depth_m, view.mask, view.K)
     if len(ring) < MIN_RING_POINTS:
         return None
-    if len(ring) > MAX_RING_POINTS:
-        ring = ring[np.random.default_rng(seed).choice(len(ring), MAX_RING_POINTS, replace=False)]
+    ring = sample_points(ring, MAX_RING_POINTS, seed)
     threshold = INLIER_DEPTH_REL * float(np.median(ring[:, 2]))
     normal, offset, inliers = fit_plane_ransac(ring, threshold, RANSAC_ITERATIONS, seed)
     fraction = float(inliers.mean())
