@@ -260,3 +260,28 @@ def test_real_frame_gt_model_projects_into_the_label_and_icp_from_a_perturbed_gt
         T_est, info = refine_pose(query, ref, T_init, method="point_to_plane")
         after = np.linalg.norm(transform_points(T_est, model_cam) - model_cam, axis=1).mean()
         assert after < 0.004 and after < 0.4 * before, (obj["name"], before, after)
+
+
+@pytest.mark.parametrize("method", REFINE_METHODS)
+def test_a_level_without_correspondences_leaves_the_pose_as_it_was_for_every_method(method):
+    """A query patch in the hole of a square ring of reference points: within reach of the ring's
+    bounding box, but farther than every level's correspondence distance from any ring point.
+    Open3D's coloured ICP raises there ("No correspondences found"); every method must return the
+    initial pose, finite, with each level's correspondence count 0."""
+    from regtool._o3d import o3d
+
+    rng = np.random.default_rng(3)
+    side, width = 0.2, 0.01
+    xy = rng.uniform(-side / 2, side / 2, size=(20000, 2))
+    ring = xy[np.abs(xy).max(axis=1) > side / 2 - width]
+    ref_pts = np.column_stack([ring, np.full(len(ring), 0.5)])
+    patch = np.column_stack([rng.uniform(-0.01, 0.01, size=(400, 2)), np.full(400, 0.5)])
+    views = []
+    for pts, name in ((patch, "query"), (ref_pts, "ref")):
+        pcd = cloud(pts)
+        pcd.colors = o3d.utility.Vector3dVector(rng.uniform(0, 1, size=(len(pts), 3)))
+        views.append(view_from_point_cloud(pcd, name))
+    T0 = make_transform(np.eye(3), [0.001, 0.0, 0.0])
+    T_est, info = refine_pose(views[0], views[1], T0, method=method)
+    np.testing.assert_array_equal(T_est, T0)
+    assert info["levels"] and all(level["correspondences"] == 0 for level in info["levels"])

@@ -271,13 +271,15 @@ def _refine_one(method: str, T_init: np.ndarray, level_clouds: dict, levels, opt
         if len(src.points) < MIN_REFINE_POINTS:
             continue
         result = _icp(method, src, tgt, max_dist, T, _kernel(opts.kernel, max_dist), criteria)
-        T_level = np.asarray(result.transformation, dtype=np.float64)
-        # a level that found no correspondences leaves the pose as it was
-        if np.all(np.isfinite(T_level)) and len(result.correspondence_set) >= 3:
-            T = T_level.copy()
-        info["levels"].append({"voxel": voxel, "max_distance": max_dist,
-                               "fitness": float(result.fitness), "inlier_rmse": float(result.inlier_rmse),
-                               "correspondences": int(len(result.correspondence_set))})
+        level = {"voxel": voxel, "max_distance": max_dist, "fitness": 0.0, "inlier_rmse": 0.0, "correspondences": 0}
+        if result is not None:
+            T_level = np.asarray(result.transformation, dtype=np.float64)
+            # a level that found no correspondences leaves the pose as it was
+            if np.all(np.isfinite(T_level)) and len(result.correspondence_set) >= 3:
+                T = T_level.copy()
+            level.update(fitness=float(result.fitness), inlier_rmse=float(result.inlier_rmse),
+                         correspondences=int(len(result.correspondence_set)))
+        info["levels"].append(level)
     if not info["levels"]:
         info.update(note="clouds too small at every level; pose returned unchanged",
                     fitness=0.0, inlier_rmse=0.0, skipped=True)
@@ -299,13 +301,18 @@ def _within_reach(src, tgt, T: np.ndarray, reach: float):
 
 
 def _icp(method: str, src, tgt, max_dist: float, T: np.ndarray, kernel, criteria):
-    """One Open3D ICP run of ``method`` from T (src = query, tgt = reference)."""
+    """One Open3D ICP run of ``method`` from T (src = query, tgt = reference); None where Open3D
+    gives up with an error (coloured ICP raises once an iteration finds no correspondences, as
+    where the pose walks off the reference), which the level treats as no correspondences."""
     from regtool._o3d import o3d
 
     reg = o3d.pipelines.registration
     estimation = _estimation(method, kernel)
-    if method == "colored_icp":
-        return reg.registration_colored_icp(src, tgt, max_dist, T, estimation, criteria)
-    if method == "gicp":
-        return reg.registration_generalized_icp(src, tgt, max_dist, T, estimation, criteria)
-    return reg.registration_icp(src, tgt, max_dist, T, estimation, criteria)
+    try:
+        if method == "colored_icp":
+            return reg.registration_colored_icp(src, tgt, max_dist, T, estimation, criteria)
+        if method == "gicp":
+            return reg.registration_generalized_icp(src, tgt, max_dist, T, estimation, criteria)
+        return reg.registration_icp(src, tgt, max_dist, T, estimation, criteria)
+    except RuntimeError:
+        return None
