@@ -161,7 +161,7 @@ class ReferenceSet:
 
 
 def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far_deg: float | None = None,
-                      pool_references: int | None = None, set_verifier: str | None = "default"):
+                      pool_references: int | None = None, set_verifier: str | None = "default", **unknown):
     """A reference Observation (or open3d PointCloud) -> a ``Reference`` that caches, per
     backend, the work that depends on the reference alone. Nothing is computed until a
     ``register`` call needs it; pass it to ``register`` / ``register_many`` as ``ref``.
@@ -175,7 +175,11 @@ def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far
     puts this far round the object from the query; ``pool_references`` (a set only): the pool runs
     on that many references, and only when the references' learned candidates leave the set unsure;
     ``set_verifier`` (a set only): what picks the set's pose and gives its confidence
-    (``ReferenceSet``, ``regtool.pipeline.reference_set``)."""
+    (``ReferenceSet``, ``regtool.pipeline.reference_set``). Any other keyword is an InputError
+    (an option of ``register``, such as ``method=``, belongs to that call)."""
+    if unknown:
+        raise InputError(f"prepare_reference: unknown option(s) {sorted(unknown)}; expected poses, stop_above, "
+                         f"skip_far_deg, pool_references, set_verifier (register's options go to register)")
     for option, value in (("stop_above", stop_above), ("skip_far_deg", skip_far_deg),
                           ("pool_references", pool_references),
                           ("set_verifier", None if set_verifier == "default" else set_verifier)):

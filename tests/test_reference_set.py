@@ -161,6 +161,9 @@ def test_prepare_reference_checks_the_set():
             regtool.prepare_reference(**kwargs)
     with pytest.raises(InputError, match="prepare_reference"):
         regtool.register(pairs[4].query, [r1, r2])
+    for kwargs in ({"pose": [P1]}, {"method": "ppf"}):      # a misspelt option, one of register's
+        with pytest.raises(InputError, match=f"unknown option.*{next(iter(kwargs))}"):
+            regtool.prepare_reference(r1, **kwargs)
 
 
 def test_a_set_loads_the_shipped_set_verifier_unless_told_otherwise(tmp_path):
