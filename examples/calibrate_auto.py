@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from selection_study import DEFAULT_POOL, load_cache, method_pose_index, pick, pick_consensus, terms_of  # noqa: E402
+from selection_study import STUDY_POOL, load_cache, method_pose_index, pick, pick_consensus, terms_of  # noqa: E402
 
 from regtool.verify import Verifier, fit_isotonic  # noqa: E402
 from regtool.verify.render_compare import DIRECTIONS, TERM_NAMES  # noqa: E402
@@ -129,10 +129,10 @@ def selection_scorer(train, l2: float, temperature: float) -> LinearScorer:
 
 
 def selection_ar(recs, scorer) -> dict:
-    """{group/pool: mean AR of the pick} for learned-only and the default pool."""
+    """{group/pool: mean AR of the pick} for learned-only and STUDY_POOL."""
     rule = lambda r: scorer(r["terms"])  # noqa: E731
     out = {}
-    for pool_name, pool in (("learned", []), ("pooled", DEFAULT_POOL)):
+    for pool_name, pool in (("learned", []), ("pooled", STUDY_POOL)):
         for g in sorted({r["group"] for r in recs}):
             out[f"{g}/{pool_name}"] = float(np.mean([r["ar"][pick(r, rule, pool)] for r in recs if r["group"] == g]))
     return out
@@ -154,7 +154,7 @@ def returned_poses(recs, selection, confidence):
 
 
 def cvsi_picks(recs, selection, confidence, features=CONSENSUS_FEATURES):
-    """(K, len(features)) features of cvsi's picks (learned-only and pooled with the default pool)
+    """(K, len(features)) features of cvsi's picks (learned-only and pooled with STUDY_POOL)
     on ``recs``, picked by ``selection``, and their (K,) successes; the features as
     ``Verifier.pick_features`` gives them: the pick's terms, its confidence score (by
     ``confidence``) and its consensus terms."""
@@ -164,7 +164,7 @@ def cvsi_picks(recs, selection, confidence, features=CONSENSUS_FEATURES):
         if "query_points" not in r:
             raise SystemExit(f"{r['pair_id']}: no query points in the cache; rerun selection_study.py --refresh-terms")
         conf = confidence(r["terms"])
-        for pool in ([], DEFAULT_POOL):
+        for pool in ([], STUDY_POOL):
             i, consensus = pick_consensus(r, rule, pool)
             row = terms_of(r, i)
             row.update(confidence_score=conf[i:i + 1], **{k: np.array([consensus[k]]) for k in CONSENSUS_TERMS})

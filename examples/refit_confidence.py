@@ -12,7 +12,8 @@ terms, extended terms included, and its ground truth), per pair:
 1. The default's returned pick is emulated as ``register(method="cvsi")`` makes it: the
    learned-only pick by the kept selection scorer; where its in-set probability under the kept
    verifier (``Verifier.stop_probability``) is at least cvsi's STOP_ABOVE, that pick and its
-   consensus terms, else the pick among the learned and the default pool's candidates.
+   consensus terms, else the pick among the learned and STUDY_POOL's candidates (no
+   support_turns poses: see selection_study).
 2. The consensus scorer is a logistic regression of success (MSSD < 0.1 d) on what
    ``Verifier.pick_features`` gives of a pick: its confidence score (the kept scorer), its
    consensus terms and, per ``--features``, its verifier terms (``pick``), those and the extended
@@ -49,7 +50,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from calibrate_auto import FEATURES, logistic_scorer  # noqa: E402
-from selection_study import DEFAULT_POOL, load_cache, pick_consensus, terms_of  # noqa: E402
+from selection_study import STUDY_POOL, load_cache, pick_consensus, terms_of  # noqa: E402
 
 from regtool.verify import Verifier, fit_isotonic  # noqa: E402
 from regtool.verify.render_compare import EXTENDED_TERM_NAMES  # noqa: E402
@@ -76,7 +77,7 @@ def returned_pick(rec: dict, verifier: Verifier, threshold: float) -> tuple[int,
     i, consensus = pick_consensus(rec, rule, [])
     if verifier.stop_probability(terms_of(rec, i), consensus) >= threshold:
         return i, consensus
-    return pick_consensus(rec, rule, DEFAULT_POOL)
+    return pick_consensus(rec, rule, STUDY_POOL)
 
 
 def pick_rows(recs, verifier: Verifier, features, mode: str, threshold: float):
@@ -85,7 +86,7 @@ def pick_rows(recs, verifier: Verifier, features, mode: str, threshold: float):
     rule = lambda r: verifier.scorer(r["terms"])  # noqa: E731
     X, ok, owners = [], [], []
     for r in recs:
-        picks = ([pick_consensus(r, rule, pool) for pool in ([], DEFAULT_POOL)] if mode == "both"
+        picks = ([pick_consensus(r, rule, pool) for pool in ([], STUDY_POOL)] if mode == "both"
                  else [returned_pick(r, verifier, threshold)])
         for i, consensus in picks:
             row = verifier.pick_features(terms_of(r, i), consensus)

@@ -14,7 +14,7 @@ the same pairs. Step 2: the verifier's terms of every candidate (``regtool.verif
 cached too, with the query points and reference extent that the consensus terms need). Step 3,
 the tables, per protocol:
 - selection: mean AR (%) of the candidate each rule picks, learned-only and pooled (vfm_fpfh +
-  ppf, cvsi's default), the share of the oracle gap each rule closes, and the paired bootstrap CI
+  ppf: cvsi's default pool less support_turns, STUDY_POOL), the share of the oracle gap each rule closes, and the paired bootstrap CI
   of (verifier - current rule); the current rule is ``--baseline-verifier``'s pick (without it,
   cvsi's first rule, fitness + coverage);
 - confidence: AUROC (success = MSSD < 0.1 d) of the calibrated verifier probability of each
@@ -31,7 +31,9 @@ from pathlib import Path
 import numpy as np
 
 POOL = ["vfm_fpfh", "ppf", "fpfh_ransac", "fpfh_fgr"]
-DEFAULT_POOL = ["vfm_fpfh", "ppf"]
+# cvsi's pool as the candidate records hold it: the default's pool (regtool.backends.cvsi.DEFAULT_POOL)
+# also has support_turns, whose poses these records do not collect
+STUDY_POOL = ["vfm_fpfh", "ppf"]
 SUCCESS_MSSD_FRACTION = 0.1
 
 
@@ -228,7 +230,7 @@ def method_pose_index(rec, method: str, rule=None) -> int | None:
     pick (learned-only "cvsi_learned", default pool "cvsi") by ``rule``; None if absent."""
     if method in rec["names"]:
         return rec["names"].index(method)
-    pools = {"cvsi": DEFAULT_POOL, "cvsi_learned": []}
+    pools = {"cvsi": STUDY_POOL, "cvsi_learned": []}
     return pick(rec, rule, pools[method]) if method in pools else None
 
 
@@ -306,10 +308,10 @@ def emulate(rec, method: str, verifier, rule, fallback_below: float = 0.5):
     with that method's own calibration where the verifier has one."""
     if method in ("cvsi", "cvsi_learned", "auto"):
         probs = verifier.probability_of(rec["terms"])
-        pool = [] if method in ("cvsi_learned", "auto") else DEFAULT_POOL
+        pool = [] if method in ("cvsi_learned", "auto") else STUDY_POOL
         i, consensus = pick_consensus(rec, rule, pool)
         if method == "auto" and probs[i] < fallback_below:
-            i, consensus = pick_consensus(rec, rule, DEFAULT_POOL)
+            i, consensus = pick_consensus(rec, rule, STUDY_POOL)
         return i, verifier.probability_in_set(terms_of(rec, i), consensus)
     i = method_pose_index(rec, method, rule)
     if i is None:
@@ -355,7 +357,7 @@ def main():
         rules["fitness + coverage"] = legacy_total
     rules.update({"crude check": crude_check, "hand verifier": verifier_rule(hand), "verifier": verifier_rule(verifier)})
     print(f"verifier: {args.verifier or 'shipped'} ({verifier.scorer.kind}); {len(recs)} pairs\n")
-    for pool in ([], DEFAULT_POOL):
+    for pool in ([], STUDY_POOL):
         print(selection_table(recs, rules, pool), end="\n\n")
     print(confidence_table(recs, verifier))
 
