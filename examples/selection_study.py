@@ -14,9 +14,9 @@ the same pairs. Step 2: the verifier's terms of every candidate (``regtool.verif
 cached too, with the query points and reference extent that the consensus terms need). Step 3,
 the tables, per protocol:
 - selection: mean AR (%) of the candidate each rule picks, learned-only and pooled (vfm_fpfh +
-  ppf: cvsi's default pool less support_turns, STUDY_POOL), the share of the oracle gap each rule closes, and the paired bootstrap CI
-  of (verifier - current rule); the current rule is ``--baseline-verifier``'s pick (without it,
-  cvsi's first rule, fitness + coverage);
+  ppf: cvsi's default pool less support_turns, STUDY_POOL), the share of the oracle gap each rule
+  closes, and the paired bootstrap CI of (verifier - current rule); the current rule is
+  ``--baseline-verifier``'s pick (without it, cvsi's first rule, fitness + coverage);
 - confidence: AUROC (success = MSSD < 0.1 d) of the calibrated verifier probability of each
   method's own pose (cvsi default, cvsi learned-only, the pool backends, auto emulated from the
   candidates) and the ECE of that probability.
