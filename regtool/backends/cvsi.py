@@ -40,7 +40,7 @@ from regtool.reference import reference_cached
 POOL_BACKENDS = ("vfm_fpfh", "fpfh_ransac", "fpfh_fgr", "ppf", "support_turns")   # backends allowed in cvsi's pool
 DEFAULT_POOL = ("vfm_fpfh", "ppf", "support_turns")   # the training-free members whose poses join the learned ones
 REFINE_TOP = 5       # best distinct candidates refined before the pick (regtool.pipeline.selection)
-STOP_ABOVE = 0.75    # the pool is skipped where the learned pick's in-set probability is at least this
+STOP_ABOVE = 0.5     # the pool is skipped where the learned pick's in-set probability is at least this
 
 
 def resolve_weights(weights) -> Path:

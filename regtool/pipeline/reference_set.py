@@ -93,7 +93,8 @@ def _named_stage(stage_for, reference, k: int):
 
 
 # With ``pool_references`` the pools run, after every reference's learned candidates, only when the
-# best set score is below this (the default early stop of one reference, regtool.backends.cvsi).
+# best set score is below this (one reference's early stop when pool_references was measured:
+# docs/capturing_references.md; regtool.backends.cvsi.STOP_ABOVE is lower now).
 POOL_BELOW = 0.75
 
 
