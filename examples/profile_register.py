@@ -12,7 +12,9 @@ folder; ``--pairs N`` pairs of each (``--protocol`` is the older name of one ``-
 Rows: every method of ``--methods`` (default: the default ``cvsi``, its learned-only
 ``cvsi pool=None``, the pool members and ``open3d_reference_icp``, the plain Open3D FPFH + RANSAC
 + ICP yardstick), and with ``--before`` the default with the reuse of docs/speed.md switched off
-(``cvsi reuse-off``: the same poses, bit for bit, in the time they took before that reuse). For every pair,
+(``cvsi reuse-off``: the same poses, bit for bit, in the time they took before that reuse); a
+row's word ``side-off`` switches off the side thread's work instead (``cvsi side-off``, ``cvsi
+pool=None side-off``: the same poses, all on the calling thread). For every pair,
 every row runs once on the same (query, reference) one after the other, so a machine whose load
 drifts (other jobs) slows every row alike; the medians are then comparable within one run only.
 The first call of each method (model loading, imports, warm-up) runs on the first pair before any
@@ -59,12 +61,12 @@ def _ar(errors: list[dict], pairs) -> float:
 
 
 def _row(spec: str, options: dict) -> tuple[str, dict]:
-    """A row name -> (method, its register options): "cvsi", "cvsi reuse-off", or a method with
+    """A row name -> (method, its register options): "cvsi", "cvsi reuse-off", "cvsi side-off", or a method with
     options as key=value words, each value JSON or None ("cvsi pool=None", "cvsi num_threads=2")."""
     method, *words = spec.split()
     opts = dict(options.get(method, {}))
     for word in words:
-        if word == "reuse-off":
+        if word in ("reuse-off", "side-off"):
             continue
         key, eq, value = word.partition("=")
         if not eq:
@@ -74,20 +76,21 @@ def _row(spec: str, options: dict) -> tuple[str, dict]:
 
 
 @contextlib.contextmanager
-def reuse_off(active: bool):
-    """Inside the block (when ``active``) the reuse that docs/speed.md describes is off: pool threads
-    started per call, refinement clouds and fit k-d trees built per call, a reference set's query
-    prepared per reference (the same poses, bit for bit)."""
-    if not active:
-        yield
-        return
+def switched_off(row: str):
+    """Inside the block the row's switches are off (the same poses, bit for bit): ``reuse-off``
+    the reuse that docs/speed.md describes (pool threads started per call, refinement clouds and
+    fit k-d trees built per call, a reference set's query prepared per reference), ``side-off``
+    the side thread's work (``regtool.pipeline.run.SIDE_WORK``: all on the calling thread)."""
     import regtool.api as api
     import regtool.pipeline.run as run
     import regtool.refine.icp as icp
     import regtool.verify.fit as fit
 
-    flags = [(run, "KEEP_POOL_THREADS"), (icp, "CACHE_LEVEL_CLOUDS"), (fit, "CACHE_VOXEL_TREES"),
-             (api, "SHARE_QUERY_VIEWS")]
+    words = row.split()[1:]
+    flags = [(run, "SIDE_WORK")] if "side-off" in words else []
+    if "reuse-off" in words:
+        flags += [(run, "KEEP_POOL_THREADS"), (icp, "CACHE_LEVEL_CLOUDS"), (fit, "CACHE_VOXEL_TREES"),
+                  (api, "SHARE_QUERY_VIEWS")]
     flags = [(m, f) for m, f in flags if hasattr(m, f)]
     saved = [getattr(m, f) for m, f in flags]
     for m, f in flags:
@@ -225,7 +228,7 @@ def main(argv=None) -> int:
     for row in rows:       # model loading, imports, warm-up: once, apart
         method, opts = row_opts[row]
         t0 = perf_counter()
-        with reuse_off(row == BEFORE):
+        with switched_off(row):
             res = regtool.register(pairs[0].query, pairs[0].ref, method=method, **opts)
         first_call[row] = {"seconds": perf_counter() - t0, "load": res.timings.get("load")}
     records = {r: [] for r in runs}
@@ -234,7 +237,7 @@ def main(argv=None) -> int:
         for run in runs:
             row, at_ref = run.removesuffix("@ref"), run.endswith("@ref")
             method, opts = row_opts[row]
-            with reuse_off(row == BEFORE):
+            with switched_off(row):
                 ref = pair.ref
                 if at_ref:
                     ref = prepared[row]        # one Reference per row: no row warms another's cache

@@ -152,7 +152,7 @@ def view_geometry(query_view, ref_view) -> dict:
     """What the consensus terms need of a pair (``regtool.verify.consensus``): the query points
     that measure pose displacement (query camera, m) and the reference extent (m)."""
     from regtool.verify.consensus import SAMPLE_POINTS
-    from regtool.verify.fit import even_indices
+    from regtool.geometry.sampling import even_indices
 
     pts = query_view.points[even_indices(len(query_view.points), SAMPLE_POINTS)]
     return {"query_points": np.round(pts, 6).tolist(), "ref_extent": float(ref_view.extent)}

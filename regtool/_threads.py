@@ -10,9 +10,22 @@ concurrently on their own threads) and restore the caller's setting afterwards.
 from __future__ import annotations
 
 import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
 DEFAULT_TORCH_THREADS = 1
+_SIDE_EXECUTOR: list = []
+_SIDE_LOCK = threading.Lock()
+
+
+def side_executor() -> ThreadPoolExecutor:
+    """The process's one kept thread for a call's side work (``regtool.pipeline.run.SIDE_WORK``:
+    what the second core does while the calling thread runs the model), made on first use."""
+    with _SIDE_LOCK:
+        if not _SIDE_EXECUTOR:
+            _SIDE_EXECUTOR.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="regtool-side"))
+        return _SIDE_EXECUTOR[0]
 
 
 def available_cores() -> int:

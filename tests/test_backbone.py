@@ -178,3 +178,30 @@ def test_sample_point_features_returns_tokens_at_their_centres_and_averages_betw
     assert torch.allclose(feats[:, 3], 0.5 * (tokens[:, :, 0, 0] + tokens[:, :, 0, 1]), atol=1e-5)
     with pytest.raises(InputError, match="uv_crop"):
         sample_point_features(tokens, torch.zeros(2, 4, 3))
+
+
+def test_folding_the_batch_norms_keeps_the_function_and_leaves_no_batch_norm():
+    import copy
+
+    import timm
+    from timm.layers.norm_act import BatchNormAct2d
+
+    from regtool.models.backbone import fold_batch_norms
+
+    torch.manual_seed(0)
+    net = timm.create_model("tf_efficientnet_lite0", pretrained=False).eval()
+    for module in net.modules():           # statistics unlike the identity, so the fold has work to do
+        if isinstance(module, BatchNormAct2d):
+            module.running_mean.uniform_(-0.5, 0.5)
+            module.running_var.uniform_(0.5, 2.0)
+            module.weight.data.uniform_(0.5, 1.5)
+            module.bias.data.uniform_(-0.3, 0.3)
+    folded = fold_batch_norms(copy.deepcopy(net))
+    assert not any(isinstance(m, BatchNormAct2d) for m in folded.modules())
+    assert fold_batch_norms(folded) is folded           # folding twice changes nothing
+    x = torch.rand(2, 3, 224, 224)
+    with torch.no_grad():
+        expected, got = net.forward_features(x), folded.forward_features(x)
+    assert float((got - expected).abs().max()) < 1e-4 * float(expected.abs().max())
+    # the shipped backbone is built folded
+    assert not any(isinstance(m, BatchNormAct2d) for m in get_backbone("efficientnet_lite0").modules())

@@ -201,6 +201,28 @@ def test_register_refine_option_improves_a_coarse_backend():
     assert near.sum() >= 6 and (fine_deg[near] <= coarse_deg[near] + 0.1).sum() >= near.sum() - 1, rows
 
 
+def test_a_cap_on_the_query_points_still_converges_and_bounds_each_level():
+    # The same pairs as the 10-degree test above, each level on at most 200 query points (of
+    # about 1500): point-to-plane still lands within 1 deg and 2 mm on 4 of 5.
+    mesh = asymmetric_mesh()
+    errors = []
+    for i in range(5):
+        rng = np.random.default_rng(1000 + i)
+        shift = rng.normal(size=3)
+        T = make_transform(random_rotation(rng, 10.0, 10.0), 0.01 * shift / np.linalg.norm(shift))
+        q, r = moved_pair(mesh, T, rng, n=1500)
+        qv, rv = view_from_point_cloud(q, "query"), view_from_point_cloud(r, "ref")
+        T_est, info = refine_pose(qv, rv, np.eye(4), max_source_points=200)
+        T_all, info_all = refine_pose(qv, rv, np.eye(4))
+        assert all(level["correspondences"] <= 200 for level in info["levels"])
+        assert max(level["correspondences"] for level in info_all["levels"]) > 200   # the cap had work to do
+        errors.append(pose_errors(T_est, T, qv.points))
+    assert sum(rot < 1.0 and disp < 0.002 for rot, disp in errors) >= 4, errors
+    for bad in (0, -5, 2.5, True):
+        with pytest.raises(InputError, match="max_source_points"):
+            refine_pose(qv, rv, np.eye(4), max_source_points=bad)
+
+
 def test_refine_rejects_unknown_methods_kernels_and_bad_initial_poses():
     rng = np.random.default_rng(6)
     qv, rv, _ = _pair(rng)

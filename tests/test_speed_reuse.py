@@ -1,7 +1,9 @@
 """What the speed work of issue 38 reuses gives the values it gave when rebuilt each call: the
 refinement's level clouds and the fit k-d trees kept on each view, the pool threads kept for the
 process, a reference set's query view shared by its references. Values only; timing is measured
-by examples/profile_register.py, never asserted here."""
+by examples/profile_register.py, never asserted here. The side thread's work (the query's backbone
+beside a fresh reference's encoding, the selection's inputs) gives the results of the same work
+on the calling thread."""
 from __future__ import annotations
 
 import threading
@@ -103,3 +105,52 @@ def test_a_set_prepares_the_query_once_where_its_views_agree_and_gives_the_same_
     assert (shared_crops, apart_crops) == (3, 4)        # each reference's crop, the query's once / twice
     np.testing.assert_array_equal(shared.object_pose, apart.object_pose)
     assert shared.confidence == apart.confidence
+
+
+def test_the_side_thread_builds_the_query_backbone_and_the_selection_inputs_and_changes_no_result(monkeypatch):
+    import regtool
+    from regtool.backends.cvsi import CVSIRegistrar
+    from regtool.data.pairs import load_pairs
+    from regtool.models.backbone import FrozenBackbone
+    from regtool.pipeline.selection import SelectionStage
+
+    pair = load_pairs("data_samples")[0]
+    threads = {"backbone": [], "prepare": []}
+    side_started = threading.Event()
+    stage_maps, prepare, encode = FrozenBackbone.stage_maps, SelectionStage.prepare, CVSIRegistrar.encode_reference
+
+    def stage_maps_noted(self, x):
+        threads["backbone"].append(threading.current_thread().name)
+        if threading.current_thread().name.startswith("regtool-side"):
+            side_started.set()
+        return stage_maps(self, x)
+
+    def encode_after_the_side_started(self, ref, seed=0):   # so that the side thread is not late on a busy machine
+        side_started.wait(timeout=20)
+        return encode(self, ref, seed)
+
+    monkeypatch.setattr(FrozenBackbone, "stage_maps", stage_maps_noted)
+    monkeypatch.setattr(CVSIRegistrar, "encode_reference", encode_after_the_side_started)
+    monkeypatch.setattr(SelectionStage, "prepare", lambda self: (
+        threads["prepare"].append(threading.current_thread().name), prepare(self))[1])
+    monkeypatch.setattr(run, "available_cores", lambda: 2)          # the side work needs a second core
+
+    def on_side(kind):
+        return [name.startswith("regtool-side") for name in threads[kind]]
+
+    beside = regtool.register(pair.query, pair.ref, seed=0, pool=None)
+    assert on_side("backbone") == [True, False] and on_side("prepare") == [True]   # the query's crop, the reference's
+    cached = regtool.prepare_reference(pair.ref)
+    regtool.register(pair.query, cached, seed=0, pool=None)          # fills the reference's encoding
+    threads["backbone"].clear()
+    threads["prepare"].clear()
+    regtool.register(pair.query, cached, seed=0, pool=None)
+    assert on_side("backbone") == [False] and on_side("prepare") == [True]   # no reference to encode beside it
+    monkeypatch.setattr(run, "SIDE_WORK", False)
+    side_started.set()
+    threads["backbone"].clear()
+    threads["prepare"].clear()
+    after = regtool.register(pair.query, pair.ref, seed=0, pool=None)
+    assert on_side("backbone") == [False, False] and not threads["prepare"]
+    np.testing.assert_array_equal(beside.transformation, after.transformation)
+    assert beside.confidence == after.confidence

@@ -34,8 +34,8 @@ from regtool.models.crops import cached_crop
 from regtool.models.inputs import collate, view_inputs
 from regtool.models.model import CVSIRegistrationModel, load_checkpoint
 from regtool.observation import Observation
-from regtool.preprocess import prepare_view
-from regtool.reference import reference_cached
+from regtool.preprocess import prepare_view, view_cache
+from regtool.reference import is_cached_view, reference_cached
 
 POOL_BACKENDS = ("vfm_fpfh", "fpfh_ransac", "fpfh_fgr", "ppf", "support_turns")   # backends allowed in cvsi's pool
 DEFAULT_POOL = ("vfm_fpfh", "ppf", "support_turns")   # the training-free members whose poses join the learned ones
@@ -132,13 +132,18 @@ class CVSIRegistrar:
         member on the same crop)."""
         if view.rgb is None or view.pixels is None:
             raise InputError("query/ref.rgb: method 'cvsi' needs RGB-D Observations with rgb")
-        size, backbone = self.config.crop_size, self.model.backbone
-        inputs = view_inputs(view, self.config, seed, crop=cached_crop(view, size), fine=self.model.fine is not None)
+        inputs = view_inputs(view, self.config, seed, crop=cached_crop(view, self.config.crop_size),
+                             fine=self.model.fine is not None)
         t0 = perf_counter()
-        maps = view_stage_maps(view, backbone, self.config.backbone_weights, size, device=self.device)
-        inputs["tokens"] = backbone.fuse_stages(maps)[0]
+        inputs["tokens"] = self.model.backbone.fuse_stages(self.stage_maps(view))[0]
         inputs.pop("crop")
         return inputs, perf_counter() - t0
+
+    def stage_maps(self, view) -> list[torch.Tensor]:
+        """The backbone's stage maps of a PreparedView's crop (``view_stage_maps``: computed once
+        and kept on the view)."""
+        return view_stage_maps(view, self.model.backbone, self.config.backbone_weights, self.config.crop_size,
+                               device=self.device)
 
     # --------------------------------------------------------------- API
     def encode_reference(self, ref, seed: int = 0) -> ReferenceEncoding:
@@ -282,9 +287,24 @@ class CVSIBackend(Backend):
             built.append(True)
             return self.registrar.encode_reference(ref, seed)
 
-        key = ("cvsi_encoding", id(self.registrar.model), str(self.options.weights), str(self.registrar.device),
-               int(seed), self.options.num_threads)
-        return reference_cached(ref, key, build), bool(built)
+        return reference_cached(ref, self._encoding_key(seed), build), bool(built)
+
+    def _encoding_key(self, seed: int) -> tuple:
+        return ("cvsi_encoding", id(self.registrar.model), str(self.options.weights), str(self.registrar.device),
+                int(seed), self.options.num_threads)
+
+    def side_work(self, query, ref, seed: int):
+        """What can run on another thread before ``propose(query, ref, seed)``: the query's
+        backbone maps where the reference is encoded now (``view_stage_maps`` keeps them on the
+        view; ``propose`` waits for them there), on a CPU. -> a () -> None, or None."""
+        if self.registrar.device.type != "cpu" or (is_cached_view(ref) and self._encoding_key(seed) in view_cache(ref).keys()):
+            return None
+
+        def run():
+            with torch_threads(self.options.num_threads):
+                self.registrar.stage_maps(query)
+
+        return run
 
     def propose(self, query, ref, seed: int) -> list[Candidate]:
         """The model's learned candidates of PreparedViews query, ref (the reference encoded once

@@ -20,6 +20,13 @@ def _as_points(points, name: str = "points") -> np.ndarray:
     return points
 
 
+def even_indices(n: int, max_points: int | None) -> np.ndarray:
+    """(M,) int64: at most max_points evenly spaced indices into range(n), deterministic."""
+    if max_points is None or n <= max_points:
+        return np.arange(n)
+    return np.linspace(0, n - 1, max_points).round().astype(np.int64)
+
+
 def random_indices(n_points: int, n_samples: int, seed: int = 0) -> np.ndarray:
     """(min(n_samples, n_points),) int64 sorted indices drawn without replacement, seeded."""
     if n_samples >= n_points:

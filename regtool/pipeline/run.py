@@ -19,7 +19,7 @@ from time import perf_counter
 
 import numpy as np
 
-from regtool._threads import available_cores, torch_threads
+from regtool._threads import available_cores, side_executor, torch_threads
 from regtool.backends.named_weights import named_verifier
 from regtool.backends.registry import BackendFailure, BackendOutput, Candidate
 from regtool.pipeline.selection import Selection, SelectionStage, Verification
@@ -134,7 +134,13 @@ def _run_learned(name, backend, recipe: Recipe, backends: dict, stage: Selection
         futures = {} if early else _start_pool(executor, pool_backends, query_view, ref_view, seed)
         key = (name, int(seed))
         if key not in stage.proposals:
-            stage.proposals[key] = backend.propose(query_view, ref_view, seed)
+            side = _start_side_work(backend, stage, query_view, ref_view, seed)
+            try:
+                stage.proposals[key] = backend.propose(query_view, ref_view, seed)
+            finally:
+                wait(side)
+            for future in side:
+                future.result()
         learned = stage.proposals[key]
         t0 = perf_counter()
         Ts = np.stack([c.pose for c in learned])
@@ -174,6 +180,23 @@ def _run_learned(name, backend, recipe: Recipe, backends: dict, stage: Selection
         out.info.update(pool_run=not stopped, p_learned=p_learned)
     out.timings["model_and_pool"] = perf_counter() - t_start
     return MethodRun(name, out, True, selection.consensus, dict(out.timings))
+
+
+# Where the process has a second core, the calling thread's model runs beside a kept side thread
+# (``regtool._threads.side_executor``) that builds, first, what the backend's ``side_work`` names
+# (cvsi: the query's backbone maps while the reference is encoded), then what the selection will
+# read (``SelectionStage.prepare``). Everything is kept on the views, so the results are the same
+# bit for bit (tests/test_speed_reuse.py). False: all on the calling thread (for timing).
+SIDE_WORK = True
+
+
+def _start_side_work(backend, stage: SelectionStage, query_view, ref_view, seed: int) -> list:
+    """-> the side thread's Futures (none with SIDE_WORK off or on one core)."""
+    if not SIDE_WORK or available_cores() < 2:
+        return []
+    executor = side_executor()
+    backend_work = getattr(backend, "side_work", lambda q, r, s: None)(query_view, ref_view, seed)
+    return [executor.submit(work) for work in (backend_work, stage.prepare) if work is not None]
 
 
 # The pool members run on threads kept for the process (one set per worker count) instead of

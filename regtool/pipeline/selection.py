@@ -14,7 +14,7 @@ import numpy as np
 
 from regtool.errors import InputError
 from regtool.geometry.se3 import distinct_poses
-from regtool.refine import refine_poses
+from regtool.refine import prepare_refinement, refine_poses
 from regtool.scales import check_metric_options
 from regtool.verify import PoseVerifier, Verifier, refine_checked, verify_pose
 from regtool.verify.consensus import consensus_terms
@@ -30,6 +30,12 @@ CANDIDATE_REFINE_LEVELS = ((0.04, 0.08), (0.04, 0.04))
 CANDIDATE_REFINE_ITERATIONS = 12
 PICK_REFINE_LEVELS = ((0.02, 0.02),)
 PICK_REFINE_ITERATIONS = 30
+# Query points per ICP level at most (``RefineOptions.max_source_points``): the candidates' ICP
+# took 0.3-4.8 ms per run on 330-1100 points, the pick's 3-29 ms on 1100-3300; capped, the cached
+# learned-only call is about 6% shorter, non-inferior on fresh view and challenging pairs and the
+# real queries (docs/speed.md).
+CANDIDATE_REFINE_MAX_POINTS = 500
+PICK_REFINE_MAX_POINTS = 1500
 
 
 @dataclass
@@ -84,7 +90,7 @@ class SelectionStage:
         self.verification = verification or Verification()
         self.verifier = self.verification.load()
         self.tau_rel = self.verification.tau_rel(ref_view.extent)
-        self._refined: dict = {}    # (levels, iterations, pose bytes) -> (refined pose, its scores)
+        self._refined: dict = {}    # (levels, iterations, max points, pose bytes) -> (refined pose, its scores)
         self._scored: dict = {}     # pose bytes -> its scores {name: float}
         self.proposals: dict = {}   # (method, seed) -> a learned backend's candidates on this pair
 
@@ -125,6 +131,19 @@ class SelectionStage:
         scores["total"] = np.array(scores["verifier"], dtype=np.float64, copy=True)
         return scores
 
+    def prepare(self) -> None:
+        """Build what scoring and refining this pair will read, kept on the views (the verifier's
+        images and k-d trees, the ICP levels' clouds): work that can run on another thread while
+        the candidates are still being made. The scores and poses are the same either way."""
+        for extended in {bool(self.verifier.extended_per_candidate), bool(self.verifier.extended_terms)}:
+            verifier = PoseVerifier.of_pair(self.query_view, self.ref_view, tau_rel=self.tau_rel, extended=extended)
+            if extended and not verifier.geometric_only:
+                verifier.query.point_normal, verifier.ref.point_normal   # noqa: B018 - built on first read
+        for levels, max_points in ((CANDIDATE_REFINE_LEVELS, CANDIDATE_REFINE_MAX_POINTS),
+                                   (PICK_REFINE_LEVELS, PICK_REFINE_MAX_POINTS)):
+            prepare_refinement(self.query_view, self.ref_view, "point_to_plane", levels=levels,
+                               max_source_points=max_points)
+
     # ------------------------------------------------------------- refinement
     def refine_best(self, Ts: np.ndarray, scores: dict, top: int,
                     unrefined: np.ndarray | None = None) -> tuple[np.ndarray, dict, dict]:
@@ -141,20 +160,23 @@ class SelectionStage:
         chosen = [int(order[i]) for i in distinct_poses(Ts[order], int(top), REFINE_DISTINCT_DEG,
                                                         REFINE_DISTINCT_REL * float(self.ref_view.extent))]
         Ts, scores = Ts.copy(), {k: np.array(v, copy=True) for k, v in scores.items()}
-        kept = self._replace_if_better(Ts, scores, chosen, CANDIDATE_REFINE_LEVELS, CANDIDATE_REFINE_ITERATIONS)
+        kept = self._replace_if_better(Ts, scores, chosen, CANDIDATE_REFINE_LEVELS, CANDIDATE_REFINE_ITERATIONS,
+                                       CANDIDATE_REFINE_MAX_POINTS)
         best = int(np.argmax(scores["total"]))
         fine_kept = [False] if unrefined[best] else \
-            self._replace_if_better(Ts, scores, [best], PICK_REFINE_LEVELS, PICK_REFINE_ITERATIONS)
+            self._replace_if_better(Ts, scores, [best], PICK_REFINE_LEVELS, PICK_REFINE_ITERATIONS, PICK_REFINE_MAX_POINTS)
         return Ts, scores, {"indices": chosen, "kept": kept, "fine_kept": fine_kept[0]}
 
-    def _replace_if_better(self, Ts, scores, indices, levels, iterations: int) -> list:
-        """In place: each candidate of ``indices`` refined at ``levels`` replaces Ts[i] and its
-        scores where its total is >= the candidate's -> per index, whether it did."""
-        keys = [(levels, iterations, Ts[i].tobytes()) for i in indices]
+    def _replace_if_better(self, Ts, scores, indices, levels, iterations: int, max_points: int | None) -> list:
+        """In place: each candidate of ``indices`` refined at ``levels`` (``iterations``, at most
+        ``max_points`` query points per level) replaces Ts[i] and its scores where its total is >=
+        the candidate's -> per index, whether it did."""
+        keys = [(levels, iterations, max_points, Ts[i].tobytes()) for i in indices]
         todo = [n for n, key in enumerate(keys) if key not in self._refined]
         if todo:
             refined, _ = refine_poses(self.query_view, self.ref_view, Ts[[indices[n] for n in todo]],
-                                      "point_to_plane", levels=levels, max_iterations=iterations)
+                                      "point_to_plane", levels=levels, max_iterations=iterations,
+                                      max_source_points=max_points)
             new = self.score(refined)
             for m, n in enumerate(todo):
                 self._refined[keys[n]] = (refined[m], {k: v[m] for k, v in new.items()})

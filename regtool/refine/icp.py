@@ -30,6 +30,7 @@ import numpy as np
 from regtool._threads import open3d_threads
 from regtool.errors import InputError
 from regtool.geometry.normals import downsample_with_normals
+from regtool.geometry.sampling import even_indices
 from regtool.scales import check_metric_options, is_finite_number
 
 REFINE_METHODS = ("icp", "point_to_point", "point_to_plane", "colored_icp", "gicp")
@@ -69,6 +70,8 @@ class RefineOptions:
         relative_rmse: the inlier RMSE change of that stopping rule (metres)
         levels_m: (voxel, max_distance) pairs in metres; replace ``levels`` when given
         normal_radius: the normal radius in metres; replaces ``normal_radius_rel`` when given
+        max_source_points: a level's query points at most (evenly spaced in the voxelised
+            cloud's order; None: all): ICP's time grows with them
     """
 
     levels: tuple = ((0.04, 0.08), (0.04, 0.04), (0.02, 0.02))
@@ -79,6 +82,7 @@ class RefineOptions:
     relative_rmse: float = 1e-6
     levels_m: tuple | None = None
     normal_radius: float | None = None
+    max_source_points: int | None = None
 
     def __post_init__(self):
         if self.kernel not in KERNELS:
@@ -97,9 +101,11 @@ class RefineOptions:
             check_metric_options(self, ("normal_radius",))
         except ValueError as exc:
             raise InputError(str(exc)) from exc
-        if isinstance(self.max_iterations, bool) or not isinstance(self.max_iterations, numbers.Integral) \
-                or self.max_iterations < 1:
-            raise InputError(f"max_iterations: expected a positive integer, got {self.max_iterations!r}")
+        for name in ("max_iterations", "max_source_points"):
+            value = getattr(self, name)
+            if (value is not None or name == "max_iterations") and (
+                    isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1):
+                raise InputError(f"{name}: expected a positive integer, got {value!r}")
         for name in ("normal_radius_rel", "relative_fitness", "relative_rmse"):
             value = getattr(self, name)
             if not is_finite_number(value) or value < 0 or (value == 0 and name == "normal_radius_rel"):
@@ -214,15 +220,43 @@ def refine_poses(query_view, ref_view, T_inits, method: str = "point_to_plane",
     Returns ((K, 4, 4) float64, K info dicts)."""
     from regtool._o3d import o3d
 
+    T_inits = np.asarray(T_inits, dtype=np.float64)
+    if T_inits.ndim != 3 or T_inits.shape[1:] != (4, 4) or not np.all(np.isfinite(T_inits)):
+        raise InputError(f"T_inits: expected finite (K, 4, 4) transforms, got shape {T_inits.shape}")
+    method, opts, levels, level_clouds, base = _prepare_levels(query_view, ref_view, method, options)
+    if level_clouds is None:
+        info = {**base, "levels": [], "note": "clouds too small or degenerate for ICP; pose returned unchanged",
+                "fitness": 0.0, "inlier_rmse": 0.0, "skipped": True}
+        return T_inits.copy(), [dict(info) for _ in T_inits]
+    criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
+        opts.relative_fitness, opts.relative_rmse, int(opts.max_iterations))
+    refined, infos = [], []
+    extent = float(ref_view.extent)
+    with open3d_threads(ICP_THREADS):
+        for T_init in T_inits:
+            T, info = _refine_one(method, T_init, level_clouds, levels, opts, base, criteria, extent)
+            refined.append(T)
+            infos.append(info)
+    return np.stack(refined), infos
+
+
+def prepare_refinement(query_view, ref_view, method: str = "point_to_plane", **options) -> None:
+    """Build the levels' clouds that ``refine_poses`` with these arguments reads, kept on the
+    views (CACHE_LEVEL_CLOUDS), so that a later refinement finds them: work that can run on
+    another thread before the poses to refine exist."""
+    _prepare_levels(query_view, ref_view, method, options)
+
+
+def _prepare_levels(query_view, ref_view, method: str, options: dict):
+    """-> (the method ICP runs, RefineOptions, the levels in metres, {voxel: (query cloud,
+    reference cloud) or None} or None where a cloud is too small or degenerate for ICP, the
+    info every pose's dict starts from)."""
     if method not in REFINE_METHODS:
         raise InputError(f"refine: expected one of {list(REFINE_METHODS)}, got {method!r}")
     try:
         opts = RefineOptions(**options)
     except TypeError as exc:
         raise InputError(f"refine options: {exc}") from exc
-    T_inits = np.asarray(T_inits, dtype=np.float64)
-    if T_inits.ndim != 3 or T_inits.shape[1:] != (4, 4) or not np.all(np.isfinite(T_inits)):
-        raise InputError(f"T_inits: expected finite (K, 4, 4) transforms, got shape {T_inits.shape}")
     base = {"method": method, "kernel": opts.kernel}
     if method == "colored_icp" and (query_view.colors is None or ref_view.colors is None):
         method = "point_to_plane"
@@ -237,25 +271,14 @@ def refine_poses(query_view, ref_view, T_inits, method: str = "point_to_plane",
                      "normal_radius": float(radius)}
     if len(query_view.points) < MIN_REFINE_POINTS or len(ref_view.points) < MIN_REFINE_POINTS \
             or _is_degenerate(query_view.points) or _is_degenerate(ref_view.points):
-        info = {**base, "levels": [], "note": "clouds too small or degenerate for ICP; pose returned unchanged",
-                "fitness": 0.0, "inlier_rmse": 0.0, "skipped": True}
-        return T_inits.copy(), [dict(info) for _ in T_inits]
-
+        return method, opts, levels, None, base
     query_pcd, ref_pcd = functools.cache(query_view.point_cloud), functools.cache(ref_view.point_cloud)   # built on demand
     level_clouds = {}    # levels at one voxel share their clouds
     for voxel, _ in levels:
         if voxel not in level_clouds:
             level_clouds[voxel] = _level_clouds(query_view, ref_view, query_pcd, ref_pcd, voxel, radius,
                                                 source_normals=method in ("colored_icp", "gicp"))
-    criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
-        opts.relative_fitness, opts.relative_rmse, int(opts.max_iterations))
-    refined, infos = [], []
-    with open3d_threads(ICP_THREADS):
-        for T_init in T_inits:
-            T, info = _refine_one(method, T_init, level_clouds, levels, opts, base, criteria, extent)
-            refined.append(T)
-            infos.append(info)
-    return np.stack(refined), infos
+    return method, opts, levels, level_clouds, base
 
 
 def _refine_one(method: str, T_init: np.ndarray, level_clouds: dict, levels, opts: RefineOptions, base: dict,
@@ -268,6 +291,8 @@ def _refine_one(method: str, T_init: np.ndarray, level_clouds: dict, levels, opt
             continue
         src, tgt = level_clouds[voxel]
         src = _within_reach(src, tgt, T, max_dist + REFINE_REACH_SLACK_REL * extent)
+        if opts.max_source_points is not None and len(src.points) > opts.max_source_points:
+            src = src.select_by_index(even_indices(len(src.points), opts.max_source_points))
         if len(src.points) < MIN_REFINE_POINTS:
             continue
         result = _icp(method, src, tgt, max_dist, T, _kernel(opts.kernel, max_dist), criteria)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from regtool.verify.fit import even_indices
+from regtool.geometry.sampling import even_indices
 
 NEAR_REL = 0.1            # poses closer than this x the reference extent count as the same pose
 MARGIN_CAP = 10.0

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from regtool.geometry.sampling import even_indices
+
 FITNESS_THRESHOLD_REL = 0.02   # of the reference extent (DESIGN.md): the default inlier distance
 FITNESS_VOXEL_REL = 0.01       # clouds are voxelised at this x the reference extent before scoring
 
@@ -95,13 +97,6 @@ def even_subset(points: np.ndarray, max_points: int | None) -> np.ndarray:
     if max_points is None or len(points) <= max_points:
         return points
     return points[even_indices(len(points), max_points)]
-
-
-def even_indices(n: int, max_points: int | None) -> np.ndarray:
-    """(M,) int64: at most max_points evenly spaced indices into range(n), deterministic."""
-    if max_points is None or n <= max_points:
-        return np.arange(n)
-    return np.linspace(0, n - 1, max_points).round().astype(np.int64)
 
 
 def evaluate_fit(query_view, ref_view, T: np.ndarray, threshold: float) -> tuple[float, float]:

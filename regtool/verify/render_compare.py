@@ -60,8 +60,9 @@ from functools import cached_property
 import numpy as np
 
 from regtool.errors import InputError
+from regtool.geometry.sampling import even_indices
 from regtool.preprocess import view_cached
-from regtool.verify.fit import FitScorer, even_indices
+from regtool.verify.fit import FitScorer
 
 TAU_REL = 0.03            # depth tolerance, x the reference extent
 WINDOW_PX = 2             # half-size of the observed-depth window (pixels)
