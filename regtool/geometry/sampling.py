@@ -39,10 +39,9 @@ def farthest_point_indices(points, n_samples: int, seed: int = 0) -> np.ndarray:
     """(min(n_samples, N),) int64 indices of a farthest point sampling of points (N, 3).
 
     Open3D's ``farthest_point_down_sample`` does the work; the start point is drawn from ``seed``
-    (deterministic). Indices are recovered exactly, as Open3D copies the chosen points.
+    (deterministic). Each point carries its index as its colour's first channel, which Open3D
+    copies with the chosen points: the indices come back exactly, without a search.
     """
-    from scipy.spatial import cKDTree
-
     from regtool._o3d import o3d
 
     points = _as_points(points)
@@ -53,9 +52,11 @@ def farthest_point_indices(points, n_samples: int, seed: int = 0) -> np.ndarray:
         raise InputError(f"n_samples: expected a positive count, got {n_samples}")
     start = int(np.random.default_rng(seed).integers(n))
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    sampled = np.asarray(pcd.farthest_point_down_sample(int(n_samples), start_index=start).points)
-    _, idx = cKDTree(points).query(sampled)
-    return np.asarray(idx, dtype=np.int64)
+    index_colour = np.zeros((n, 3))
+    index_colour[:, 0] = np.arange(n)
+    pcd.colors = o3d.utility.Vector3dVector(index_colour)
+    sampled = pcd.farthest_point_down_sample(int(n_samples), start_index=start)
+    return np.asarray(sampled.colors)[:, 0].astype(np.int64)
 
 
 # Open3D's voxel grid indexes each axis with a C int: a cloud wider than this many cells is refused.
