@@ -28,6 +28,27 @@ def side_executor() -> ThreadPoolExecutor:
         return _SIDE_EXECUTOR[0]
 
 
+def forget_in_forked_child(executors, make_lock) -> None:
+    """Threads do not survive ``fork``: in a forked child a kept executor would queue work that no
+    thread runs (a hang). ``executors``: the container (list or dict) of kept executors, emptied in
+    the child so the first call there makes new ones; ``make_lock``: () -> None, replacing the lock
+    that guards it (the parent may have held it while forking)."""
+    def reset():
+        executors.clear()
+        make_lock()
+
+    if hasattr(os, "register_at_fork"):
+        os.register_at_fork(after_in_child=reset)
+
+
+def _new_side_lock() -> None:
+    global _SIDE_LOCK
+    _SIDE_LOCK = threading.Lock()
+
+
+forget_in_forked_child(_SIDE_EXECUTOR, _new_side_lock)
+
+
 def available_cores() -> int:
     """CPU cores this process may run on (the affinity mask where the OS has one)."""
     try:

@@ -3,7 +3,7 @@ refinement's level clouds and the fit k-d trees kept on each view, the pool thre
 process, a reference set's query view shared by its references. Values only; timing is measured
 by examples/profile_register.py, never asserted here. The side thread's work (the query's backbone
 beside a fresh reference's encoding, the selection's inputs) gives the results of the same work
-on the calling thread."""
+on the calling thread; a process forked after the kept threads exist makes its own."""
 from __future__ import annotations
 
 import threading
@@ -154,3 +154,31 @@ def test_the_side_thread_builds_the_query_backbone_and_the_selection_inputs_and_
     assert on_side("backbone") == [False, False] and not threads["prepare"]
     np.testing.assert_array_equal(beside.transformation, after.transformation)
     assert beside.confidence == after.confidence
+
+
+def _register_in_child(pair, results):
+    import regtool
+
+    res = regtool.register(pair.query, pair.ref, seed=0, stop_above=None)   # the pool and the side thread
+    results.put(float(res.confidence))
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs fork")
+def test_a_forked_child_makes_its_own_kept_threads_instead_of_hanging():
+    import multiprocessing
+
+    import regtool
+    from regtool.data.pairs import load_pairs
+
+    pair = load_pairs("data_samples")[0]
+    parent = regtool.register(pair.query, pair.ref, seed=0, stop_above=None)   # the kept threads exist now
+    ctx = multiprocessing.get_context("fork")
+    results = ctx.Queue()
+    child = ctx.Process(target=_register_in_child, args=(pair, results))
+    child.start()
+    child.join(120)
+    hung = child.is_alive()
+    if hung:
+        child.kill()
+    assert not hung and child.exitcode == 0
+    assert results.get(timeout=5) == float(parent.confidence)

@@ -21,7 +21,7 @@ from time import perf_counter
 
 import numpy as np
 
-from regtool._threads import available_cores, side_executor, torch_threads
+from regtool._threads import available_cores, forget_in_forked_child, side_executor, torch_threads
 from regtool.backends.named_weights import named_verifier
 from regtool.backends.registry import BackendFailure, BackendOutput, Candidate
 from regtool.pipeline.selection import Selection, SelectionStage, Verification
@@ -208,6 +208,14 @@ def _start_side_work(backend, stage: SelectionStage, query_view, ref_view, seed:
 KEEP_POOL_THREADS = True
 _EXECUTORS: dict = {}
 _EXECUTORS_LOCK = threading.Lock()
+
+
+def _new_executors_lock() -> None:
+    global _EXECUTORS_LOCK
+    _EXECUTORS_LOCK = threading.Lock()
+
+
+forget_in_forked_child(_EXECUTORS, _new_executors_lock)
 
 
 @contextmanager
