@@ -1,5 +1,5 @@
 """Thread budgets: torch's intra-op threads during regtool's inference, Open3D's during ICP, and
-pool workers.
+the kept executors of the pool workers and the side work.
 
 On a CPU that other processes keep busy, torch's OpenMP threads stall at their barriers: the
 EfficientNet-Lite0 backbone took 4.2 s per batch of two crops with 2 threads and 0.07-0.11 s
@@ -15,38 +15,31 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
 DEFAULT_TORCH_THREADS = 1
-_SIDE_EXECUTOR: list = []
-_SIDE_LOCK = threading.Lock()
+_KEPT_EXECUTORS: dict = {}       # (thread name prefix, workers) -> ThreadPoolExecutor
+_KEPT_LOCK = threading.Lock()
 
 
-def side_executor() -> ThreadPoolExecutor:
-    """The process's one kept thread for a call's side work (``regtool.pipeline.run.SIDE_WORK``:
-    what the second core does while the calling thread runs the model), made on first use."""
-    with _SIDE_LOCK:
-        if not _SIDE_EXECUTOR:
-            _SIDE_EXECUTOR.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="regtool-side"))
-        return _SIDE_EXECUTOR[0]
+def kept_executor(prefix: str, workers: int) -> ThreadPoolExecutor:
+    """The process's kept executor of ``workers`` threads named ``prefix`` (the pool members'
+    "regtool-pool", the side work's "regtool-side"), made on first use and reused by every call."""
+    with _KEPT_LOCK:
+        key = (prefix, int(workers))
+        if key not in _KEPT_EXECUTORS:
+            _KEPT_EXECUTORS[key] = ThreadPoolExecutor(max_workers=int(workers), thread_name_prefix=prefix)
+        return _KEPT_EXECUTORS[key]
 
 
-def forget_in_forked_child(executors, make_lock) -> None:
-    """Threads do not survive ``fork``: in a forked child a kept executor would queue work that no
-    thread runs (a hang). ``executors``: the container (list or dict) of kept executors, emptied in
-    the child so the first call there makes new ones; ``make_lock``: () -> None, replacing the lock
-    that guards it (the parent may have held it while forking)."""
-    def reset():
-        executors.clear()
-        make_lock()
-
-    if hasattr(os, "register_at_fork"):
-        os.register_at_fork(after_in_child=reset)
+def _forget_kept_executors() -> None:
+    """In a forked child: threads do not survive ``fork``, so a kept executor would queue work that
+    no thread runs (a hang); the child makes its own on first use, under a new lock (the parent
+    may have held the old one while forking)."""
+    global _KEPT_LOCK
+    _KEPT_EXECUTORS.clear()
+    _KEPT_LOCK = threading.Lock()
 
 
-def _new_side_lock() -> None:
-    global _SIDE_LOCK
-    _SIDE_LOCK = threading.Lock()
-
-
-forget_in_forked_child(_SIDE_EXECUTOR, _new_side_lock)
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_kept_executors)
 
 
 def available_cores() -> int:

@@ -75,6 +75,11 @@ class Backend:
     def estimate(self, query, ref, seed: int) -> BackendOutput:  # pragma: no cover - interface
         raise NotImplementedError
 
+    def side_work(self, query, ref, seed: int):
+        """What another thread may compute before ``propose(query, ref, seed)`` runs, kept where
+        ``propose`` finds it (``regtool.pipeline.run.SIDE_WORK``): a () -> None, or None for nothing."""
+        return None
+
     def propose(self, query, ref, seed: int) -> list[Candidate]:
         """Candidate poses of PreparedViews query, ref: by default the one ``estimate`` returns
         (a BackendFailure propagates)."""

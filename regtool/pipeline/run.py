@@ -13,7 +13,6 @@ read: the same results, sooner.
 from __future__ import annotations
 
 import copy
-import threading
 from concurrent.futures import ThreadPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -21,7 +20,7 @@ from time import perf_counter
 
 import numpy as np
 
-from regtool._threads import available_cores, forget_in_forked_child, side_executor, torch_threads
+from regtool._threads import available_cores, kept_executor, torch_threads
 from regtool.backends.named_weights import named_verifier
 from regtool.backends.registry import BackendFailure, BackendOutput, Candidate
 from regtool.pipeline.selection import Selection, SelectionStage, Verification
@@ -185,7 +184,7 @@ def _run_learned(name, backend, recipe: Recipe, backends: dict, stage: Selection
 
 
 # Where the process has a second core, the calling thread's model runs beside a kept side thread
-# (``regtool._threads.side_executor``) that builds, first, what the backend's ``side_work`` names
+# (``regtool._threads.kept_executor``) that builds, first, what the backend's ``side_work`` names
 # (cvsi: the query's backbone maps while the reference is encoded), then what the selection will
 # read (``SelectionStage.prepare``). Everything is kept on the views, so the results are the same
 # bit for bit (tests/test_speed_reuse.py). False: all on the calling thread (for timing).
@@ -196,9 +195,9 @@ def _start_side_work(backend, stage: SelectionStage, query_view, ref_view, seed:
     """-> the side thread's Futures (none with SIDE_WORK off or on one core)."""
     if not SIDE_WORK or available_cores() < 2:
         return []
-    executor = side_executor()
-    backend_work = getattr(backend, "side_work", lambda q, r, s: None)(query_view, ref_view, seed)
-    return [executor.submit(work) for work in (backend_work, stage.prepare) if work is not None]
+    executor = kept_executor("regtool-side", 1)
+    return [executor.submit(work) for work in (backend.side_work(query_view, ref_view, seed), stage.prepare)
+            if work is not None]
 
 
 # The pool members run on threads kept for the process (one set per worker count) instead of
@@ -206,16 +205,6 @@ def _start_side_work(backend, stage: SelectionStage, query_view, ref_view, seed:
 # 0.06 s for the new thread to run; outside the profiler the gain is within that machine's noise
 # (docs/speed.md). False: a new ThreadPoolExecutor per call (for timing only).
 KEEP_POOL_THREADS = True
-_EXECUTORS: dict = {}
-_EXECUTORS_LOCK = threading.Lock()
-
-
-def _new_executors_lock() -> None:
-    global _EXECUTORS_LOCK
-    _EXECUTORS_LOCK = threading.Lock()
-
-
-forget_in_forked_child(_EXECUTORS, _new_executors_lock)
 
 
 @contextmanager
@@ -228,12 +217,7 @@ def _pool_executor(workers: int):
         with ThreadPoolExecutor(max_workers=workers) as executor:
             yield executor
         return
-    with _EXECUTORS_LOCK:
-        executor = _EXECUTORS.get(workers)
-        if executor is None:
-            executor = _EXECUTORS[workers] = ThreadPoolExecutor(max_workers=workers,
-                                                                thread_name_prefix="regtool-pool")
-    submitted = _Submitted(executor)
+    submitted = _Submitted(kept_executor("regtool-pool", workers))
     try:
         yield submitted
     finally:
