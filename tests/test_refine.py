@@ -26,16 +26,22 @@ def _colour(view, T_to_model):
 # Measured over 30 pairs (rng 1000-1029): every variant ended within 1 deg and 2 mm on all 30
 # (worst: icp and point_to_point 0.93 deg / 0.4 mm, point_to_plane 0.2 deg, colored_icp 0.14 deg,
 # gicp 0.37 deg), fitness 0.68 at least. So 4 of 5 pairs.
-@pytest.mark.parametrize("method", REFINE_METHODS)
-def test_every_icp_variant_converges_from_a_10_degree_1_cm_perturbation(method):
+def _ten_degree_pairs():
+    """The 5 pairs (rng 1000-1004) of an asymmetric mesh turned by 10 deg and shifted by 1 cm:
+    yields (query view, reference view, the true T_ref_from_query)."""
     mesh = asymmetric_mesh()
-    errors = []
     for i in range(5):
         rng = np.random.default_rng(1000 + i)
         shift = rng.normal(size=3)
         T = make_transform(random_rotation(rng, 10.0, 10.0), 0.01 * shift / np.linalg.norm(shift))
         q, r = moved_pair(mesh, T, rng, n=1500)
-        qv, rv = view_from_point_cloud(q, "query"), view_from_point_cloud(r, "ref")
+        yield view_from_point_cloud(q, "query"), view_from_point_cloud(r, "ref"), T
+
+
+@pytest.mark.parametrize("method", REFINE_METHODS)
+def test_every_icp_variant_converges_from_a_10_degree_1_cm_perturbation(method):
+    errors = []
+    for qv, rv, T in _ten_degree_pairs():
         _colour(qv, T)
         _colour(rv, np.eye(4))
         T_est, info = refine_pose(qv, rv, np.eye(4), method=method)
@@ -204,16 +210,10 @@ def test_register_refine_option_improves_a_coarse_backend():
 def test_a_cap_on_the_query_points_still_converges_and_bounds_each_level():
     # The same pairs as the 10-degree test above, each level on at most 200 query points (of
     # about 1500): point-to-plane still lands within 1 deg and 2 mm on 4 of 5.
-    mesh = asymmetric_mesh()
     errors = []
-    for i in range(5):
-        rng = np.random.default_rng(1000 + i)
-        shift = rng.normal(size=3)
-        T = make_transform(random_rotation(rng, 10.0, 10.0), 0.01 * shift / np.linalg.norm(shift))
-        q, r = moved_pair(mesh, T, rng, n=1500)
-        qv, rv = view_from_point_cloud(q, "query"), view_from_point_cloud(r, "ref")
+    for qv, rv, T in _ten_degree_pairs():
         T_est, info = refine_pose(qv, rv, np.eye(4), max_source_points=200)
-        T_all, info_all = refine_pose(qv, rv, np.eye(4))
+        _, info_all = refine_pose(qv, rv, np.eye(4))
         assert all(level["correspondences"] <= 200 for level in info["levels"])
         assert max(level["correspondences"] for level in info_all["levels"]) > 200   # the cap had work to do
         errors.append(pose_errors(T_est, T, qv.points))
