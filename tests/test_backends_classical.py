@@ -81,6 +81,51 @@ def test_icp_alone_does_not_recover_a_half_turn():
     assert _success_rate("icp", 150, 180, 4, seed=1, rot_deg=2.0, disp_m=0.003) < 0.5
 
 
+def _half_turn_started_near_the_truth(trials: int, seed: int, start_deg: float, **options) -> float:
+    """Success rate of ``icp`` with ``init`` = the true half turn moved by ``start_deg`` about a
+    random axis through the shape and 3 mm: what a tracker's previous pose gives it."""
+    rng = np.random.default_rng(seed)
+    mesh = asymmetric_mesh()
+    ok = 0
+    for _ in range(trials):
+        T = make_transform(random_rotation(rng, 180, 150), rng.normal(size=3) * 0.01)
+        q, r = moved_pair(mesh, T, rng, n=1000, noise=0.0005, outlier_frac=0.05)
+        centre = np.asarray(r.points).mean(axis=0)
+        start = rotation_about(centre, random_rotation(rng, start_deg, start_deg),
+                               0.003 * rng.normal(size=3) / np.sqrt(3)) @ T
+        res = regtool.register(q, r, method="icp", init=start, **options)
+        assert res.info["initial_pose"] == "init"
+        ok += _success(res.transformation, T, np.asarray(q.points)[:1000], 2.0, 0.02 * EXTENT)
+    return ok / trials
+
+
+@pytest.mark.parametrize("options", [{}, {"levels": ((0.04, 0.08), (0.02, 0.02)), "max_points": 500, "max_iterations": 20}],
+                         ids=["default-levels", "tracking-levels"])
+def test_icp_from_init_near_a_half_turn_recovers_it(options):
+    """The half turn that centroid-started ICP misses (above), from 8 deg off the truth."""
+    assert _half_turn_started_near_the_truth(5, seed=2, start_deg=8.0, **options) >= 0.8
+
+
+@pytest.mark.parametrize("init,field", [(np.eye(3), "shape"), (np.full((4, 4), np.nan), "NaN"),
+                                        (np.diag([1.0, 1.0, 2.0, 1.0]), "rotation"), ("identity", "numeric")])
+def test_icp_init_that_is_not_a_rigid_transform_is_an_input_error(init, field):
+    q, r = _pair_for_determinism()
+    with pytest.raises(InputError, match=f"init.*{field}|{field}.*init|init: expected"):
+        regtool.register(q, r, method="icp", init=init)
+
+
+def test_icp_init_keeps_every_digit_so_two_nearby_starts_are_two_backends():
+    """Backend instances are kept per repr of their options: a start 1e-12 m away must not reuse
+    the other's instance (a tracker's consecutive poses can be that close)."""
+    from regtool.backends.registry import get_backend
+
+    T = np.eye(4)
+    T_near = T.copy()
+    T_near[0, 3] = 1e-12
+    a, b = get_backend("icp", {"init": T}), get_backend("icp", {"init": T_near})
+    assert a is not b and b.options.init[0][3] == 1e-12 and a.options.init == tuple(map(tuple, T))
+
+
 @pytest.mark.parametrize("method", ["fpfh_ransac", "ppf"])
 def test_symmetric_box_is_recovered_up_to_its_symmetries(method):
     rng = np.random.default_rng(11)
