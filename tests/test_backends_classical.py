@@ -120,10 +120,11 @@ def test_icp_init_keeps_every_digit_so_two_nearby_starts_are_two_backends():
     from regtool.backends.registry import get_backend
 
     T = np.eye(4)
+    T[0, 3] = 0.1
     T_near = T.copy()
-    T_near[0, 3] = 1e-12
+    T_near[0, 3] = 0.1 + 1e-12          # numpy's repr prints both as 0.1
     a, b = get_backend("icp", {"init": T}), get_backend("icp", {"init": T_near})
-    assert a is not b and b.options.init[0][3] == 1e-12 and a.options.init == tuple(map(tuple, T))
+    assert a is not b and b.options.init[0][3] == 0.1 + 1e-12 and a.options.init == tuple(map(tuple, T))
 
 
 @pytest.mark.parametrize("method", ["fpfh_ransac", "ppf"])
