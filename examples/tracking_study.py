@@ -1,5 +1,7 @@
-"""Tracking: ``icp`` started from a pose near the truth (``init=``, the previous frame's pose of
-a tracker) against the default ``cvsi`` from nothing, on the same pairs and cached references.
+"""Tracking: ``icp`` from a start near the true pose against the default ``cvsi`` from nothing.
+
+The start is what a tracker has, its previous frame's pose (``register(..., method="icp",
+init=T)``); both run on the same pairs against cached references.
 
     python examples/tracking_study.py --data view-pairs --pairs 40
     python examples/tracking_study.py --data data_samples/real/ycbv_000629 --pairs 12 --deg 5,20
@@ -20,8 +22,8 @@ would, and scores the result afterwards. Rows:
   of docs/speed.md).
 
 Prints per row and angle (AR_MSSD + AR_MSPD) / 2 (%), the share right (MSSD < 0.1 d), the median
-seconds per call (cached reference, after one warm-up call per pair), and for ``icp track`` the
-AUROC of its confidence (right against wrong) and how often the fallback ran.
+seconds per call (cached reference, after one warm-up call per pair), and the AUROC of each
+row's ``res.confidence`` (right against wrong), or for the fallback rows how often it ran.
 """
 from __future__ import annotations
 
