@@ -25,11 +25,14 @@ from regtool.verify.render_compare import TAU_REL
 REFINE_DISTINCT_DEG = 5.0
 REFINE_DISTINCT_REL = 0.05
 # The candidates' ICP: the coarse levels of regtool.refine (voxel, max distance, x the reference
-# extent) with fewer iterations; then the fine level on the pick alone.
+# extent) with fewer iterations; then the fine level on the pick alone. Point-to-plane both
+# (generalized ICP for the candidates failed on tuning challenging pairs: docs/speed.md).
 CANDIDATE_REFINE_LEVELS = ((0.04, 0.08), (0.04, 0.04))
 CANDIDATE_REFINE_ITERATIONS = 12
+CANDIDATE_REFINE_METHOD = "point_to_plane"
 PICK_REFINE_LEVELS = ((0.02, 0.02),)
 PICK_REFINE_ITERATIONS = 30
+PICK_REFINE_METHOD = "point_to_plane"
 # Query points per ICP level at most (``RefineOptions.max_source_points``): the candidates' ICP
 # took 0.3-4.8 ms per run on 330-1100 points, the pick's 3-29 ms on 1100-3300; capped, the cached
 # learned-only call is about 6% shorter, non-inferior on fresh view and challenging pairs and the
@@ -90,7 +93,7 @@ class SelectionStage:
         self.verification = verification or Verification()
         self.verifier = self.verification.load()
         self.tau_rel = self.verification.tau_rel(ref_view.extent)
-        self._refined: dict = {}    # (levels, iterations, max points, pose bytes) -> (refined pose, its scores)
+        self._refined: dict = {}    # (method, levels, iterations, max points, pose bytes) -> (pose, its scores)
         self._scored: dict = {}     # pose bytes -> its scores {name: float}
         self.proposals: dict = {}   # (method, seed) -> a learned backend's candidates on this pair
 
@@ -139,18 +142,17 @@ class SelectionStage:
             verifier = PoseVerifier.of_pair(self.query_view, self.ref_view, tau_rel=self.tau_rel, extended=extended)
             if extended and not verifier.geometric_only:
                 verifier.query.point_normal, verifier.ref.point_normal   # noqa: B018 - built on first read
-        for levels, max_points in ((CANDIDATE_REFINE_LEVELS, CANDIDATE_REFINE_MAX_POINTS),
-                                   (PICK_REFINE_LEVELS, PICK_REFINE_MAX_POINTS)):
-            prepare_refinement(self.query_view, self.ref_view, "point_to_plane", levels=levels,
-                               max_source_points=max_points)
+        for method, levels, max_points in ((CANDIDATE_REFINE_METHOD, CANDIDATE_REFINE_LEVELS, CANDIDATE_REFINE_MAX_POINTS),
+                                           (PICK_REFINE_METHOD, PICK_REFINE_LEVELS, PICK_REFINE_MAX_POINTS)):
+            prepare_refinement(self.query_view, self.ref_view, method, levels=levels, max_source_points=max_points)
 
     # ------------------------------------------------------------- refinement
     def refine_best(self, Ts: np.ndarray, scores: dict, top: int,
                     unrefined: np.ndarray | None = None) -> tuple[np.ndarray, dict, dict]:
-        """Point-to-plane ICP of the best candidates, in two steps: the ``top`` best by total that
+        """ICP of the best candidates, in two steps: the ``top`` best by total that
         differ from every better one by more than REFINE_DISTINCT_DEG or REFINE_DISTINCT_REL x the
-        reference extent, at CANDIDATE_REFINE_LEVELS; then the best after that at
-        PICK_REFINE_LEVELS. A refined pose replaces its candidate (pose and scores) where its total
+        reference extent, by CANDIDATE_REFINE_METHOD at CANDIDATE_REFINE_LEVELS; then the best after
+        that by PICK_REFINE_METHOD at PICK_REFINE_LEVELS. A refined pose replaces its candidate (pose and scores) where its total
         is at least the candidate's. -> (new Ts, new scores: copies; info {indices, kept, fine_kept}).
         A pose refined at the same levels before, in this stage, is not refined again.
         ``unrefined`` (K,) bool: candidates left as they are (in neither step; they still compete)."""
@@ -160,23 +162,24 @@ class SelectionStage:
         chosen = [int(order[i]) for i in distinct_poses(Ts[order], int(top), REFINE_DISTINCT_DEG,
                                                         REFINE_DISTINCT_REL * float(self.ref_view.extent))]
         Ts, scores = Ts.copy(), {k: np.array(v, copy=True) for k, v in scores.items()}
-        kept = self._replace_if_better(Ts, scores, chosen, CANDIDATE_REFINE_LEVELS, CANDIDATE_REFINE_ITERATIONS,
-                                       CANDIDATE_REFINE_MAX_POINTS)
+        kept = self._replace_if_better(Ts, scores, chosen, CANDIDATE_REFINE_METHOD, CANDIDATE_REFINE_LEVELS,
+                                       CANDIDATE_REFINE_ITERATIONS, CANDIDATE_REFINE_MAX_POINTS)
         best = int(np.argmax(scores["total"]))
         fine_kept = [False] if unrefined[best] else \
-            self._replace_if_better(Ts, scores, [best], PICK_REFINE_LEVELS, PICK_REFINE_ITERATIONS, PICK_REFINE_MAX_POINTS)
+            self._replace_if_better(Ts, scores, [best], PICK_REFINE_METHOD, PICK_REFINE_LEVELS, PICK_REFINE_ITERATIONS,
+                                    PICK_REFINE_MAX_POINTS)
         return Ts, scores, {"indices": chosen, "kept": kept, "fine_kept": fine_kept[0]}
 
-    def _replace_if_better(self, Ts, scores, indices, levels, iterations: int, max_points: int | None) -> list:
-        """In place: each candidate of ``indices`` refined at ``levels`` (``iterations``, at most
-        ``max_points`` query points per level) replaces Ts[i] and its scores where its total is >=
-        the candidate's -> per index, whether it did."""
-        keys = [(levels, iterations, max_points, Ts[i].tobytes()) for i in indices]
+    def _replace_if_better(self, Ts, scores, indices, method: str, levels, iterations: int,
+                           max_points: int | None) -> list:
+        """In place: each candidate of ``indices`` refined by ``method`` at ``levels`` (``iterations``,
+        at most ``max_points`` query points per level) replaces Ts[i] and its scores where its
+        total is >= the candidate's -> per index, whether it did."""
+        keys = [(method, levels, iterations, max_points, Ts[i].tobytes()) for i in indices]
         todo = [n for n, key in enumerate(keys) if key not in self._refined]
         if todo:
             refined, _ = refine_poses(self.query_view, self.ref_view, Ts[[indices[n] for n in todo]],
-                                      "point_to_plane", levels=levels, max_iterations=iterations,
-                                      max_source_points=max_points)
+                                      method, levels=levels, max_iterations=iterations, max_source_points=max_points)
             new = self.score(refined)
             for m, n in enumerate(todo):
                 self._refined[keys[n]] = (refined[m], {k: v[m] for k, v in new.items()})
