@@ -12,8 +12,8 @@ random direction (what a frame-to-frame motion and the last estimate's error lea
 pair and angle, seeded): the ground truth only makes the start, as a tracker's previous output
 would, and scores the result afterwards. Rows:
 
-- ``icp track``: ``register(q, ref, method="icp", init=start, **TRACK_OPTIONS)``, two short ICP
-  levels on at most 500 query points;
+- ``icp track``: ``register(q, ref, method="icp", init=start, **TRACK_OPTIONS)``, two short
+  generalized-ICP levels on at most 500 query points;
 - ``track, cvsi below P``: the same, and where its ``res.confidence`` is below P (each of
   ``--fallback``) the default ``cvsi`` on the frame instead (a tracker that re-detects when it is
   unsure; its time is both calls' there);
@@ -33,7 +33,8 @@ import time
 
 import numpy as np
 
-TRACK_OPTIONS = {"levels": ((0.04, 0.08), (0.02, 0.02)), "max_points": 500, "max_iterations": 20}
+TRACK_OPTIONS = {"refine_method": "gicp", "levels": ((0.04, 0.08), (0.02, 0.02)), "max_points": 500,
+                 "max_iterations": 20}
 
 
 def perturbed(T_ref_from_query: np.ndarray, centre_ref: np.ndarray, deg: float, shift_m: float,

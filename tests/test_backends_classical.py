@@ -99,8 +99,9 @@ def _half_turn_started_near_the_truth(trials: int, seed: int, start_deg: float, 
     return ok / trials
 
 
-@pytest.mark.parametrize("options", [{}, {"levels": ((0.04, 0.08), (0.02, 0.02)), "max_points": 500, "max_iterations": 20}],
-                         ids=["default-levels", "tracking-levels"])
+@pytest.mark.parametrize("options", [{}, {"refine_method": "gicp", "levels": ((0.04, 0.08), (0.02, 0.02)),
+                                          "max_points": 500, "max_iterations": 20}],
+                         ids=["default-levels", "tracking-recipe"])
 def test_icp_from_init_near_a_half_turn_recovers_it(options):
     """The half turn that centroid-started ICP misses (above), from 8 deg off the truth."""
     assert _half_turn_started_near_the_truth(5, seed=2, start_deg=8.0, **options) >= 0.8
