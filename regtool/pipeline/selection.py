@@ -149,11 +149,12 @@ class SelectionStage:
     # ------------------------------------------------------------- refinement
     def refine_best(self, Ts: np.ndarray, scores: dict, top: int,
                     unrefined: np.ndarray | None = None) -> tuple[np.ndarray, dict, dict]:
-        """ICP of the best candidates, in two steps: the ``top`` best by total that
-        differ from every better one by more than REFINE_DISTINCT_DEG or REFINE_DISTINCT_REL x the
-        reference extent, by CANDIDATE_REFINE_METHOD at CANDIDATE_REFINE_LEVELS; then the best after
-        that by PICK_REFINE_METHOD at PICK_REFINE_LEVELS. A refined pose replaces its candidate (pose and scores) where its total
-        is at least the candidate's. -> (new Ts, new scores: copies; info {indices, kept, fine_kept}).
+        """ICP of the best candidates, in two steps: the ``top`` best by total that differ from
+        every better one by more than REFINE_DISTINCT_DEG or REFINE_DISTINCT_REL x the reference
+        extent, by CANDIDATE_REFINE_METHOD at CANDIDATE_REFINE_LEVELS; then the best after that by
+        PICK_REFINE_METHOD at PICK_REFINE_LEVELS. A refined pose replaces its candidate (pose and
+        scores) where its total is at least the candidate's. -> (new Ts, new scores: copies; info
+        {indices, kept, fine_kept}).
         A pose refined at the same levels before, in this stage, is not refined again.
         ``unrefined`` (K,) bool: candidates left as they are (in neither step; they still compete)."""
         unrefined = np.zeros(len(Ts), bool) if unrefined is None else np.asarray(unrefined, bool)
