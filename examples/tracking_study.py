@@ -41,13 +41,12 @@ def perturbed(T_ref_from_query: np.ndarray, centre_ref: np.ndarray, deg: float, 
               rng: np.random.Generator) -> np.ndarray:
     """T (4, 4) moved in the reference frame by a rotation of ``deg`` about a random axis through
     ``centre_ref`` (3,) (metres) and a shift of ``shift_m`` metres in a random direction."""
-    from scipy.spatial.transform import Rotation
-
-    from regtool.geometry.se3 import make_transform
+    from regtool.data.symmetry import rotation_about
 
     axis, direction = (v / np.linalg.norm(v) for v in rng.normal(size=(2, 3)))
-    R = Rotation.from_rotvec(np.radians(deg) * axis).as_matrix()
-    return make_transform(R, centre_ref - R @ centre_ref + shift_m * direction) @ T_ref_from_query
+    motion = rotation_about(axis, np.radians(deg), centre_ref)
+    motion[:3, 3] += shift_m * direction
+    return motion @ T_ref_from_query
 
 
 def _auroc(right: np.ndarray, score: np.ndarray) -> float | None:
