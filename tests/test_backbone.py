@@ -205,3 +205,27 @@ def test_folding_the_batch_norms_keeps_the_function_and_leaves_no_batch_norm():
     assert float((got - expected).abs().max()) < 1e-4 * float(expected.abs().max())
     # the shipped backbone is built folded
     assert not any(isinstance(m, BatchNormAct2d) for m in get_backbone("efficientnet_lite0").modules())
+
+
+def test_zero_background_crop_equals_masking_the_whole_image_then_warping():
+    # the crop masks only the pixels its warp reads; masking every pixel first gives the same crop
+    import cv2
+
+    from regtool.models.crops import _crop_affine
+
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        img = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+        mask = np.zeros((120, 160), bool)
+        y, x = rng.integers(0, 120), rng.integers(0, 160)       # boxes cut by the image border too
+        h, w = rng.integers(1, 70, 2)
+        mask[max(y - h, 0):y + h, max(x - w, 0):x + w] = rng.random((120, 160))[max(y - h, 0):y + h, max(x - w, 0):x + w] > 0.3
+        mask[y, x] = True
+        dilate, pad = int(rng.integers(0, 4)), float(rng.choice([0.0, 0.1, 1.0]))
+        keep = mask if dilate == 0 else cv2.dilate(mask.astype(np.uint8), np.ones((2 * dilate + 1,) * 2, np.uint8)) > 0
+        affine = _crop_affine(square_box(mask, pad), 64)
+        expected = cv2.warpAffine(img * keep[..., None].astype(np.uint8), affine, (64, 64), flags=cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        crop = masked_square_crop(img, mask, size=64, pad_rel=pad, background="zero", mask_dilate_px=dilate)
+        assert torch.equal(crop.image, torch.from_numpy(expected).permute(2, 0, 1).float() / 255.0)
+

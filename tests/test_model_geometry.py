@@ -130,6 +130,34 @@ def test_distinct_hypotheses_skips_near_duplicates_and_repeats_when_short():
     assert distinct_hypotheses(T, score, 1, torch.tensor([0.01])).tolist() == [[0]]
 
 
+def test_distinct_hypotheses_is_the_greedy_suppression_pose_by_pose():
+    from scipy.spatial.transform import Rotation
+
+    from regtool.models.matcher import distinct_hypotheses
+
+    def greedy(T, score, k, min_shift):      # the definition, one candidate at a time
+        chosen = []
+        for h in np.argsort(-score, kind="stable"):
+            angles = [np.degrees(Rotation.from_matrix(T[c, :3, :3].T @ T[h, :3, :3]).magnitude()) for c in chosen]
+            shifts = [np.linalg.norm(T[c, :3, 3] - T[h, :3, 3]) for c in chosen]
+            if all(a > 10.0 + 1e-3 or s > min_shift for a, s in zip(angles, shifts)) and len(chosen) < k:
+                chosen.append(int(h))
+        return chosen + [chosen[-1]] * (k - len(chosen))
+
+    rng = np.random.default_rng(5)
+    for trial in range(20):
+        H = 60                               # clusters of near-duplicates around a few poses
+        centres = Rotation.random(4, random_state=trial).as_matrix()
+        R = Rotation.from_matrix(centres[rng.integers(0, 4, H)]) * Rotation.from_rotvec(rng.normal(0, 0.08, (H, 3)))
+        T = np.tile(np.eye(4), (H, 1, 1))
+        T[:, :3, :3] = R.as_matrix()
+        T[:, :3, 3] = rng.normal(0, 0.02, (H, 3))
+        score = rng.random(H)
+        got = distinct_hypotheses(torch.from_numpy(T)[None].float(), torch.from_numpy(score)[None].float(), 8,
+                                  torch.tensor([0.03]))
+        assert got[0].tolist() == greedy(T.astype(np.float32).astype(float), score.astype(np.float32), 8, 0.03)
+
+
 def test_coarse_candidates_start_with_the_pose_and_each_is_refitted_on_its_inliers():
     """Half the matches follow T, the other half a second rigid motion T2: the two best distinct
     candidates recover T and T2 exactly (each refitted on its own inliers), best score first."""

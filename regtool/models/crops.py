@@ -46,7 +46,7 @@ class ViewCrop:
 def square_box(mask: np.ndarray, pad_rel: float = 0.1, min_side: float = 16.0) -> tuple[float, float, float]:
     """mask (H, W) bool -> (x0, y0, side): the square around the mask's bounding box, centred on
     it, side = max(box width, box height) x (1 + pad_rel), at least ``min_side`` pixels."""
-    rows, cols = np.nonzero(mask)
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     if len(rows) == 0:
         raise InputError("mask: empty; the crop needs at least one object pixel")
     left, right = cols.min() - 0.5, cols.max() + 0.5
@@ -88,11 +88,21 @@ def masked_square_crop(rgb: np.ndarray, mask: np.ndarray, size: int = CROP_SIZE,
     affine = _crop_affine(box, int(size))
     image = rgb
     if background == "zero":
-        keep = mask
-        if mask_dilate_px > 0:
-            k = 2 * mask_dilate_px + 1
-            keep = cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
-        image = rgb * keep[..., None].astype(np.uint8)
+        # masked inside the pixels the warp reads only (the box and a margin for its bilinear
+        # taps), the dilation on that window and the dilation's reach around it
+        H, W = mask.shape
+        x0, y0, side = box
+        reach = max(int(mask_dilate_px), 0)
+        win = (slice(max(int(np.floor(y0)) - 2, 0), min(int(np.ceil(y0 + side)) + 3, H)),
+               slice(max(int(np.floor(x0)) - 2, 0), min(int(np.ceil(x0 + side)) + 3, W)))
+        outer = tuple(slice(max(w.start - reach, 0), w.stop + reach) for w in win)
+        keep = mask[outer].astype(np.uint8)
+        if reach > 0:
+            keep = cv2.dilate(keep, np.ones((2 * reach + 1,) * 2, np.uint8))
+        inner = tuple(slice(w.start - o.start, w.stop - o.start) for w, o in zip(win, outer))
+        image = np.zeros_like(rgb)
+        window = np.ascontiguousarray(rgb[win])
+        image[win] = cv2.bitwise_and(window, window, mask=np.ascontiguousarray(keep[inner]))
     warped = cv2.warpAffine(image, affine, (int(size), int(size)), flags=cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     tensor = torch.from_numpy(np.ascontiguousarray(warped)).permute(2, 0, 1).float() / 255.0

@@ -4,6 +4,7 @@ All poses are (B, 4, 4) T_ref_from_query with ``p_ref = p_query @ R.T + t`` (met
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from regtool.geometry.kabsch import weighted_svd_torch
@@ -129,17 +130,20 @@ def distinct_hypotheses(T: torch.Tensor, score: torch.Tensor, k: int, min_shift:
     order = score.argsort(dim=1, descending=True, stable=True)
     picks = torch.zeros(B, k, dtype=torch.long, device=score.device)
     cos_limit = float(torch.cos(torch.deg2rad(torch.tensor(10.0))))
+    R, t = T[..., :3, :3].reshape(B, H, 9), T[..., :3, 3]
+    # (B, H, H): whether hypotheses i and j differ; cos of the angle of R_i^T R_j = (trace - 1) / 2
+    cos = (R @ R.transpose(1, 2) - 1) / 2
+    differ = ((cos < cos_limit) | (torch.cdist(t, t) > min_shift[:, None, None])).cpu().numpy()
+    order = order.cpu().numpy()
     for b in range(B):
         chosen = [int(order[b, 0])]
-        for h in order[b, 1:].tolist():
-            if len(chosen) == k:
+        open_ = differ[b, chosen[0]].copy()     # (H,) differs from every pick so far
+        while len(chosen) < k:
+            left = np.flatnonzero(open_[order[b]])
+            if len(left) == 0:
                 break
-            prev = T[b, chosen]
-            rel = prev[:, :3, :3].transpose(1, 2) @ T[b, h, :3, :3]
-            cos = ((rel.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2)
-            shift = (prev[:, :3, 3] - T[b, h, :3, 3]).norm(dim=-1)
-            if bool(((cos < cos_limit) | (shift > min_shift[b])).all()):
-                chosen.append(h)
+            chosen.append(int(order[b, left[0]]))
+            open_ &= differ[b, chosen[-1]]
         chosen += [chosen[-1]] * (k - len(chosen))
         picks[b] = torch.tensor(chosen, device=score.device)
     return picks
