@@ -219,7 +219,8 @@ def test_zero_background_crop_equals_masking_the_whole_image_then_warping():
         mask = np.zeros((120, 160), bool)
         y, x = rng.integers(0, 120), rng.integers(0, 160)       # boxes cut by the image border too
         h, w = rng.integers(1, 70, 2)
-        mask[max(y - h, 0):y + h, max(x - w, 0):x + w] = rng.random((120, 160))[max(y - h, 0):y + h, max(x - w, 0):x + w] > 0.3
+        box = (slice(max(y - h, 0), y + h), slice(max(x - w, 0), x + w))
+        mask[box] = rng.random((120, 160))[box] > 0.3
         mask[y, x] = True
         dilate, pad = int(rng.integers(0, 4)), float(rng.choice([0.0, 0.1, 1.0]))
         keep = mask if dilate == 0 else cv2.dilate(mask.astype(np.uint8), np.ones((2 * dilate + 1,) * 2, np.uint8)) > 0

@@ -140,7 +140,7 @@ def test_distinct_hypotheses_is_the_greedy_suppression_pose_by_pose():
         for h in np.argsort(-score, kind="stable"):
             angles = [np.degrees(Rotation.from_matrix(T[c, :3, :3].T @ T[h, :3, :3]).magnitude()) for c in chosen]
             shifts = [np.linalg.norm(T[c, :3, 3] - T[h, :3, 3]) for c in chosen]
-            if all(a > 10.0 + 1e-3 or s > min_shift for a, s in zip(angles, shifts)) and len(chosen) < k:
+            if all(a > 10.0 or s > min_shift for a, s in zip(angles, shifts)) and len(chosen) < k:
                 chosen.append(int(h))
         return chosen + [chosen[-1]] * (k - len(chosen))
 
