@@ -26,6 +26,7 @@ from tests._classical_shapes import (
     rotation_about,
     symmetric_box_mesh,
 )
+from tests._examples import load_example
 
 CLASSICAL = ("fpfh_ransac", "fpfh_fgr", "ppf", "ppf_icp", "icp")
 EXTENT = 0.15   # the asymmetric shape's robust extent (m), about
@@ -99,8 +100,7 @@ def _half_turn_started_near_the_truth(trials: int, seed: int, start_deg: float, 
     return ok / trials
 
 
-@pytest.mark.parametrize("options", [{}, {"refine_method": "gicp", "levels": ((0.04, 0.08), (0.02, 0.02)),
-                                          "max_points": 500, "max_iterations": 20}],
+@pytest.mark.parametrize("options", [{}, load_example("tracking_study").TRACK_OPTIONS],
                          ids=["default-levels", "tracking-recipe"])
 def test_icp_from_init_near_a_half_turn_recovers_it(options):
     """The half turn that centroid-started ICP misses (above), from 8 deg off the truth."""
