@@ -59,7 +59,11 @@ def _as_mask(mask, shape, name: str = "mask") -> np.ndarray:
         raise InputError(f"{name}: expected bool or 0/255 values, got dtype {mask.dtype}")
     if not np.all(np.isfinite(mask)):
         raise InputError(f"{name}: contains NaN or inf")
-    return mask > (127 if mask.max() > 1 else 0)
+    top = float(mask.max()) if mask.size else 0.0
+    if 1 < top <= 127:      # a label image (ids 0..n), which the 0/255 threshold would empty
+        raise InputError(f"{name}: values 0 to {top:g}; expected bool, 0/1 or 0/255 (above 127 is the "
+                         f"object): for a label image pass (labels == object_id)")
+    return mask > (127 if top > 1 else 0)
 
 
 @dataclass
@@ -69,7 +73,7 @@ class Observation:
     rgb: (H, W, 3) uint8 RGB or None (geometry-only methods); depth: (H, W) uint16 or float in raw
     sensor units (0, NaN and inf mean missing); K: (3, 3) pinhole intrinsics in pixels,
     (fx, fy, cx, cy), or the path of a BOP/SAM-6D camera.json (``read_camera_json``; stored as
-    the (3, 3) matrix); mask: (H, W) bool or 0/255 (None: every pixel with depth); depth_scale:
+    the (3, 3) matrix); mask: (H, W) bool, 0/1 or 0/255 (None: every pixel with depth); depth_scale:
     metres per depth unit (None: the camera.json's ``depth_scale`` when K is one that has it,
     else 0.001).
     """

@@ -86,6 +86,15 @@ def test_mask_accepts_0_255_and_bool():
     depth, mask, K = make_box_depth()
     a = regtool.Observation(depth=depth, K=K, mask=mask.astype(np.uint8) * 255, depth_scale=1.0)
     assert np.array_equal(a.mask, mask)
+    b = regtool.Observation(depth=depth, K=K, mask=mask.astype(np.int32), depth_scale=1.0)
+    assert np.array_equal(b.mask, mask)
+
+
+def test_a_label_image_as_mask_is_refused_not_emptied():
+    """Ids 0..n (n <= 127) are not a 0/255 mask: the threshold would keep no pixel."""
+    depth, mask, K = make_box_depth()
+    with pytest.raises(InputError, match=r"mask: values 0 to 3;.*labels == object_id"):
+        regtool.Observation(depth=depth, K=K, mask=mask.astype(np.uint8) * 3, depth_scale=1.0)
 
 
 def test_from_files_reads_png_npy_and_camera_json(tmp_path):
