@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from regtool.errors import InputError
+from regtool.geometry.camera import mask_bounds
 from regtool.scales import MAX_OBJECT_SPAN_M
 
 MIN_MASK_PIXELS = 30
@@ -178,8 +179,8 @@ class Observation:
 
     def bbox(self) -> tuple[int, int, int, int]:
         """Mask bounding box (x0, y0, x1, y1), pixels, x1/y1 exclusive."""
-        ys, xs = np.nonzero(self.mask)
-        return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+        r0, r1, c0, c1 = mask_bounds(self.mask)
+        return c0, r0, c1, r1
 
     def crop(self, margin: float = 0.1) -> tuple["Observation", np.ndarray]:
         """Crop to the mask box enlarged by ``margin`` of its size.

@@ -13,7 +13,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from regtool.errors import InputError
-from regtool.geometry.camera import backproject
+from regtool.geometry.camera import backproject, mask_bounds
 from regtool.scales import MAX_OBJECT_SPAN_M, is_finite_number
 
 MIN_POINTS = 30
@@ -207,9 +207,7 @@ def _select(obs, depth_m: np.ndarray, options: PreprocessOptions) -> np.ndarray:
             mask = eroded
     if options.edge_threshold_rel > 0 and mask.any():
         # a pixel's edge test reads its 4-neighbours only: the mask's box grown by one pixel suffices
-        rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-        r0, r1 = max(rows[0] - 1, 0), min(rows[-1] + 2, mask.shape[0])
-        c0, c1 = max(cols[0] - 1, 0), min(cols[-1] + 2, mask.shape[1])
+        r0, r1, c0, c1 = mask_bounds(mask, grow=1)
         edge = np.zeros_like(mask)
         edge[r0:r1, c0:c1] = depth_edge_mask(depth_m[r0:r1, c0:c1], options.edge_threshold_rel)
         kept = mask & ~edge
@@ -252,9 +250,8 @@ def _mask_core(view: PreparedView) -> np.ndarray:
         return np.zeros(0, dtype=bool)
     # distances to the nearest pixel off the mask (the image border counts as off): the mask's box
     # with a one-pixel ring of zeros gives the same chamfer distances as the whole padded image
-    rows, cols = np.flatnonzero(view.mask.any(axis=1)), np.flatnonzero(view.mask.any(axis=0))
-    r0, c0 = rows[0], cols[0]
-    box = np.pad(view.mask[r0:rows[-1] + 1, c0:cols[-1] + 1], 1).astype(np.uint8)
+    r0, r1, c0, c1 = mask_bounds(view.mask)
+    box = np.pad(view.mask[r0:r1, c0:c1], 1).astype(np.uint8)
     dist = cv2.distanceTransform(box, cv2.DIST_L2, 3)
     d = dist[v - r0 + 1, u - c0 + 1]
     return d >= np.median(d)

@@ -69,3 +69,21 @@ def test_check_transform_rejects_nan_and_non_rotations():
         check_transform(np.diag([2.0, 1, 1, 1]), "pose")
     with pytest.raises(InputError, match="shape"):
         check_transform(np.eye(3), "pose")
+
+
+def test_mask_bounds_by_hand_grown_and_clipped():
+    from regtool.geometry.camera import mask_bounds
+
+    mask = np.zeros((6, 8), bool)
+    mask[2, 3] = mask[4, 6] = True               # rows 2..4, columns 3..6
+    assert mask_bounds(mask) == (2, 5, 3, 7)
+    assert mask_bounds(mask, grow=1) == (1, 6, 2, 8)
+    assert mask_bounds(mask, grow=3) == (0, 6, 0, 8)   # clipped to the image
+    assert mask_bounds(np.zeros((6, 8), bool)) is None
+    rng = np.random.default_rng(0)
+    for _ in range(20):                           # against the mask's nonzero pixels
+        m = rng.random((30, 40)) < rng.uniform(0.001, 0.05)
+        if not m.any():
+            continue
+        ys, xs = np.nonzero(m)
+        assert mask_bounds(m) == (ys.min(), ys.max() + 1, xs.min(), xs.max() + 1)

@@ -1,7 +1,19 @@
-"""Pinhole camera geometry: image pixels with depth -> camera-frame points (metres)."""
+"""Pinhole camera geometry: image pixels with depth -> camera-frame points (metres), and the
+pixel box of a mask."""
 from __future__ import annotations
 
 import numpy as np
+
+
+def mask_bounds(mask: np.ndarray, grow: int = 0) -> tuple[int, int, int, int] | None:
+    """mask (H, W) bool -> (r0, r1, c0, c1): the rows r0..r1-1 and columns c0..c1-1 of its
+    bounding box grown by ``grow`` pixels on every side and clipped to the image; None if empty.
+    Row and column any() instead of the mask's nonzero pixels: a pass over the image, no index lists."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if len(rows) == 0:
+        return None
+    return (int(max(rows[0] - grow, 0)), int(min(rows[-1] + 1 + grow, mask.shape[0])),
+            int(max(cols[0] - grow, 0)), int(min(cols[-1] + 1 + grow, mask.shape[1])))
 
 
 def backproject(depth_m: np.ndarray, K: np.ndarray, select: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

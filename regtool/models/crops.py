@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from regtool.errors import InputError
+from regtool.geometry.camera import mask_bounds
 
 CROP_SIZE = 224
 BACKGROUNDS = ("zero", "keep")
@@ -46,11 +47,12 @@ class ViewCrop:
 def square_box(mask: np.ndarray, pad_rel: float = 0.1, min_side: float = 16.0) -> tuple[float, float, float]:
     """mask (H, W) bool -> (x0, y0, side): the square around the mask's bounding box, centred on
     it, side = max(box width, box height) x (1 + pad_rel), at least ``min_side`` pixels."""
-    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    if len(rows) == 0:
+    bounds = mask_bounds(mask)
+    if bounds is None:
         raise InputError("mask: empty; the crop needs at least one object pixel")
-    left, right = cols.min() - 0.5, cols.max() + 0.5
-    top, bottom = rows.min() - 0.5, rows.max() + 0.5
+    r0, r1, c0, c1 = bounds
+    left, right = c0 - 0.5, c1 - 0.5
+    top, bottom = r0 - 0.5, r1 - 0.5
     side = max(right - left, bottom - top, 1.0) * (1.0 + pad_rel)
     side = max(side, min_side)
     cx, cy = 0.5 * (left + right), 0.5 * (top + bottom)

@@ -60,6 +60,7 @@ from functools import cached_property
 import numpy as np
 
 from regtool.errors import InputError
+from regtool.geometry.camera import mask_bounds
 from regtool.geometry.sampling import even_indices
 from regtool.preprocess import view_cached
 from regtool.verify.fit import FitScorer
@@ -142,11 +143,10 @@ class ViewImages:
         points on the mask are consistent, so only there are normals compared."""
         stride = max(2, int(round(NORMAL_STRIDE_CELLS * self.cell)))
         out = np.zeros((self.H, self.W, 3), np.float32)
-        rows, cols = np.nonzero(self.mask.any(axis=1))[0], np.nonzero(self.mask.any(axis=0))[0]
-        if len(rows) == 0:
+        bounds = mask_bounds(self.mask, grow=stride)
+        if bounds is None:
             return out
-        v0, v1 = max(rows[0] - stride, 0), min(rows[-1] + stride + 1, self.H)
-        u0, u1 = max(cols[0] - stride, 0), min(cols[-1] + stride + 1, self.W)
+        v0, v1, u0, u1 = bounds
         K = self.K.copy()
         K[0, 2] -= u0
         K[1, 2] -= v0
