@@ -61,7 +61,8 @@ def collect(K: int, n_pairs: int, seed: int, split: str, n_objects: int, first_o
         if pair.pair_id in done:
             continue
         refs = pair.meta["references"]
-        reference_set = regtool.prepare_reference([o for o, _ in refs], poses=[T for _, T in refs], set_verifier=None)
+        reference_set = regtool.prepare_reference([o for o, _ in refs], poses=[T for _, T in refs], set_verifier=None,
+                                                  stop_above=None, order=None)    # every reference runs, as fitted
         res = regtool.register(pair.query, reference_set, method=method)
         row = {"pair_id": pair.pair_id, "K": K, "split": split, "gaps_deg": pair.meta["gaps_deg"],
                "seconds": float(res.timings.get("total", 0.0))}

@@ -11,6 +11,7 @@ captures of a rendered set.
     python examples/reference_set_study.py timing --pairs 16 --seed 13 --query-apart
     python examples/reference_set_study.py skip --k 2 --pairs 80 --seed 5 --skip-far-deg 120
     python examples/reference_set_study.py variant --k 2 --pairs 80 --seed 5 --set-options '{"pool_references": 1}'
+    python examples/reference_set_study.py variant --k 4 --pairs 50 --seed 611 --set-options '{"stop_above": null, "order": null}'
     python examples/reference_set_study.py timing --pairs 12 --seed 5 --set-options '{"pool_references": 1}'
 
 ``chain``: per rendered 4-reference set (validation objects, ``regtool.data.reference_sets``),
@@ -140,17 +141,19 @@ def stop(K: int, n_pairs: int, seed: int, stop_above: float, baseline: str | Non
     return out
 
 
-def variant(K: int, n_pairs: int, seed: int, set_options: dict, method: str = "cvsi") -> dict:
+def variant(K: int, n_pairs: int, seed: int, set_options: dict, method: str = "cvsi", first_object: int = 0,
+            n_objects: int = 10) -> dict:
     """ref-set-K pairs, each registered with the set as it is by default and with ``set_options``
     (``prepare_reference(..., **set_options)``; fresh references both times, interleaved) -> AR,
     right, references run, median seconds of both and the paired AR difference (points) with its
-    bootstrap 95% interval."""
+    bootstrap 95% interval. first_object, n_objects: the validation objects the pairs are drawn
+    from (the tuning sets: 40 and 60; the held-out ones: 0 and 10)."""
     import regtool
     from regtool.data.reference_sets import reference_set_pairs
     from regtool.eval.compare import paired_bootstrap
 
     rows = []
-    for pair in reference_set_pairs(K, n_pairs, seed=seed):
+    for pair in reference_set_pairs(K, n_pairs, seed=seed, first_object=first_object, n_objects=n_objects):
         row = {"pair_id": pair.pair_id, "gap_deg": float(pair.rotation_deg)}
         for name, options in (("all", {}), ("variant", set_options)):
             refs = regtool.prepare_reference([o for o, _ in pair.meta["references"]],
@@ -244,6 +247,8 @@ def main(argv=None) -> int:
     v.add_argument("--seed", type=int, default=5)
     v.add_argument("--set-options", type=json.loads, required=True, help='e.g. \'{"pool_references": 1}\'')
     v.add_argument("--method", default="cvsi")
+    v.add_argument("--first-object", type=int, default=0, help="40 with --objects 60: the tuning sets' objects")
+    v.add_argument("--objects", type=int, default=10)
     m = sub.add_parser("timing")
     m.add_argument("--pairs", type=int, default=12)
     m.add_argument("--seed", type=int, default=5)
@@ -256,7 +261,8 @@ def main(argv=None) -> int:
     elif args.command == "skip":
         print(json.dumps(variant(args.k, args.pairs, args.seed, {"skip_far_deg": args.skip_far_deg}, args.method), indent=1))
     elif args.command == "variant":
-        print(json.dumps(variant(args.k, args.pairs, args.seed, args.set_options, args.method), indent=1))
+        print(json.dumps(variant(args.k, args.pairs, args.seed, args.set_options, args.method, args.first_object,
+                                 args.objects), indent=1))
     elif args.command == "timing":
         print(json.dumps(timing(args.pairs, args.seed, args.method, args.set_options, args.query_apart), indent=1))
     elif args.command == "stop":

@@ -12,7 +12,7 @@ from regtool.errors import InputError
 from regtool.geometry.se3 import check_transform, invert_transform
 from regtool.observation import Observation
 from regtool.pipeline.reference_set import register_with_set
-from regtool.pipeline.run import finish_result, recipe_for, run_list, run_method
+from regtool.pipeline.run import finish_result, learned_rank, recipe_for, run_list, run_method
 from regtool.pipeline.selection import SelectionStage, Verification
 from regtool.preprocess import (
     PreprocessOptions,
@@ -130,7 +130,8 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
     object's mask; ``ref`` may be a ``regtool.Reference`` (``prepare_reference``: the reference's
     work is cached for later queries, same result) or a ReferenceSet (``prepare_reference([r1, r2,
     ...], poses=[T1, T2, ...])``: several references of one object with their object-to-camera
-    poses; every reference proposes, every candidate is scored against every reference, and
+    poses; the references propose best first until the set is sure (``ReferenceSet``), every
+    candidate is scored against every reference, and
     ``res.object_pose`` is the query's object pose in the set's frame, ``res.transformation``
     relative to reference ``res.info["reference_index"]``; see ``regtool.pipeline.reference_set``).
     method: one of ``methods()``, or a list of them: each proposes its pose, the best 5 distinct
@@ -195,8 +196,12 @@ def register(query, ref, method="cvsi", refine: str | None = None, seed: int = 0
         run = runs[0] if len(runs) == 1 else run_list(names, runs, stage)
         return finish_result(run, stage, q_view, r_view, threshold, refine, refine_options, {"preprocess": t_pre})
 
+    def rank_on(stage) -> float | None:
+        """The first method's learned candidates on one stage -> their best confidence score (None: none)."""
+        return learned_rank(names[0], backends[names[0]], stage, stage.query_view, stage.ref_view, int(seed))
+
     if isinstance(ref, ReferenceSet):
-        result = register_with_set(ref, stage_for, run_on, refine, refine_options)
+        result = register_with_set(ref, stage_for, run_on, refine, refine_options, rank_on)
     else:
         result = run_on(*stage_for(ref))
     result.timings["total"] = perf_counter() - t_start - t_load

@@ -98,33 +98,52 @@ def is_cached_view(view) -> bool:
     return getattr(view, _REFERENCE_VIEW_ATTR, False)
 
 
+SET_ORDERS = (None, "learned")     # ReferenceSet.order
+# The set's defaults (docs/capturing_references.md#the-references-best-first-and-a-stop-on-the-sets-confidence):
+# the references best first by their learned candidates, the rest skipped once the set verifier's
+# probability of the best candidate reaches SET_STOP_ABOVE (no stop without a set verifier).
+SET_ORDER = "learned"
+SET_STOP_ABOVE = 0.6
+
+
 class ReferenceSet:
     """Several references of ONE object, each with its object-to-camera pose in one common
     object frame (from a dataset's ground truth, a turntable, or chained registrations).
 
     references: [Reference]; poses: [(4, 4) float64 metres, T_obj_to_cam of reference k];
-    stop_above: None (every reference proposes) or a set score in [0, 1] at which the references
-    not yet run are skipped (they still score the candidates). skip_far_deg: None, or an angle
+    stop_above: "default" (SET_STOP_ABOVE with a set verifier, else None), None (every reference
+    proposes) or a probability in [0, 1]: the references not yet run are skipped (they still score
+    the candidates) once the best candidate so far reaches it, by the set verifier's probability
+    (without a set verifier, by its set score, the noisy-or). skip_far_deg: None, or an angle
     (deg): a reference not yet run is skipped when the best candidate so far (set score at least
     ``regtool.pipeline.reference_set.SKIP_FAR_MIN_SCORE``) puts the query camera more than this
     far round the object from that reference's camera (it would see the other side; it still
     scores the candidates). pool_references: None (each reference runs its method, pool and early
     stop as one reference would) or n >= 1: every reference proposes without its pool first, and
     the pool runs on the n references that believe the best candidate most, only when no
-    candidate's set score reaches ``regtool.pipeline.reference_set.POOL_BELOW``. set_verifier:
+    candidate's set score reaches ``regtool.pipeline.reference_set.POOL_BELOW``. order: "default"
+    (SET_ORDER), None (the references run in set order) or "learned": every reference's learned
+    model runs first, and the references then run best first by their learned candidates' highest
+    confidence score (with ``stop_above``, the ones most likely to see the query's side come before
+    the stop; without it, the same result as in set order). set_verifier:
     "default" (the shipped ``regtool/weights/verifier_set.json``), a JSON path
     (``regtool.verify.set_scoring``) or None: which candidate wins and what the confidence is;
     None is the first release's rule (the highest noisy-or of the per-reference probabilities
     wins, and its confidence is the highest of them).
-    ``register(query, reference_set)`` lets every reference propose, scores every candidate
-    against every reference and returns the query's object pose (``res.object_pose``) and the
-    relative pose to the reference it is expressed against (``res.info["reference_index"]``).
+    ``register(query, reference_set)`` lets the references propose (best first, until the stop),
+    scores every candidate against every reference and returns the query's object pose
+    (``res.object_pose``) and the relative pose to the reference it is expressed against
+    (``res.info["reference_index"]``).
     ``regtool.api.add_capture`` poses one more capture against the set and adds it when sure enough.
     """
 
-    def __init__(self, references: list, poses: list, stop_above: float | None = None,
+    def __init__(self, references: list, poses: list, stop_above: float | str | None = "default",
                  skip_far_deg: float | None = None, pool_references: int | None = None,
-                 set_verifier: str | None = "default"):
+                 set_verifier: str | None = "default", order: str | None = "default"):
+        self.set_verifier = _set_verifier(set_verifier)
+        if stop_above == "default":
+            stop_above = SET_STOP_ABOVE if self.set_verifier is not None else None
+        order = SET_ORDER if order == "default" else order
         if stop_above is not None and not (isinstance(stop_above, (int, float)) and 0.0 <= stop_above <= 1.0):
             raise InputError(f"stop_above: expected None or a probability in [0, 1], got {stop_above!r}")
         if skip_far_deg is not None and not (isinstance(skip_far_deg, (int, float)) and 0.0 < skip_far_deg <= 180.0):
@@ -132,10 +151,12 @@ class ReferenceSet:
         if pool_references is not None and not (isinstance(pool_references, int) and not isinstance(pool_references, bool)
                                                 and pool_references >= 1):
             raise InputError(f"pool_references: expected None or a number of references >= 1, got {pool_references!r}")
+        if order not in SET_ORDERS:
+            raise InputError(f"order: expected one of {SET_ORDERS}, got {order!r}")
         if len(references) != len(poses):
             raise InputError(f"poses: expected one pose per reference ({len(references)}), got {len(poses)}")
         self.stop_above, self.skip_far_deg, self.pool_references = stop_above, skip_far_deg, pool_references
-        self.set_verifier = _set_verifier(set_verifier)
+        self.order = order
         self.references, self.poses = [], []
         for k, (reference, pose) in enumerate(zip(references, poses)):
             self.add(reference, pose, name=f"poses[{k}]", ref_name=f"ref[{k}]")
@@ -160,8 +181,9 @@ class ReferenceSet:
         return f"ReferenceSet({len(self)} references)"
 
 
-def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far_deg: float | None = None,
-                      pool_references: int | None = None, set_verifier: str | None = "default", **unknown):
+def prepare_reference(ref, poses=None, stop_above: float | str | None = "default", skip_far_deg: float | None = None,
+                      pool_references: int | None = None, set_verifier: str | None = "default",
+                      order: str | None = "default", **unknown):
     """A reference Observation (or open3d PointCloud) -> a ``Reference`` that caches, per
     backend, the work that depends on the reference alone. Nothing is computed until a
     ``register`` call needs it; pass it to ``register`` / ``register_many`` as ``ref``.
@@ -170,18 +192,21 @@ def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far
     -> a ``ReferenceSet``; T_k (4, 4) metres is reference k's object-to-camera pose in one common
     object frame (for an object without a model, e.g. the first reference's camera frame:
     T_1 = identity); ``poses`` a list or a (K, 4, 4) array. One reference with ``poses=[T]``
-    gives a set of one, whose results carry the query's object pose too. ``stop_above`` (a set
-    only): skip the references not yet run once a candidate's set score reaches it; ``skip_far_deg`` (a set only): skip those the best candidate
-    puts this far round the object from the query; ``pool_references`` (a set only): the pool runs
-    on that many references, and only when the references' learned candidates leave the set unsure;
-    ``set_verifier`` (a set only): what picks the set's pose and gives its confidence
-    (``ReferenceSet``, ``regtool.pipeline.reference_set``). Any other keyword is an InputError
+    gives a set of one, whose results carry the query's object pose too. The set options
+    (``ReferenceSet``): ``order`` (default "learned": the references run best first by their learned
+    candidates; None: in set order), ``stop_above`` (default 0.6: skip the references not yet run
+    once the set is that sure of its best candidate; None: every reference runs), ``skip_far_deg``
+    (skip those the best candidate puts this far round the object from the query),
+    ``pool_references`` (the pool runs on that many references, and only when the references'
+    learned candidates leave the set unsure) and ``set_verifier`` (what picks the set's pose and
+    gives its confidence; ``regtool.pipeline.reference_set``). Any other keyword is an InputError
     (an option of ``register``, such as ``method=``, belongs to that call)."""
     if unknown:
         raise InputError(f"prepare_reference: unknown option(s) {sorted(unknown)}; expected poses, stop_above, "
-                         f"skip_far_deg, pool_references, set_verifier (register's options go to register)")
-    for option, value in (("stop_above", stop_above), ("skip_far_deg", skip_far_deg),
-                          ("pool_references", pool_references),
+                         f"skip_far_deg, pool_references, set_verifier, order (register's options go to register)")
+    for option, value in (("stop_above", None if stop_above == "default" else stop_above),
+                          ("skip_far_deg", skip_far_deg), ("pool_references", pool_references),
+                          ("order", None if order == "default" else order),
                           ("set_verifier", None if set_verifier == "default" else set_verifier)):
         if value is not None and poses is None:
             raise InputError(f"{option}: an option of a reference set (give poses=[...])")
@@ -201,11 +226,11 @@ def prepare_reference(ref, poses=None, stop_above: float | None = None, skip_far
                              "object frame (poses=[T_obj_to_cam_1, ...])")
         if not isinstance(poses, (list, tuple)):
             raise InputError(f"poses: expected a list of (4, 4) poses or a (K, 4, 4) array, got {type(poses).__name__}")
-        return ReferenceSet(list(ref), list(poses), stop_above, skip_far_deg, pool_references, set_verifier)
+        return ReferenceSet(list(ref), list(poses), stop_above, skip_far_deg, pool_references, set_verifier, order)
     if poses is not None:
         if not isinstance(poses, (list, tuple)) or len(poses) != 1:
             raise InputError("poses: one reference takes a list of one pose, poses=[T_obj_to_cam]")
-        return ReferenceSet([ref], list(poses), stop_above, skip_far_deg, pool_references, set_verifier)
+        return ReferenceSet([ref], list(poses), stop_above, skip_far_deg, pool_references, set_verifier, order)
     if isinstance(ref, Reference):
         return ref
     return Reference(ref)

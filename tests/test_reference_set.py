@@ -54,10 +54,10 @@ def no_fit(monkeypatch):
     monkeypatch.setattr("regtool.pipeline.reference_set.evaluate_fit", lambda *a: (0.5, 0.001))
 
 
-def _set(poses, stop_above=None, pool_references=None, set_verifier=None):
+def _set(poses, stop_above=None, pool_references=None, set_verifier=None, order=None):
     """A stand-in ReferenceSet: reference k is the index k."""
     return type("Set", (), {"poses": poses, "references": list(range(len(poses))), "stop_above": stop_above,
-                            "pool_references": pool_references, "set_verifier": set_verifier,
+                            "pool_references": pool_references, "set_verifier": set_verifier, "order": order,
                             "__len__": lambda self: len(poses)})()
 
 
@@ -147,7 +147,9 @@ def test_prepare_reference_checks_the_set():
     pairs = _real_pairs()
     r1, r2 = pairs[4].ref, pairs[6].ref
     P1, P2 = pairs[4].T_ref_m2c, pairs[6].T_ref_m2c
-    assert isinstance(regtool.prepare_reference([r1, r2], poses=[P1, P2]), ReferenceSet)
+    default = regtool.prepare_reference([r1, r2], poses=[P1, P2])
+    assert isinstance(default, ReferenceSet) and (default.order, default.stop_above) == ("learned", 0.6)
+    assert regtool.prepare_reference([r1, r2], poses=[P1, P2], set_verifier=None).stop_above is None
     assert isinstance(regtool.prepare_reference([r1]), regtool.Reference)       # one, no poses: today's
     assert len(regtool.prepare_reference(r1, poses=[P1])) == 1
     stacked = regtool.prepare_reference([r1, r2], poses=np.stack([P1, P2]))      # a (K, 4, 4) array too
@@ -156,7 +158,9 @@ def test_prepare_reference_checks_the_set():
     bad[0, 0] = np.nan
     for kwargs, match in (({"ref": [r1, r2]}, "poses"), ({"ref": [r1, r2], "poses": [P1]}, "one pose per reference"),
                           ({"ref": [r1, r2], "poses": [P1, bad]}, r"poses\[1\]"), ({"ref": []}, "empty"),
-                          ({"ref": r1, "poses": [P1, P2]}, "list of one pose")):
+                          ({"ref": r1, "poses": [P1, P2]}, "list of one pose"),
+                          ({"ref": [r1, r2], "poses": [P1, P2], "order": "nearest"}, "order: expected one of"),
+                          ({"ref": r1, "order": "learned"}, "order: an option of a reference set")):
         with pytest.raises(InputError, match=match):
             regtool.prepare_reference(**kwargs)
     with pytest.raises(InputError, match="prepare_reference"):
@@ -236,6 +240,62 @@ def test_with_stop_above_the_references_after_a_confident_candidate_are_skipped_
     stage_for, run_on = _fake_runs(results, stages)
     register_with_set(_set(poses, stop_above=0.99), stage_for, run_on)
     assert run_on.ran == [0, 1, 2]
+
+
+def test_ordered_the_references_run_best_ranked_first_and_the_stop_skips_the_rest(no_fit):
+    T_obj_q = _pose(30)
+    poses = [_pose(0), _pose(100, (0, 1, 0)), _pose(200, (1, 0, 0))]
+    true_rel = [P @ invert_transform(T_obj_q) for P in poses]
+    stages = [_Stage(true_rel[0], 0.5), _Stage(true_rel[1], 0.9), _Stage(true_rel[2], 0.6)]
+    results = [_result(true_rel[0]), _result(true_rel[1]), _result(true_rel[2])]
+    ranks = {id(stage): r for stage, r in zip(stages, (0.1, 2.0, 0.7))}
+    stage_for, run_on = _fake_runs(results, stages)
+    res = register_with_set(_set(poses, order="learned"), stage_for, run_on, rank_on=lambda st: ranks[id(st)])
+    assert run_on.ran == [1, 2, 0] and res.info["reference_order"] == [1, 2, 0]
+    assert res.info["reference_ranks"] == [0.1, 2.0, 0.7]
+    stage_for, run_on = _fake_runs(results, stages)    # 1 - 0.5 * 0.1 * 0.4 = 0.98 after reference 1 alone
+    res = register_with_set(_set(poses, stop_above=0.95, order="learned"), stage_for, run_on,
+                            rank_on=lambda st: ranks[id(st)])
+    assert run_on.ran == [1] and res.info["references_run"] == 1
+    np.testing.assert_allclose(res.object_pose, T_obj_q, atol=1e-9)
+    stage_for, run_on = _fake_runs(results, stages)    # a method without learned candidates: set order
+    register_with_set(_set(poses, order="learned"), stage_for, run_on, rank_on=lambda st: None)
+    assert run_on.ran == [0, 1, 2]
+
+
+def test_with_a_set_verifier_the_stop_reads_its_probability_of_the_best_candidate(no_fit):
+    """Reference 0's right candidate: noisy-or 1 - 0.3 * 0.4 * 0.5 = 0.94, but this verifier's
+    probability of it (the logit of its highest per-reference probability, 0.7, mapped by
+    (x + 10) / 20) is 0.542: a stop at 0.9 waits for the others, one at 0.5 does not."""
+    from regtool.verify.calibration import IsotonicCalibration
+    from regtool.verify.set_scoring import SET_FEATURES, SetVerifier
+
+    T_obj_q = _pose(30)
+    poses = [_pose(0), _pose(100, (0, 1, 0)), _pose(200, (1, 0, 0))]
+    true_rel = [P @ invert_transform(T_obj_q) for P in poses]
+    stages = [_Stage(true_rel[0], 0.7), _Stage(true_rel[1], 0.6), _Stage(true_rel[2], 0.5)]
+    results = [_result(true_rel[0]), _result(true_rel[1]), _result(true_rel[2])]
+    F = len(SET_FEATURES)
+    only_max = SetVerifier(np.zeros(F), np.ones(F), np.eye(F)[SET_FEATURES.index("max")], 0.0,
+                           IsotonicCalibration(np.array([-10.0, 10.0]), np.array([0.0, 1.0])))
+    for stop, ran in ((0.9, [0, 1, 2]), (0.5, [0])):
+        stage_for, run_on = _fake_runs(results, stages)
+        res = register_with_set(_set(poses, stop_above=stop, set_verifier=only_max), stage_for, run_on)
+        assert run_on.ran == ran
+        assert res.confidence == pytest.approx((np.log(0.7 / 0.3) + 10) / 20)
+
+
+def test_ordered_without_a_stop_the_real_set_returns_the_same_pose():
+    """The order changes which reference runs first, not what competes: without stop_above the
+    same pose and confidence, bit for bit (the model run once per reference either way)."""
+    pairs = _real_pairs()
+    query, P = pairs[4].query, [pairs[6].T_ref_m2c, pairs[4].T_ref_m2c]    # the farther reference first
+    refs = [pairs[6].ref, pairs[4].ref]
+    plain = regtool.register(query, regtool.prepare_reference(refs, poses=P, stop_above=None, order=None), seed=0)
+    ordered = regtool.register(query, regtool.prepare_reference(refs, poses=P, stop_above=None), seed=0)
+    np.testing.assert_array_equal(ordered.object_pose, plain.object_pose)
+    assert ordered.confidence == plain.confidence and len(ordered.info["reference_ranks"]) == 2
+    assert sorted(ordered.info["reference_order"]) == [0, 1]
 
 
 def test_a_set_of_one_view_and_its_copy_gives_its_object_pose_which_follows_the_common_frame():

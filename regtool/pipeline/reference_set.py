@@ -1,18 +1,21 @@
-"""Registration against a ReferenceSet: every reference proposes, one selection decides.
+"""Registration against a ReferenceSet: the references propose, one selection decides.
 
-Each reference k runs the method as a single reference would (its candidates, pool, selection,
-``refine=`` and verification). Every candidate of every reference (its pick and the candidates
-its selection scored) becomes an object pose in the QUERY camera, T_obj_q = inv(T_k) @ P_k, with
-P_k the reference's object-to-camera pose, and is scored against EVERY reference j through that
-reference's verifier (the relative pose P_j @ inv(T_obj_q)). A candidate's set score is the
-noisy-or of its per-reference probabilities, 1 - prod_j (1 - p_j): two references that agree beat
-one, and a reference that cannot see the query's side (a low p_j) takes nothing away; the highest
-wins, unless the set's verifier (``regtool.verify.set_scoring``, ``ReferenceSet.set_verifier``)
-picks by its own score. With ``refine=``, the pick is refined against the reference that scores it
-highest (unless it is that reference's own, already refined, pose). The result is expressed
-against the reference whose verifier gives the returned pose the highest calibrated probability;
-its confidence is the set verifier's probability of the returned pose (from what every reference
-says of it and where each camera is), or without a set verifier that highest probability.
+Each reference k that runs does what a single reference would (its candidates, pool, selection,
+``refine=`` and verification); by default (``ReferenceSet.order``, ``stop_above``) the references
+are ranked by their learned candidates first and run best first until the set verifier's
+probability of the best candidate so far reaches ``stop_above``. Every candidate of every
+reference (its pick and the candidates its selection scored) becomes an object pose in the QUERY
+camera, T_obj_q = inv(T_k) @ P_k, with P_k the reference's object-to-camera pose, and is scored
+against EVERY reference j through that reference's verifier (the relative pose P_j @
+inv(T_obj_q)). A candidate's set score is the noisy-or of its per-reference probabilities, 1 -
+prod_j (1 - p_j): two references that agree beat one, and a reference that cannot see the query's
+side (a low p_j) takes nothing away; the highest wins, unless the set's verifier
+(``regtool.verify.set_scoring``, ``ReferenceSet.set_verifier``) picks by its own score. With
+``refine=``, the pick is refined against the reference that scores it highest (unless it is that
+reference's own, already refined, pose). The result is expressed against the reference whose
+verifier gives the returned pose the highest calibrated probability; its confidence is the set
+verifier's probability of the returned pose (from what every reference says of it and where each
+camera is), or without a set verifier that highest probability.
 """
 from __future__ import annotations
 
@@ -99,7 +102,7 @@ POOL_BELOW = 0.75
 
 
 def register_with_set(reference_set, stage_for, run_on, refine: str | None = None,
-                      refine_options: dict | None = None) -> RegistrationResult:
+                      refine_options: dict | None = None, rank_on=None) -> RegistrationResult:
     """The query against the references of ``reference_set`` -> one RegistrationResult:
     ``transformation`` relative to reference ``info["reference_index"]``, ``object_pose`` the
     query's object pose in the set's frame; info also holds reference_probabilities (K,)
@@ -107,14 +110,18 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     set_candidates (how many poses competed; with two or more references run, every one of them:
     set_candidate_poses (C, 4, 4) query object poses, set_candidate_probabilities (C, K),
     set_candidate_origin (C,) the reference that proposed it, set_candidate_features (C, F) what
-    the set verifier reads, ``regtool.verify.set_scoring``) and, with pool_references,
-    pool_run_on (the references the pool ran on).
+    the set verifier reads, ``regtool.verify.set_scoring``), with pool_references, pool_run_on
+    (the references the pool ran on) and, ordered, reference_ranks (K,) and reference_order.
 
     stage_for(reference) -> (SelectionStage, preparation seconds), cheap, done for every
     reference; run_on(stage, seconds, with_pool=True) -> the method's RegistrationResult on that
-    stage (the model and pool: the expensive part). References run in set order; with
-    ``reference_set.stop_above`` the rest are skipped as soon as a candidate's set score (scored
-    against EVERY reference) reaches it. With ``reference_set.pool_references`` = n every
+    stage (the model and pool: the expensive part); rank_on(stage) -> the best learned confidence
+    score of the method on that stage, or None (``reference_set.order == "learned"``: every
+    reference ranked first, then run best first; a None keeps the set order). References run in
+    that order; with
+    ``reference_set.stop_above`` the rest are skipped as soon as the set verifier's probability of
+    the best candidate (scored against EVERY reference; without a set verifier, its set score)
+    reaches it. With ``reference_set.pool_references`` = n every
     reference runs without its pool first; then, only if the best set score is below POOL_BELOW,
     the method runs with its pool on the n references that give the best candidate the highest
     probabilities (their model's candidates kept from the first run), whose candidates replace
@@ -139,11 +146,31 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
         score = np.full(len(P_k), -1.0) if results[k].failed else 1.0 - np.prod(1.0 - np.clip(P_k, 0.0, 1.0), axis=1)
         scored[k] = (candidates, P_k, score)
 
+    set_verifier = resolve_set_verifier(getattr(reference_set, "set_verifier", None))
+
     def best_set_score() -> float:
         return max(sc.max() for _, _, sc in scored.values())
 
+    def stop_confidence() -> float:
+        """The set verifier's probability of the best candidate so far (the confidence a stop now
+        would return, before the pick's refinement); without a set verifier, its set score."""
+        if set_verifier is None:
+            return best_set_score()
+        k = max(scored, key=lambda j: scored[j][2].max())
+        i = int(np.argmax(scored[k][2]))
+        features = set_features(scored[k][1][i:i + 1], gaps_to_references(scored[k][0][i:i + 1], poses, centre),
+                                np.array([k]))
+        return float(set_verifier.probability(set_verifier.score(features))[0])
+
     pool_run_on = []
-    for k in range(K):
+    run_order, ranks = list(range(K)), None
+    if getattr(reference_set, "order", None) == "learned" and rank_on is not None and K > 1:
+        t0 = perf_counter()
+        ranks = [rank_on(stage) for stage in stages]
+        if all(r is not None for r in ranks):
+            run_order = sorted(range(K), key=lambda k: -ranks[k])
+        seconds["rank"] = perf_counter() - t0
+    for k in run_order:
         if _far_from_query(list(scored.values()), poses[k], centre, skip_far_deg):
             far.append(k)
             continue
@@ -155,7 +182,7 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
         t0 = perf_counter()
         score_candidates(k)
         t_select += perf_counter() - t0
-        if stop_above is not None and best_set_score() >= stop_above:
+        if stop_above is not None and stop_confidence() >= stop_above:
             break
     if pool_references is not None and best_set_score() < POOL_BELOW:
         best = max(scored, key=lambda k: scored[k][2].max())
@@ -185,7 +212,6 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     combined = np.concatenate([scored[k][2] for k in order])
     origin = np.concatenate([np.full(len(scored[k][0]), k) for k in order])
     features = set_features(P, gaps_to_references(object_poses, poses, centre), origin)
-    set_verifier = resolve_set_verifier(getattr(reference_set, "set_verifier", None))
     if set_verifier is not None and set_verifier.picks:     # a failed reference's poses do not compete
         combined = np.where(combined < 0, -np.inf, set_verifier.score(features))
     pick = int(np.argmax(combined))
@@ -218,7 +244,8 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
                 set_pick_from_reference=int(origin[pick]), references_run=len(results),
                 set_candidate_poses=object_poses, set_candidate_probabilities=P, set_candidate_origin=origin,
                 set_candidate_features=features,
-                **({"pool_run_on": pool_run_on} if pool_references is not None else {}))
+                **({"pool_run_on": pool_run_on} if pool_references is not None else {}),
+                **({"reference_ranks": ranks, "reference_order": run_order} if ranks is not None else {}))
     timings = {**template.timings, **seconds, "set_selection": t_select + perf_counter() - t0}
     return RegistrationResult(transformation=T, method=method, fitness=fitness, inlier_rmse=rmse,
                               correspondences=template.correspondences, query_points=template.query_points,

@@ -122,6 +122,34 @@ def run_method(name: str, backend, backends: dict, stage: SelectionStage, query_
                      {**out.timings, "estimate": perf_counter() - t0})
 
 
+def learned_rank(name: str, backend, stage: SelectionStage, query_view, ref_view, seed: int) -> float | None:
+    """A learned method's candidates on ``stage`` (kept there: its later run does not run the model
+    again) -> the highest confidence score among them (the verifier's logit before calibration,
+    each scored on its own; the scores are kept on the stage too); None for a method without
+    learned candidates."""
+    recipe = recipe_for(backend)
+    if recipe.sources != ("cvsi",):
+        return None
+    with torch_threads(recipe.num_threads):
+        learned = _proposals(name, backend, stage, query_view, ref_view, seed)
+    return float(stage.score(np.stack([c.pose for c in learned]))["confidence_score"].max())
+
+
+def _proposals(name, backend, stage: SelectionStage, query_view, ref_view, seed: int) -> list:
+    """The learned backend's candidates on ``stage``, made once (with the side work beside the
+    model) and kept in ``stage.proposals``."""
+    key = (name, int(seed))
+    if key not in stage.proposals:
+        side = _start_side_work(backend, stage, query_view, ref_view, seed)
+        try:
+            stage.proposals[key] = backend.propose(query_view, ref_view, seed)
+        finally:
+            wait(side)
+        for future in side:
+            future.result()
+    return stage.proposals[key]
+
+
 def _run_learned(name, backend, recipe: Recipe, backends: dict, stage: SelectionStage, query_view, ref_view,
                  seed: int, with_pool: bool = True) -> MethodRun:
     """The learned recipe: the model's candidates, the early stop, the pool on threads, the pick.
@@ -133,16 +161,7 @@ def _run_learned(name, backend, recipe: Recipe, backends: dict, stage: Selection
     with _pool_executor(workers) as executor, torch_threads(recipe.num_threads):
         early = recipe.stop_above is not None and bool(pool_backends)
         futures = {} if early else _start_pool(executor, pool_backends, query_view, ref_view, seed)
-        key = (name, int(seed))
-        if key not in stage.proposals:
-            side = _start_side_work(backend, stage, query_view, ref_view, seed)
-            try:
-                stage.proposals[key] = backend.propose(query_view, ref_view, seed)
-            finally:
-                wait(side)
-            for future in side:
-                future.result()
-        learned = stage.proposals[key]
+        learned = _proposals(name, backend, stage, query_view, ref_view, seed)
         t0 = perf_counter()
         Ts = np.stack([c.pose for c in learned])
         learned_scores = stage.score(Ts) if len(learned) > 1 or (futures or early) else None
