@@ -124,8 +124,8 @@ class ReferenceSet:
     candidate's set score reaches ``regtool.pipeline.reference_set.POOL_BELOW``. order: "default"
     (SET_ORDER), None (the references run in set order) or "learned": every reference's learned
     model runs first, and the references then run best first by their learned candidates' highest
-    confidence score (with ``stop_above``, the ones most likely to see the query's side come before
-    the stop; without it, the same result as in set order). set_verifier:
+    confidence score (with ``stop_above``, the ones surest of a candidate come before the stop;
+    without it, the same result as in set order). set_verifier:
     "default" (the shipped ``regtool/weights/verifier_set.json``), a JSON path
     (``regtool.verify.set_scoring``) or None: which candidate wins and what the confidence is;
     None is the first release's rule (the highest noisy-or of the per-reference probabilities
