@@ -82,6 +82,27 @@ def _result(T, candidates=()):
                               info={"fitness_threshold": 0.01, "selection_poses": [c.tolist() for c in candidates]})
 
 
+def _agreeing_scene(probabilities):
+    """Three references round a query at T_obj_q; reference k returns the true relative pose, and
+    every reference k gives it probabilities[k] -> (T_obj_q, poses, stages, results)."""
+    T_obj_q = _pose(30)
+    poses = [_pose(0), _pose(100, (0, 1, 0)), _pose(200, (1, 0, 0))]
+    true_rel = [P @ invert_transform(T_obj_q) for P in poses]
+    stages = [_Stage(T, p) for T, p in zip(true_rel, probabilities)]
+    return T_obj_q, poses, stages, [_result(T) for T in true_rel]
+
+
+def _only_max_verifier(picks=False):
+    """A stand-in set verifier whose score is the "max" feature (the logit of the highest
+    per-reference probability), mapped to a probability by (score + 10) / 20."""
+    from regtool.verify.calibration import IsotonicCalibration
+    from regtool.verify.set_scoring import SET_FEATURES, SetVerifier
+
+    F = len(SET_FEATURES)
+    return SetVerifier(np.zeros(F), np.ones(F), np.eye(F)[SET_FEATURES.index("max")], 0.0,
+                       IsotonicCalibration(np.array([-10.0, 10.0]), np.array([0.0, 1.0])), picks=picks)
+
+
 def test_a_candidate_two_references_agree_with_beats_one_that_only_its_own_reference_likes(no_fit):
     T_obj_q = _pose(30)                                   # the query's true object pose
     poses = [_pose(0), _pose(100, (0, 1, 0)), _pose(200, (1, 0, 0))]
@@ -112,8 +133,7 @@ def test_a_set_verifier_picks_by_its_score_where_it_picks_and_gives_the_confiden
     """The scene of the test above with a set verifier that reads only the highest per-reference
     probability: the wrong pose reference 0 likes (0.8) now beats the right one (0.7, 0.6, 0.5),
     and the confidence is the verifier's map of that pose's score, not a reference's probability."""
-    from regtool.verify.calibration import IsotonicCalibration
-    from regtool.verify.set_scoring import SET_FEATURES, SetVerifier
+    from regtool.verify.set_scoring import SET_FEATURES
 
     T_obj_q = _pose(30)
     poses = [_pose(0), _pose(100, (0, 1, 0)), _pose(200, (1, 0, 0))]
@@ -122,14 +142,12 @@ def test_a_set_verifier_picks_by_its_score_where_it_picks_and_gives_the_confiden
     stages = [_Stage(true_rel[0], 0.7, fooled_by=wrong, p_fooled=0.8), _Stage(true_rel[1], 0.6),
               _Stage(true_rel[2], 0.5)]
     results = [_result(wrong, [true_rel[0]]), _result(true_rel[1]), _result(_pose(90) @ true_rel[2])]
-    F = len(SET_FEATURES)
-    only_max = SetVerifier(np.zeros(F), np.ones(F), np.eye(F)[SET_FEATURES.index("max")], 0.0,
-                           IsotonicCalibration(np.array([-10.0, 10.0]), np.array([0.0, 1.0])), picks=True)
+    only_max = _only_max_verifier(picks=True)
     res = register_with_set(_set(poses, set_verifier=only_max), *_fake_runs(results, stages))
     np.testing.assert_allclose(res.transformation, wrong, atol=1e-9)
     assert res.info["reference_index"] == 0
     assert res.confidence == pytest.approx((np.log(0.8 / 0.2) + 10) / 20)
-    assert np.asarray(res.info["set_candidate_features"]).shape == (4, F)
+    assert np.asarray(res.info["set_candidate_features"]).shape == (4, len(SET_FEATURES))
     # picks=False: the noisy-or picks (the right pose), the verifier only gives its confidence
     only_max.picks = False
     res = register_with_set(_set(poses, set_verifier=only_max), *_fake_runs(results, stages))
@@ -226,11 +244,7 @@ def test_a_failed_reference_does_not_compete_and_all_failed_is_a_failure(no_fit)
 
 
 def test_with_stop_above_the_references_after_a_confident_candidate_are_skipped_but_still_score(no_fit):
-    T_obj_q = _pose(30)
-    poses = [_pose(0), _pose(100, (0, 1, 0)), _pose(200, (1, 0, 0))]
-    true_rel = [P @ invert_transform(T_obj_q) for P in poses]
-    stages = [_Stage(true_rel[0], 0.7), _Stage(true_rel[1], 0.6), _Stage(true_rel[2], 0.5)]
-    results = [_result(true_rel[0]), _result(true_rel[1]), _result(true_rel[2])]
+    T_obj_q, poses, stages, results = _agreeing_scene((0.7, 0.6, 0.5))
     stage_for, run_on = _fake_runs(results, stages)
     res = register_with_set(_set(poses, stop_above=0.8), stage_for, run_on)
     assert run_on.ran == [0] and res.info["references_run"] == 1          # 1 - 0.3 * 0.4 * 0.5 = 0.94
@@ -243,11 +257,7 @@ def test_with_stop_above_the_references_after_a_confident_candidate_are_skipped_
 
 
 def test_ordered_the_references_run_best_ranked_first_and_the_stop_skips_the_rest(no_fit):
-    T_obj_q = _pose(30)
-    poses = [_pose(0), _pose(100, (0, 1, 0)), _pose(200, (1, 0, 0))]
-    true_rel = [P @ invert_transform(T_obj_q) for P in poses]
-    stages = [_Stage(true_rel[0], 0.5), _Stage(true_rel[1], 0.9), _Stage(true_rel[2], 0.6)]
-    results = [_result(true_rel[0]), _result(true_rel[1]), _result(true_rel[2])]
+    T_obj_q, poses, stages, results = _agreeing_scene((0.5, 0.9, 0.6))
     ranks = {id(stage): r for stage, r in zip(stages, (0.1, 2.0, 0.7))}
     stage_for, run_on = _fake_runs(results, stages)
     res = register_with_set(_set(poses, order="learned"), stage_for, run_on, rank_on=lambda st: ranks[id(st)])
@@ -267,17 +277,8 @@ def test_with_a_set_verifier_the_stop_reads_its_probability_of_the_best_candidat
     """Reference 0's right candidate: noisy-or 1 - 0.3 * 0.4 * 0.5 = 0.94, but this verifier's
     probability of it (the logit of its highest per-reference probability, 0.7, mapped by
     (x + 10) / 20) is 0.542: a stop at 0.9 waits for the others, one at 0.5 does not."""
-    from regtool.verify.calibration import IsotonicCalibration
-    from regtool.verify.set_scoring import SET_FEATURES, SetVerifier
-
-    T_obj_q = _pose(30)
-    poses = [_pose(0), _pose(100, (0, 1, 0)), _pose(200, (1, 0, 0))]
-    true_rel = [P @ invert_transform(T_obj_q) for P in poses]
-    stages = [_Stage(true_rel[0], 0.7), _Stage(true_rel[1], 0.6), _Stage(true_rel[2], 0.5)]
-    results = [_result(true_rel[0]), _result(true_rel[1]), _result(true_rel[2])]
-    F = len(SET_FEATURES)
-    only_max = SetVerifier(np.zeros(F), np.ones(F), np.eye(F)[SET_FEATURES.index("max")], 0.0,
-                           IsotonicCalibration(np.array([-10.0, 10.0]), np.array([0.0, 1.0])))
+    _, poses, stages, results = _agreeing_scene((0.7, 0.6, 0.5))
+    only_max = _only_max_verifier()
     for stop, ran in ((0.9, [0, 1, 2]), (0.5, [0])):
         stage_for, run_on = _fake_runs(results, stages)
         res = register_with_set(_set(poses, stop_above=stop, set_verifier=only_max), stage_for, run_on)

@@ -148,16 +148,21 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
 
     set_verifier = resolve_set_verifier(getattr(reference_set, "set_verifier", None))
 
+    def best_candidate() -> tuple[int, int]:
+        """(reference k, row i in scored[k]) of the candidate with the highest set score so far."""
+        k = max(scored, key=lambda j: scored[j][2].max())
+        return k, int(np.argmax(scored[k][2]))
+
     def best_set_score() -> float:
-        return max(sc.max() for _, _, sc in scored.values())
+        k, i = best_candidate()
+        return float(scored[k][2][i])
 
     def stop_confidence() -> float:
         """The set verifier's probability of the best candidate so far (the confidence a stop now
         would return, before the pick's refinement); without a set verifier, its set score."""
         if set_verifier is None:
             return best_set_score()
-        k = max(scored, key=lambda j: scored[j][2].max())
-        i = int(np.argmax(scored[k][2]))
+        k, i = best_candidate()
         features = set_features(scored[k][1][i:i + 1], gaps_to_references(scored[k][0][i:i + 1], poses, centre),
                                 np.array([k]))
         return float(set_verifier.probability(set_verifier.score(features))[0])
@@ -185,8 +190,8 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
         if stop_above is not None and stop_confidence() >= stop_above:
             break
     if pool_references is not None and best_set_score() < POOL_BELOW:
-        best = max(scored, key=lambda k: scored[k][2].max())
-        belief = scored[best][1][int(np.argmax(scored[best][2]))]           # (K,) of the best candidate
+        best, i = best_candidate()
+        belief = scored[best][1][i]           # (K,) of the best candidate
         pool_run_on = [int(j) for j in np.argsort(-belief, kind="stable")[:pool_references]]
         for j in pool_run_on:
             t0 = perf_counter()
