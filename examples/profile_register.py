@@ -14,7 +14,8 @@ Rows: every method of ``--methods`` (default: the default ``cvsi``, its learned-
 + ICP yardstick), and with ``--before`` the default with the reuse of docs/speed.md switched off
 (``cvsi reuse-off``: the same poses, bit for bit, in the time they took before that reuse); a
 row's word ``side-off`` switches off the side thread's work instead (``cvsi side-off``, ``cvsi
-pool=None side-off``: the same poses, all on the calling thread). For every pair,
+pool=None side-off``: the same poses, all on the calling thread), ``onnx`` runs the backbone
+through ONNX Runtime (``regtool.models.onnx_runtime.CPU_RUNTIME``; ``cvsi onnx``). For every pair,
 every row runs once on the same (query, reference) one after the other, so a machine whose load
 drifts (other jobs) slows every row alike; the medians are then comparable within one run only.
 The first call of each method (model loading, imports, warm-up) runs on the first pair before any
@@ -66,7 +67,7 @@ def _row(spec: str, options: dict) -> tuple[str, dict]:
     method, *words = spec.split()
     opts = dict(options.get(method, {}))
     for word in words:
-        if word in ("reuse-off", "side-off"):
+        if word in ("reuse-off", "side-off", "onnx"):
             continue
         key, eq, value = word.partition("=")
         if not eq:
@@ -80,8 +81,10 @@ def switched_off(row: str):
     """Inside the block the row's switches are off (the same poses, bit for bit): ``reuse-off``
     the reuse that docs/speed.md describes (pool threads started per call, refinement clouds and
     fit k-d trees built per call, a reference set's query prepared per reference), ``side-off``
-    the side thread's work (``regtool.pipeline.run.SIDE_WORK``: all on the calling thread)."""
+    the side thread's work (``regtool.pipeline.run.SIDE_WORK``: all on the calling thread);
+    ``onnx`` switches the backbone's CPU runtime to ONNX Runtime instead."""
     import regtool.api as api
+    import regtool.models.onnx_runtime as onnx_runtime
     import regtool.pipeline.run as run
     import regtool.refine.icp as icp
     import regtool.verify.fit as fit
@@ -93,13 +96,17 @@ def switched_off(row: str):
                   (api, "SHARE_QUERY_VIEWS")]
     flags = [(m, f) for m, f in flags if hasattr(m, f)]
     saved = [getattr(m, f) for m, f in flags]
+    runtime = onnx_runtime.CPU_RUNTIME
     for m, f in flags:
         setattr(m, f, False)
+    if "onnx" in words:
+        onnx_runtime.CPU_RUNTIME = "onnxruntime"
     try:
         yield
     finally:
         for (m, f), v in zip(flags, saved):
             setattr(m, f, v)
+        onnx_runtime.CPU_RUNTIME = runtime
 
 
 def _sources(args) -> list[str]:

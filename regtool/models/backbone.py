@@ -155,7 +155,10 @@ class EfficientNetLite0Tokens(FrozenBackbone):
         return feats
 
     def stages_of_normalised(self, x: torch.Tensor) -> list[torch.Tensor]:
-        return self.stage_features(x)
+        from regtool.models.onnx_runtime import cpu_stage_maps
+
+        maps = cpu_stage_maps(self, x)       # on a CPU through ONNX Runtime where it runs
+        return self.stage_features(x) if maps is None else maps
 
     def fuse_stages(self, maps: list[torch.Tensor]) -> torch.Tensor:
         """[s8, s16, s32] stage maps -> (B, 472, H/16, W/16): s8 average-pooled and s32 upsampled
