@@ -1,9 +1,9 @@
 """The frozen EfficientNet-Lite0 backbone's stage maps on a CPU through ONNX Runtime (opt-in).
 
-On one CPU thread ONNX Runtime runs the backbone's convolutions about three times as fast as
-torch's eager mode (docs/speed.md#the-backbone-through-onnx-runtime-opt-in). The graph is exported
-in memory from the torch module itself on first use (a second or two, once per process, per
-backbone and per thread count), so the maps are the torch backbone's to float rounding (~1e-6
+On one CPU thread the backbone stage of a view-pair call took 0.019 s through ONNX Runtime
+against 0.032 s through torch (docs/speed.md#the-backbone-through-onnx-runtime-opt-in). The graph
+is exported in memory from the torch module itself on first use (a second or two, once per
+process, per backbone and per thread count), so the maps are the torch backbone's to float rounding (~1e-6
 relative) and the weights stay where they were loaded from: nothing is written to disk. Where
 torch's exporter or ``onnxruntime`` is missing (``pip install "regtool[onnx]"``), or the export
 fails, the torch path runs, with one warning that says why.
