@@ -41,6 +41,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from regtool.errors import InputError
+from regtool.models.onnx_runtime import cpu_stage_maps
 
 DEFAULT_BACKBONE = "efficientnet_lite0"
 RANDOM_WEIGHTS = "random"
@@ -155,8 +156,6 @@ class EfficientNetLite0Tokens(FrozenBackbone):
         return feats
 
     def stages_of_normalised(self, x: torch.Tensor) -> list[torch.Tensor]:
-        from regtool.models.onnx_runtime import cpu_stage_maps
-
         maps = cpu_stage_maps(self, x)       # on a CPU through ONNX Runtime where it runs
         return self.stage_features(x) if maps is None else maps
 

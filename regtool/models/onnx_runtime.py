@@ -77,12 +77,14 @@ def _export(backbone: nn.Module, threads: int):
 
 def _session(backbone: nn.Module):
     """The backbone's session for torch's current thread count and its current weights, or None."""
+    if backbone in _FAILED:          # the export failed once (and warned): torch from now on
+        return None
     key = (torch.get_num_threads(), _weights_version(backbone))
     sessions = _SESSIONS.get(backbone, {})
     if key in sessions:
         return sessions[key]
     with _LOCK:
-        if backbone in _FAILED:
+        if backbone in _FAILED:      # another thread's export failed meanwhile
             return None
         sessions = _SESSIONS.setdefault(backbone, {})
         if key not in sessions:
