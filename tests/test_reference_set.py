@@ -82,14 +82,32 @@ def _result(T, candidates=()):
                               info={"fitness_threshold": 0.01, "selection_poses": [c.tolist() for c in candidates]})
 
 
-def _agreeing_scene(probabilities):
-    """Three references round a query at T_obj_q; reference k returns the true relative pose, and
-    every reference k gives it probabilities[k] -> (T_obj_q, poses, stages, results)."""
+def _three_references():
+    """A query at T_obj_q and three references round it -> (T_obj_q, their poses, the true
+    relative pose to each)."""
     T_obj_q = _pose(30)
     poses = [_pose(0), _pose(100, (0, 1, 0)), _pose(200, (1, 0, 0))]
-    true_rel = [P @ invert_transform(T_obj_q) for P in poses]
+    return T_obj_q, poses, [P @ invert_transform(T_obj_q) for P in poses]
+
+
+def _agreeing_scene(probabilities):
+    """_three_references; reference k returns the true relative pose, and every reference k gives
+    it probabilities[k] -> (T_obj_q, poses, stages, results)."""
+    T_obj_q, poses, true_rel = _three_references()
     stages = [_Stage(T, p) for T, p in zip(true_rel, probabilities)]
     return T_obj_q, poses, stages, [_result(T) for T in true_rel]
+
+
+def _fooled_scene():
+    """_agreeing_scene's three references (0.7, 0.6, 0.5), but reference 0 returns a wrong pose it
+    gives 0.8 (the right one among its candidates) and reference 2 a pose 90 deg off ->
+    (T_obj_q, poses, true relative poses, the wrong pose, stages, results)."""
+    T_obj_q, poses, true_rel = _three_references()
+    wrong = _pose(170) @ true_rel[0]
+    stages = [_Stage(true_rel[0], 0.7, fooled_by=wrong, p_fooled=0.8), _Stage(true_rel[1], 0.6),
+              _Stage(true_rel[2], 0.5)]
+    results = [_result(wrong, [true_rel[0]]), _result(true_rel[1]), _result(_pose(90) @ true_rel[2])]
+    return T_obj_q, poses, true_rel, wrong, stages, results
 
 
 def _only_max_verifier(picks=False):
@@ -104,13 +122,7 @@ def _only_max_verifier(picks=False):
 
 
 def test_a_candidate_two_references_agree_with_beats_one_that_only_its_own_reference_likes(no_fit):
-    T_obj_q = _pose(30)                                   # the query's true object pose
-    poses = [_pose(0), _pose(100, (0, 1, 0)), _pose(200, (1, 0, 0))]
-    true_rel = [P @ invert_transform(T_obj_q) for P in poses]
-    wrong = _pose(170) @ true_rel[0]                      # reference 0's own pick is wrong ...
-    stages = [_Stage(true_rel[0], 0.7, fooled_by=wrong, p_fooled=0.8), _Stage(true_rel[1], 0.6),
-              _Stage(true_rel[2], 0.5)]
-    results = [_result(wrong, [true_rel[0]]), _result(true_rel[1]), _result(_pose(90) @ true_rel[2])]
+    T_obj_q, poses, true_rel, wrong, stages, results = _fooled_scene()   # reference 0's own pick is wrong
     res = register_with_set(_set(poses), *_fake_runs(results, stages))
     # the right pose: 0.7 (ref 0's candidate), 0.6 (ref 1's pick), 0.5 -> noisy-or 0.94 > 0.8 + 0.05 + 0.05
     np.testing.assert_allclose(res.object_pose, T_obj_q, atol=1e-9)
@@ -135,13 +147,7 @@ def test_a_set_verifier_picks_by_its_score_where_it_picks_and_gives_the_confiden
     and the confidence is the verifier's map of that pose's score, not a reference's probability."""
     from regtool.verify.set_scoring import SET_FEATURES
 
-    T_obj_q = _pose(30)
-    poses = [_pose(0), _pose(100, (0, 1, 0)), _pose(200, (1, 0, 0))]
-    true_rel = [P @ invert_transform(T_obj_q) for P in poses]
-    wrong = _pose(170) @ true_rel[0]
-    stages = [_Stage(true_rel[0], 0.7, fooled_by=wrong, p_fooled=0.8), _Stage(true_rel[1], 0.6),
-              _Stage(true_rel[2], 0.5)]
-    results = [_result(wrong, [true_rel[0]]), _result(true_rel[1]), _result(_pose(90) @ true_rel[2])]
+    T_obj_q, poses, true_rel, wrong, stages, results = _fooled_scene()
     only_max = _only_max_verifier(picks=True)
     res = register_with_set(_set(poses, set_verifier=only_max), *_fake_runs(results, stages))
     np.testing.assert_allclose(res.transformation, wrong, atol=1e-9)
