@@ -106,6 +106,22 @@ def _flat_view(z: float, shape=(40, 50)):
                         centre=np.array([0, 0, z]))
 
 
+def test_view_images_gathers_equal_per_pixel_indexing():
+    """The verifier's lookups (colour through the per-channel table, images through flat indices)
+    give exactly what normalising and indexing each pixel gives."""
+    rng = np.random.default_rng(3)
+    view = _flat_view(1.0)
+    view.rgb[:] = rng.integers(0, 256, view.rgb.shape, dtype=np.uint8)
+    images = ViewImages(view)
+    vi, ui = rng.integers(0, images.H, (4, 30)), rng.integers(0, images.W, (4, 30))
+    per_pixel = (images.rgb[vi, ui].astype(np.float32) / 255.0 - images.colour_mean) / images.colour_std
+    assert images.colour_at(vi, ui).dtype == np.float32
+    assert np.array_equal(images.colour_at(vi, ui), per_pixel)
+    flat = vi * images.W + ui
+    for image in (images.depth_lo, images.mask, images.normals):
+        assert np.array_equal(images.at(image, flat), image[vi, ui])
+
+
 def test_direction_terms_classify_each_point_as_hand_computed():
     """Against a plane at z = 1 m and tau = 0.05 m: a point on it is consistent, one at 0.5 m in
     front is a violation, one at 2 m behind is occluded, one projecting off the image is out."""

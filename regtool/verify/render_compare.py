@@ -76,6 +76,7 @@ LOOSE_FACTOR = 4.0        # the "loose" term's tolerance, x tau
 NORMAL_STRIDE_CELLS = 0.5  # normals from depth differences this many silhouette cells apart (at least 2 px)
 NORMAL_MAX_JUMP_REL = 0.1  # a depth step over this x the depth between the differenced pixels: no normal
 FACING_MIN_COS = 0.1      # a normal faces a camera where its cosine with the direction to it exceeds this
+CHANNEL_OFFSETS = np.array([0, 256, 512])   # R, G, B rows of ViewImages' colour lookup table
 
 CLASSES = ("consistent", "outside_mask", "occluded", "violation", "unknown", "out_of_image")
 EXTENDED_TERMS = ("normal", "residual", "explained", "facing", "self_occluded")   # only for a verifier that reads them
@@ -129,6 +130,10 @@ class ViewImages:
             self.colour_mean = on_mask.mean(axis=0)
             self.colour_std = np.maximum(on_mask.std(axis=0), COLOUR_STD_FLOOR)
             self.point_colour = (np.asarray(view.colors, dtype=np.float32)[idx] - self.colour_mean) / self.colour_std
+            # every channel value's normalised colour, the same float32 expression as per pixel:
+            # a lookup instead of normalising each gathered pixel (the same values, bit for bit)
+            self._colour_table = ((np.arange(256, dtype=np.float32)[:, None] / 255.0 - self.colour_mean)
+                                  / self.colour_std).T.ravel()
 
     @cached_property
     def point_normal(self) -> np.ndarray:
@@ -155,7 +160,20 @@ class ViewImages:
 
     def colour_at(self, vi: np.ndarray, ui: np.ndarray) -> np.ndarray:
         """Normalised RGB (..., 3) float32 observed at pixels (vi, ui) (row, column arrays)."""
-        return (self.rgb[vi, ui].astype(np.float32) / 255.0 - self.colour_mean) / self.colour_std
+        return self.colour_at_flat(np.asarray(vi, dtype=np.int64) * self.W + ui)
+
+    def colour_at_flat(self, flat: np.ndarray) -> np.ndarray:
+        """Normalised RGB (..., 3) float32 at flat pixel indices ``v * W + u``."""
+        values = np.take(self.rgb.reshape(-1, 3), flat, axis=0).astype(np.intp)
+        values += CHANNEL_OFFSETS
+        return np.take(self._colour_table, values)
+
+    def at(self, image: np.ndarray, flat: np.ndarray) -> np.ndarray:
+        """One of this view's (H, W) or (H, W, C) images at flat pixel indices ``v * W + u`` (...,)
+        -> (...) or (..., C): ``image[v, u]``, gathered from the flattened image (faster)."""
+        if image.ndim == 2:
+            return np.take(image.reshape(-1), flat)
+        return np.take(image.reshape(-1, image.shape[2]), flat, axis=0)
 
     def _cells_of_mask(self, mask: np.ndarray) -> np.ndarray:
         """(H, W) bool -> (h, w) bool: cells at least half covered by the mask."""
@@ -212,8 +230,9 @@ def direction_terms(src: ViewImages, dst: ViewImages, Ts_dst_from_src: np.ndarra
     inside = in_front & (u >= 0) & (u < dst.W) & (v >= 0) & (v < dst.H)
     ui = np.where(inside, u, 0).astype(np.int64)
     vi = np.where(inside, v, 0).astype(np.int64)
-    lo, hi, centre = dst.depth_lo[vi, ui], dst.depth_hi[vi, ui], dst.depth[vi, ui]
-    on_mask = dst.mask[vi, ui]
+    flat = vi * dst.W + ui
+    lo, hi, centre = dst.at(dst.depth_lo, flat), dst.at(dst.depth_hi, flat), dst.at(dst.depth, flat)
+    on_mask = dst.at(dst.mask, flat)
     known = inside & (hi > 0)
     violation = known & (z < lo - tau)
     occluded = known & ~violation & (z > hi + tau)
@@ -228,20 +247,21 @@ def direction_terms(src: ViewImages, dst: ViewImages, Ts_dst_from_src: np.ndarra
              "unknown": fraction(inside & ~known), "out_of_image": fraction(~inside),
              "tight": fraction(tight), "loose": fraction(loose)}
     terms.update(_silhouette_terms(dst, ui, vi, agrees | violation))
-    terms["colour"] = _colour_terms(src, dst, ui, vi, consistent)
+    terms["colour"] = _colour_terms(src, dst, flat, consistent)
     if extended:
-        terms.update(_extended_terms(src, dst, Ts, X, ui, vi, centre, inside, consistent, occluded, tau))
+        terms.update(_extended_terms(src, dst, Ts, X, ui, vi, flat, centre, inside, consistent, occluded, tau))
     return terms
 
 
-def _extended_terms(src: ViewImages, dst: ViewImages, Ts, X, ui, vi, centre, inside, consistent, occluded,
+def _extended_terms(src: ViewImages, dst: ViewImages, Ts, X, ui, vi, flat, centre, inside, consistent, occluded,
                     tau: float) -> dict:
-    """(K, N, 3) moved points, (K, N) pixels, observed centre depths and inside / consistent /
-    occluded flags -> {normal, residual, explained, facing, self_occluded} (K,) (module docstring)."""
+    """(K, N, 3) moved points, (K, N) pixels and their flat indices, observed centre depths and
+    inside / consistent / occluded flags -> {normal, residual, explained, facing, self_occluded}
+    (K,) (module docstring)."""
     terms = {}
     z = X[..., 2]
     normals = np.einsum("kij,nj->kni", Ts[:, :3, :3], src.point_normal)        # (K, N, 3)
-    cosine = (normals * dst.normals[vi, ui]).sum(axis=2)
+    cosine = (normals * dst.at(dst.normals, flat)).sum(axis=2)
     with_normal = consistent & (np.abs(cosine) > 0)
     terms["normal"] = np.where(with_normal.any(axis=1), (cosine * with_normal).sum(axis=1)
                                / np.maximum(with_normal.sum(axis=1), 1), 0.0)
@@ -292,11 +312,12 @@ def _explained_cells(dst: ViewImages, ui: np.ndarray, vi: np.ndarray, consistent
     return (_cells_hit(dst, ui, vi, consistent) & mask).sum(axis=1) / max(int(mask.sum()), 1)
 
 
-def _colour_terms(src: ViewImages, dst: ViewImages, ui, vi, consistent: np.ndarray) -> np.ndarray:
-    """(K,) mean colour similarity over the consistent points (0 where none or without RGB)."""
+def _colour_terms(src: ViewImages, dst: ViewImages, flat: np.ndarray, consistent: np.ndarray) -> np.ndarray:
+    """flat (K, N) pixel indices -> (K,) mean colour similarity over the consistent points (0 where
+    none or without RGB)."""
     if src.point_colour is None or dst.rgb is None:
-        return np.zeros(len(ui))
-    diff = dst.colour_at(vi, ui) - src.point_colour[None]                 # (K, N, 3)
+        return np.zeros(len(flat))
+    diff = dst.colour_at_flat(flat) - src.point_colour[None]                 # (K, N, 3)
     similarity = np.exp(-0.5 * (diff * diff).sum(axis=2))
     n = consistent.sum(axis=1)
     return np.where(n > 0, (similarity * consistent).sum(axis=1) / np.maximum(n, 1), 0.0)
