@@ -134,7 +134,7 @@ def test_pool_poses_join_the_selection_and_learned_only_is_available(coarse_weig
     """The pool backends' poses compete with the learned candidates by one selection score; with
     pool=None only the learned candidates compete, scored alike (the same numbers)."""
     pooled = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights,
-                              stop_above=None)   # the pool always runs (no early stop)
+                              stop_above=None, reverse=False)   # the pool always runs (no early stop)
     learned = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=None)
     names, total = pooled.info["selection_candidates"], pooled.info["selection_scores"]["total"]
     assert names[-2:] == ["vfm_fpfh", "ppf"] and pooled.info["selected"] == names[int(np.argmax(total))]
@@ -152,6 +152,42 @@ def test_pool_poses_join_the_selection_and_learned_only_is_available(coarse_weig
     for bad in ("magic", ["ppf", "ppf"], ["icp"]):
         with pytest.raises(regtool.InputError, match="pool"):
             regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool=bad)
+
+
+def test_reverse_candidates_are_the_swapped_pass_inverted_and_join_where_the_pool_runs(coarse_weights, box_pair,
+                                                                                          tmp_path):
+    """propose_reverse: the model with the roles swapped, each pose inverted (pose x swapped pose = I),
+    points and correspondences swapped back, numbered on after the forward candidates; they join
+    the selection just before the pool's poses where the pool runs, and not where it does not."""
+    from regtool.api import _prepare
+
+    backend = registry.get_backend("cvsi", {"weights": coarse_weights})
+    query_view, ref_view = _prepare(box_pair.query, box_pair.ref, True, "cvsi", None)
+    swapped = backend.propose(ref_view, query_view, 0)
+    reverse = backend.propose_reverse(query_view, ref_view, 0, first_index=7)
+    assert [c.source for c in reverse] == [f"learned_{7 + k}" for k in range(len(swapped))]
+    for s, r in zip(swapped, reverse):
+        np.testing.assert_allclose(r.pose @ s.pose, np.eye(4), atol=1e-9)
+        np.testing.assert_array_equal(r.output.transformation, r.pose)
+        np.testing.assert_array_equal(r.output.query_points, s.output.ref_points)
+        np.testing.assert_array_equal(r.output.ref_points, s.output.query_points)
+        np.testing.assert_array_equal(r.output.correspondences, s.output.correspondences[:, ::-1])
+        assert r.output.info["reversed"] and not s.output.info.get("reversed", False)
+    n_forward = len(backend.propose(query_view, ref_view, 0))
+    kwargs = dict(method="cvsi", weights=coarse_weights, refine_top=0)     # poses as they came
+    pooled = regtool.register(box_pair.query, box_pair.ref, stop_above=None, **kwargs)
+    names = pooled.info["selection_candidates"]
+    pool = [n for n in names if not n.startswith("learned_")]
+    assert names == [f"learned_{k}" for k in range(n_forward + len(reverse))] + pool and "ppf" in pool
+    np.testing.assert_allclose(pooled.info["selection_poses"][n_forward:n_forward + len(reverse)],
+                               [r.pose for r in reverse], atol=1e-12)
+    one_way = regtool.register(box_pair.query, box_pair.ref, stop_above=None, reverse=False, **kwargs)
+    assert one_way.info["selection_candidates"] == [f"learned_{k}" for k in range(n_forward)] + pool
+    sure = _write_verifier(tmp_path / "sure.json", (0.9, 0.9))      # the early stop: no pool, no reverse pass
+    stopped = regtool.register(box_pair.query, box_pair.ref, verifier=sure, **kwargs)
+    assert not stopped.info["pool_run"] and len(stopped.info["selection_candidates"]) == n_forward
+    with pytest.raises(regtool.InputError, match="reverse"):
+        regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, reverse="yes")
 
 
 def _write_verifier(path, y):

@@ -65,5 +65,8 @@ class AutoBackend(Backend):
     def propose(self, query, ref, seed: int):
         return self.cvsi.propose(query, ref, seed)
 
+    def propose_reverse(self, query, ref, seed: int, first_index: int = 0):
+        return self.cvsi.propose_reverse(query, ref, seed, first_index)
+
     def estimate(self, query, ref, seed: int):
         return self.cvsi.estimate(query, ref, seed)

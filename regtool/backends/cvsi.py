@@ -248,6 +248,9 @@ class CVSIBackend(Backend):
                 own setting).
             refine_top: best distinct candidates given a verifier-checked point-to-plane ICP
                 before the pick (0: none).
+            reverse: where the pool runs, the model runs once more with the roles swapped (the
+                reference as the query) and its candidates, inverted, join the pool's
+                (``propose_reverse``); False: the model's one direction only.
         """
 
         weights: str | None = None
@@ -258,10 +261,13 @@ class CVSIBackend(Backend):
         workers: int | None = None
         num_threads: int | None = 1
         refine_top: int = REFINE_TOP
+        reverse: bool = True
 
         def __post_init__(self):
             check_thread_count(self.workers, "workers")
             check_thread_count(self.num_threads, "num_threads")
+            if not isinstance(self.reverse, bool):
+                raise InputError(f"reverse: expected True or False, got {self.reverse!r}")
             if not isinstance(self.refine_top, int) or isinstance(self.refine_top, bool) or self.refine_top < 0:
                 raise InputError(f"refine_top: expected a non-negative integer, got {self.refine_top!r}")
             if self.stop_above is not None and not (isinstance(self.stop_above, (int, float))
@@ -314,6 +320,22 @@ class CVSIBackend(Backend):
             if not fresh:
                 ref_enc = ReferenceEncoding(ref_enc.view, ref_enc.inputs, ref_enc.encoding, ref_enc.seed, {})
             return self.registrar.forward_many([query], ref_enc, seed)[0]
+
+    def propose_reverse(self, query, ref, seed: int, first_index: int = 0) -> list[Candidate]:
+        """The model's candidates with the roles swapped (``ref`` as the query, ``query`` encoded as
+        the reference), each inverted into T_ref_from_query, its points and correspondences
+        swapped back, named on from ``first_index`` ("learned_<k>": one source with the forward
+        candidates) and marked ``info["reversed"]``. The model is trained with clutter and
+        sensor noise on its query side only, so the swapped pass proposes differently; the
+        backbone maps of both views are the ones the forward pass kept on them."""
+        out = []
+        for k, candidate in enumerate(self.propose(ref, query, seed)):
+            T = np.linalg.inv(candidate.pose)
+            o = candidate.output
+            swapped = BackendOutput(T, o.ref_points, o.query_points, np.asarray(o.correspondences)[:, ::-1].copy(),
+                                    o.confidence, dict(o.timings), {**o.info, "reversed": True})
+            out.append(Candidate(T, f"learned_{first_index + k}", swapped))
+        return out
 
     def estimate(self, query, ref, seed: int) -> BackendOutput:
         """The model's own best hypothesis (learned_0), unverified: ``regtool.register`` selects

@@ -36,7 +36,8 @@ class Recipe:
     """sources: backend names proposing first; pool: names joining per the early stop; stop_above:
     the pool is skipped where the first pick's in-set probability is at least this (None: the
     pool always runs, beside the sources); refine_top: candidates refined before a pick;
-    workers: pool threads (None: the cores, at most the pool); num_threads: torch threads."""
+    workers: pool threads (None: the cores, at most the pool); num_threads: torch threads;
+    reverse: where the pool runs, the learned source's swapped-roles candidates join it."""
 
     sources: tuple
     pool: tuple = ()
@@ -44,6 +45,7 @@ class Recipe:
     refine_top: int = 0
     workers: int | None = None
     num_threads: int | None = None
+    reverse: bool = False
 
 
 def recipe_for(backend) -> Recipe:
@@ -54,7 +56,7 @@ def recipe_for(backend) -> Recipe:
     opts = backend.options
     if backend.name == "cvsi":
         return Recipe(("cvsi",), tuple(opts.pool), opts.stop_above, int(opts.refine_top), opts.workers,
-                      opts.num_threads)
+                      opts.num_threads, bool(opts.reverse))
     return Recipe((backend.name,))
 
 
@@ -171,6 +173,12 @@ def _run_learned(name, backend, recipe: Recipe, backends: dict, stage: Selection
         stopped = early and p_learned is not None and p_learned >= recipe.stop_above
         if early and not stopped:
             futures = _start_pool(executor, pool_backends, query_view, ref_view, seed)
+        if futures and recipe.reverse:     # beside the pool members, on the calling thread
+            t0 = perf_counter()
+            reverse = backend.propose_reverse(query_view, ref_view, seed, first_index=len(learned))
+            timings["reverse"] = perf_counter() - t0
+        else:
+            reverse = []
         t1 = perf_counter()
         pool, pool_t, unrefined = _collect_pool(futures, pool_backends)
         t_pool = perf_counter() - t1
@@ -178,12 +186,14 @@ def _run_learned(name, backend, recipe: Recipe, backends: dict, stage: Selection
             selection, names, pooled = first, [c.source for c in learned], {}
         else:
             t0 = perf_counter()
+            n_scored = len(learned)
+            learned = learned + reverse
             names = [c.source for c in learned] + list(pool)
             pooled = pool
-            if pool:
-                Ts = np.concatenate([Ts, np.stack([o.transformation for o in pool.values()])])
-                scores = {k: np.concatenate([learned_scores[k], v]) for k, v in
-                          stage.score(Ts[len(learned):]).items()}
+            new_poses = [c.pose for c in reverse] + [o.transformation for o in pool.values()]
+            if new_poses:
+                Ts = np.concatenate([Ts, np.stack(new_poses)])
+                scores = {k: np.concatenate([learned_scores[k], v]) for k, v in stage.score(Ts[n_scored:]).items()}
             else:
                 scores = learned_scores
             selection = stage.select(Ts, names, recipe.refine_top, scores,
