@@ -6,7 +6,8 @@ The walk of one ``regtool.register(query, ref, method=...)`` call:
    two views, build the ``Verification`` (the caller's verifier / score_rel / score).
 2. ``run_method``: the recipe's sources propose (``Backend.propose``); for cvsi the model's
    learned candidates, the early stop, and the pool members on threads (``run._run_learned``;
-   every candidate of a member with ``Backend.pool_candidates``, its first otherwise).
+   every candidate of a member with ``Backend.pool_candidates``, its first otherwise) beside the
+   model's candidates with the roles swapped (``Recipe.reverse``).
 3. ``SelectionStage.select``: verifier scores, the best ``refine_top`` distinct candidates
    refined (kept where the score rises; those of a ``Backend.refined_candidates`` member are
    left as they came), the pick, its consensus terms and in-set probability.

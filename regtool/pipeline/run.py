@@ -5,10 +5,11 @@ A recipe is a method's plan: ``sources`` propose first; the ``pool`` members (on
 threads) join when there is no early stop (``stop_above`` None: they start beside the sources)
 or when the first pick's in-set probability is below ``stop_above``; the best ``refine_top``
 distinct candidates are refined before each pick. The default ``cvsi`` is the model's candidates
-with the pool vfm_fpfh + ppf and an early stop; a classical method is its one candidate; a method
-list is its members' picks, refined and picked like any candidates. While a learned backend
-proposes, a side thread (``SIDE_WORK``, on a second core) computes what it and the selection will
-read: the same results, sooner.
+with the pool vfm_fpfh + ppf + support_turns and an early stop, and where the pool runs the
+model's candidates with the roles swapped (``reverse``); a classical method is its one
+candidate; a method list is its members' picks, refined and picked like any candidates. While a
+learned backend proposes, a side thread (``SIDE_WORK``, on a second core) computes what it and
+the selection will read: the same results, sooner.
 """
 from __future__ import annotations
 
