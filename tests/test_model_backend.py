@@ -144,8 +144,13 @@ def test_pool_poses_join_the_selection_and_learned_only_is_available(coarse_weig
     assert max(total) >= max(learned.info["selection_scores"]["total"])
     if pooled.info["selected"].startswith("learned_"):
         assert np.allclose(pooled.transformation, learned.transformation)
-    else:
-        assert np.allclose(pooled.info["T_learned"], learned.transformation)
+    else:   # T_learned: the best-scored learned candidate as the model gave it, before refinement
+        from regtool.api import _prepare
+
+        views = _prepare(box_pair.query, box_pair.ref, True, "cvsi", None)
+        best = int(learned.info["selected"].removeprefix("learned_"))
+        model_pose = registry.get_backend("cvsi", {"weights": coarse_weights}).propose(*views, 0)[best].pose
+        assert np.allclose(pooled.info["T_learned"], model_pose)
     several = regtool.register(box_pair.query, box_pair.ref, method="cvsi", weights=coarse_weights, pool="ppf",
                                stop_above=None)
     assert several.info["selection_candidates"][-1] == "ppf"
