@@ -42,6 +42,28 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_forget_kept_executors)
 
 
+def map_with_helper(fn, items: list, prefix: str) -> list:
+    """[fn(item) for item in items], the items shared between the calling thread and one kept
+    helper thread named ``prefix`` (each takes the next item left): the same results in the same
+    order, sooner where fn releases the GIL and a second core is free. Where the helper is busy
+    elsewhere, the calling thread does every item and the helper's turn is cancelled."""
+    results, lock, taken = [None] * len(items), threading.Lock(), iter(range(len(items)))
+
+    def work():
+        while True:
+            with lock:
+                i = next(taken, None)
+            if i is None:
+                return
+            results[i] = fn(items[i])
+
+    helper = kept_executor(prefix, 1).submit(work)
+    work()
+    if not helper.cancel():
+        helper.result()
+    return results
+
+
 def available_cores() -> int:
     """CPU cores this process may run on (the affinity mask where the OS has one)."""
     try:

@@ -42,6 +42,42 @@ def test_refinement_on_kept_level_clouds_equals_rebuilt_ones(method, monkeypatch
     np.testing.assert_array_equal(kept_first, rebuilt)
 
 
+
+@pytest.mark.parametrize("method", ["point_to_plane", "gicp"])
+def test_poses_refined_on_two_threads_equal_those_refined_one_after_another(method, monkeypatch):
+    qv, rv, starts = _views(5)
+    rng = np.random.default_rng(5)
+    starts = np.concatenate([starts, [make_transform(random_rotation(rng, 20.0, 20.0), np.zeros(3)) @ starts[0]
+                                      for _ in range(3)]])
+    shared, shared_infos = refine_poses(qv, rv, starts, method)
+    monkeypatch.setattr(icp, "POSES_ON_TWO_THREADS", False)
+    alone, alone_infos = refine_poses(qv, rv, starts, method)
+    np.testing.assert_array_equal(shared, alone)
+    assert shared_infos == alone_infos
+
+
+def test_map_with_helper_keeps_the_order_raises_and_runs_alone_when_its_helper_is_busy():
+    from regtool._threads import kept_executor, map_with_helper
+
+    names = []
+
+    def square(x):
+        names.append(threading.current_thread().name)
+        return x * x
+
+    assert map_with_helper(square, list(range(40)), "regtool-test") == [x * x for x in range(40)]
+    with pytest.raises(ZeroDivisionError):
+        map_with_helper(lambda x: 1 / x, [1, 0, 2], "regtool-test")
+    release = threading.Event()
+    blocker = kept_executor("regtool-test", 1).submit(release.wait, 30)     # the helper busy elsewhere
+    names.clear()
+    try:
+        assert map_with_helper(square, [1, 2, 3], "regtool-test") == [1, 4, 9]
+        assert set(names) == {threading.current_thread().name} and not blocker.done()
+    finally:
+        release.set()
+    assert blocker.result()
+
 def test_fit_scores_on_kept_trees_equal_rebuilt_ones(monkeypatch):
     qv, rv, starts = _views(3)
     kept = fit.FitScorer(qv, rv, 0.002)

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from regtool._threads import open3d_threads
+from regtool._threads import available_cores, map_with_helper, open3d_threads
 from regtool.errors import InputError
 from regtool.geometry.normals import downsample_with_normals
 from regtool.geometry.sampling import even_indices
@@ -49,6 +49,9 @@ REFINE_REACH_SLACK_REL = 0.1
 # same call returns poses that differ in the last bits (up to 2e-9 measured), so the same seed
 # would not give the same result; on clouds of refinement's size one thread is as fast.
 ICP_THREADS = 1
+# refine_poses shares its poses between the calling thread and one helper (each pose's ICP on one
+# Open3D thread, so each the same as run alone; Open3D lets go of the GIL while it runs).
+POSES_ON_TWO_THREADS = True
 
 
 @dataclass
@@ -230,14 +233,17 @@ def refine_poses(query_view, ref_view, T_inits, method: str = "point_to_plane",
         return T_inits.copy(), [dict(info) for _ in T_inits]
     criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
         opts.relative_fitness, opts.relative_rmse, int(opts.max_iterations))
-    refined, infos = [], []
     extent = float(ref_view.extent)
+
+    def refine_one(T_init):
+        return _refine_one(method, T_init, level_clouds, levels, opts, base, criteria, extent)
+
     with open3d_threads(ICP_THREADS):
-        for T_init in T_inits:
-            T, info = _refine_one(method, T_init, level_clouds, levels, opts, base, criteria, extent)
-            refined.append(T)
-            infos.append(info)
-    return np.stack(refined), infos
+        if POSES_ON_TWO_THREADS and len(T_inits) > 1 and available_cores() > 1:
+            out = map_with_helper(refine_one, list(T_inits), "regtool-icp")
+        else:
+            out = [refine_one(T_init) for T_init in T_inits]
+    return np.stack([T for T, _ in out]), [info for _, info in out]
 
 
 def prepare_refinement(query_view, ref_view, method: str = "point_to_plane", **options) -> None:
