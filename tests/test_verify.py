@@ -283,6 +283,18 @@ def test_the_verifier_of_a_pair_is_built_once_and_scores_as_a_fresh_one(scene):
     assert PoseVerifier.of_pair(qv, rv2).ref is PoseVerifier.of_pair(qv2, rv2).ref   # images kept per view
 
 
+
+def test_the_terms_shared_between_two_threads_equal_those_computed_on_one(scene, monkeypatch):
+    import regtool.verify.render_compare as render_compare
+
+    qv, rv = prepare_pair(scene["q"], scene["r"])
+    Ts = np.stack([scene["T_gt"] @ rotation_about(qv.centre, rotation_matrix([0, 1, 0], a)) for a in (0, 10, 40, 90)])
+    shared = PoseVerifier(qv, rv).terms(Ts)
+    monkeypatch.setattr(render_compare, "TERMS_ON_TWO_THREADS", False)
+    alone = PoseVerifier(qv, rv).terms(Ts)
+    assert list(shared) == list(alone)
+    assert all(np.array_equal(shared[k], alone[k]) for k in alone)
+
 def test_a_view_s_normals_on_its_mask_are_those_of_the_whole_depth_image(scene):
     """ViewImages computes normals only around the mask; on the mask they equal depth_normals of
     the whole image at the same stride."""

@@ -59,6 +59,7 @@ from functools import cached_property
 
 import numpy as np
 
+from regtool._threads import available_cores, map_with_helper
 from regtool.errors import InputError
 from regtool.geometry.camera import mask_bounds
 from regtool.geometry.sampling import even_indices
@@ -77,6 +78,10 @@ NORMAL_STRIDE_CELLS = 0.5  # normals from depth differences this many silhouette
 NORMAL_MAX_JUMP_REL = 0.1  # a depth step over this x the depth between the differenced pixels: no normal
 FACING_MIN_COS = 0.1      # a normal faces a camera where its cosine with the direction to it exceeds this
 CHANNEL_OFFSETS = np.array([0, 256, 512])   # R, G, B rows of ViewImages' colour lookup table
+# PoseVerifier.terms of this many poses or more: its three parts (fit and coverage, each
+# direction's terms) shared between the calling thread and one helper (the same values)
+TERMS_ON_TWO_THREADS = True
+TERMS_ON_TWO_THREADS_FROM = 2
 
 CLASSES = ("consistent", "outside_mask", "occluded", "violation", "unknown", "out_of_image")
 EXTENDED_TERMS = ("normal", "residual", "explained", "facing", "self_occluded")   # only for a verifier that reads them
@@ -369,13 +374,19 @@ class PoseVerifier:
             raise InputError(f"poses: expected (K, 4, 4) transforms, got shape {Ts.shape}")
         if not np.all(np.isfinite(Ts)):
             raise InputError("poses: contain NaN or inf")
-        out = {"fitness": self.fit.fitness_many(Ts), "coverage": self.fit.coverage_many(Ts)}
         if self.geometric_only:
-            return out
+            return {"fitness": self.fit.fitness_many(Ts), "coverage": self.fit.coverage_many(Ts)}
         Ts_inv = invert_many(Ts)
-        for name, src, dst, T in (("q2r", self.query, self.ref, Ts), ("r2q", self.ref, self.query, Ts_inv)):
-            for term, value in direction_terms(src, dst, T, self.tau, self.extended).items():
-                out[f"{name}_{term}"] = value
+        jobs = [lambda: {"fitness": self.fit.fitness_many(Ts), "coverage": self.fit.coverage_many(Ts)},
+                lambda: {f"q2r_{k}": v for k, v in direction_terms(self.query, self.ref, Ts, self.tau,
+                                                                   self.extended).items()},
+                lambda: {f"r2q_{k}": v for k, v in direction_terms(self.ref, self.query, Ts_inv, self.tau,
+                                                                   self.extended).items()}]
+        if TERMS_ON_TWO_THREADS and len(Ts) >= TERMS_ON_TWO_THREADS_FROM and available_cores() > 1:
+            parts = map_with_helper(lambda job: job(), jobs, "regtool-terms")
+        else:
+            parts = [job() for job in jobs]
+        out = {k: v for part in parts for k, v in part.items()}
         return {k: out[k] for k in TERM_NAMES if k in out}
 
 
