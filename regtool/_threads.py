@@ -1,5 +1,5 @@
 """Thread budgets: torch's intra-op threads during regtool's inference, Open3D's during ICP, and
-the kept executors of the pool workers and the side work.
+the kept executors of the pool workers, the side work and ``map_with_helper``'s helper.
 
 On a CPU that other processes keep busy, torch's OpenMP threads stall at their barriers: the
 EfficientNet-Lite0 backbone took 4.2 s per batch of two crops with 2 threads and 0.07-0.11 s
