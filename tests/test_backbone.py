@@ -118,6 +118,23 @@ def _ramp_image(h=120, w=160):
     return np.stack([u * 255.0 / (w - 1), v * 255.0 / (h - 1), np.full_like(u, 128.0)], -1).round().astype(np.uint8)
 
 
+
+def test_a_seeded_model_gets_the_same_weights_whether_its_backbone_was_cached_or_built():
+    """Building (and caching) the backbone leaves torch's seed where it was: the model after
+    torch.manual_seed is the same with a cold and a warm backbone cache."""
+    from regtool.models import backbone as backbone_module
+    from regtool.models.config import ModelConfig
+    from regtool.models.model import build_model
+
+    def seeded_weights():
+        torch.manual_seed(0)
+        return build_model(ModelConfig.preset("tiny").replace(use_fine=False)).state_dict()
+
+    backbone_module._cached.cache_clear()
+    cold = seeded_weights()
+    warm = seeded_weights()
+    assert cold.keys() == warm.keys() and all(torch.equal(cold[k], warm[k]) for k in cold)
+
 def test_square_box_is_centred_on_the_mask_with_padding():
     mask = np.zeros((100, 100), bool)
     mask[20:40, 10:70] = True                 # rows 20..39, cols 10..69: 60 wide, 20 high
