@@ -45,8 +45,11 @@ if hasattr(os, "register_at_fork"):
 def map_with_helper(fn, items: list, prefix: str) -> list:
     """[fn(item) for item in items], the items shared between the calling thread and one kept
     helper thread named ``prefix`` (each takes the next item left): the same results in the same
-    order, sooner where fn releases the GIL and a second core is free. Where the helper is busy
-    elsewhere, the calling thread does every item and the helper's turn is cancelled."""
+    order, sooner where fn releases the GIL and a second core is free. One item or one core: all
+    on the calling thread. Where the helper is busy elsewhere, the calling thread does every item
+    and the helper's turn is cancelled."""
+    if len(items) < 2 or available_cores() < 2:
+        return [fn(item) for item in items]
     results, lock, taken = [None] * len(items), threading.Lock(), iter(range(len(items)))
 
     def work():

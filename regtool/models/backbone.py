@@ -301,19 +301,19 @@ def fold_batch_norms(net: nn.Module) -> nn.Module:
     return net
 
 
-def _create_leaving_the_seed(timm, name: str, **kwargs) -> nn.Module:
+def _create_leaving_the_seed(name: str, **kwargs) -> nn.Module:
     """timm.create_model on a copy of torch's CPU random state: its random initialisation (the
     weights then loaded, or kept with "random") does not advance the caller's generator, so a
     model built after ``torch.manual_seed`` gets the same weights whether this process built (and
     cached, ``get_backbone``) its backbone before or not."""
+    import timm
+
     with torch.random.fork_rng(devices=[]):
         return timm.create_model(name, **kwargs)
 
 
 def _build_efficientnet(weights, normalize_stages: bool) -> EfficientNetLite0Tokens:
-    import timm
-
-    net = _create_leaving_the_seed(timm, "tf_efficientnet_lite0", pretrained=False)
+    net = _create_leaving_the_seed("tf_efficientnet_lite0", pretrained=False)
     if weights != RANDOM_WEIGHTS:
         path = efficientnet_lite0_weights_path() if weights is None else weights
         _load_strict(net, map_efficientnet_lite0_keys(_load_file(path), net), str(path))
@@ -321,8 +321,6 @@ def _build_efficientnet(weights, normalize_stages: bool) -> EfficientNetLite0Tok
 
 
 def _build_vit(name: str, timm_name: str, weights, model_kwargs: dict) -> ViTPatchTokens:
-    import timm
-
     if weights is None:
         raise InputError(f"backbone_weights: backbone {name!r} loads only from a local checkpoint; "
                          f"pass backbone_weights=PATH (nothing is downloaded)")
@@ -331,7 +329,7 @@ def _build_vit(name: str, timm_name: str, weights, model_kwargs: dict) -> ViTPat
         kwargs.pop("img_size")      # RoPE: any input size
     else:
         kwargs.setdefault("dynamic_img_size", True)
-    net = _create_leaving_the_seed(timm, timm_name, pretrained=False, **kwargs)
+    net = _create_leaving_the_seed(timm_name, pretrained=False, **kwargs)
     if weights != RANDOM_WEIGHTS:
         sd = _load_file(weights)
         convert = getattr(sys.modules[type(net).__module__], "checkpoint_filter_fn", None)

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from regtool._threads import available_cores, map_with_helper, open3d_threads
+from regtool._threads import map_with_helper, open3d_threads
 from regtool.errors import InputError
 from regtool.geometry.normals import downsample_with_normals
 from regtool.geometry.sampling import even_indices
@@ -239,7 +239,7 @@ def refine_poses(query_view, ref_view, T_inits, method: str = "point_to_plane",
         return _refine_one(method, T_init, level_clouds, levels, opts, base, criteria, extent)
 
     with open3d_threads(ICP_THREADS):
-        if POSES_ON_TWO_THREADS and len(T_inits) > 1 and available_cores() > 1:
+        if POSES_ON_TWO_THREADS:
             out = map_with_helper(refine_one, list(T_inits), "regtool-icp")
         else:
             out = [refine_one(T_init) for T_init in T_inits]

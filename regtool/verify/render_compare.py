@@ -59,7 +59,7 @@ from functools import cached_property
 
 import numpy as np
 
-from regtool._threads import available_cores, map_with_helper
+from regtool._threads import map_with_helper
 from regtool.errors import InputError
 from regtool.geometry.camera import mask_bounds
 from regtool.geometry.sampling import even_indices
@@ -374,15 +374,18 @@ class PoseVerifier:
             raise InputError(f"poses: expected (K, 4, 4) transforms, got shape {Ts.shape}")
         if not np.all(np.isfinite(Ts)):
             raise InputError("poses: contain NaN or inf")
-        if self.geometric_only:
+        def fit_terms():
             return {"fitness": self.fit.fitness_many(Ts), "coverage": self.fit.coverage_many(Ts)}
+
+        if self.geometric_only:
+            return fit_terms()
         Ts_inv = invert_many(Ts)
-        jobs = [lambda: {"fitness": self.fit.fitness_many(Ts), "coverage": self.fit.coverage_many(Ts)},
+        jobs = [fit_terms,
                 lambda: {f"q2r_{k}": v for k, v in direction_terms(self.query, self.ref, Ts, self.tau,
                                                                    self.extended).items()},
                 lambda: {f"r2q_{k}": v for k, v in direction_terms(self.ref, self.query, Ts_inv, self.tau,
                                                                    self.extended).items()}]
-        if TERMS_ON_TWO_THREADS and len(Ts) >= TERMS_ON_TWO_THREADS_FROM and available_cores() > 1:
+        if TERMS_ON_TWO_THREADS and len(Ts) >= TERMS_ON_TWO_THREADS_FROM:
             parts = map_with_helper(lambda job: job(), jobs, "regtool-terms")
         else:
             parts = [job() for job in jobs]
