@@ -2,7 +2,8 @@
 refinement's level clouds and the fit k-d trees kept on each view, the pool threads kept for the
 process, a reference set's query view shared by its references. Values only; timing is measured
 by examples/profile_register.py, never asserted here. The side thread's work (the query's backbone
-beside a fresh reference's encoding, the selection's inputs) gives the results of the same work
+beside a fresh reference's encoding or its geometric encoding beside its backbone with a kept one,
+the selection's inputs) gives the results of the same work
 on the calling thread; a process forked after the kept threads exist makes its own."""
 from __future__ import annotations
 
@@ -148,24 +149,35 @@ def test_the_side_thread_builds_the_query_backbone_and_the_selection_inputs_and_
     from regtool.backends.cvsi import CVSIRegistrar
     from regtool.data.pairs import load_pairs
     from regtool.models.backbone import FrozenBackbone
+    from regtool.models.model import CVSIRegistrationModel
     from regtool.pipeline.selection import SelectionStage
 
     pair = load_pairs("data_samples")[0]
-    threads = {"backbone": [], "prepare": []}
-    side_started = threading.Event()
+    threads = {"backbone": [], "prepare": [], "geometry": []}
+    side_started, geometry_started, cached_call = threading.Event(), threading.Event(), threading.Event()
     stage_maps, prepare, encode = FrozenBackbone.stage_maps, SelectionStage.prepare, CVSIRegistrar.encode_reference
+    geometry = CVSIRegistrationModel.query_geometry
 
     def stage_maps_noted(self, x):
         threads["backbone"].append(threading.current_thread().name)
         if threading.current_thread().name.startswith("regtool-side"):
             side_started.set()
+        elif cached_call.is_set():        # so that the side thread is not late on a busy machine
+            geometry_started.wait(timeout=20)
         return stage_maps(self, x)
+
+    def geometry_noted(self, points, radius):
+        threads["geometry"].append(threading.current_thread().name)
+        if threading.current_thread().name.startswith("regtool-side"):
+            geometry_started.set()
+        return geometry(self, points, radius)
 
     def encode_after_the_side_started(self, ref, seed=0):   # so that the side thread is not late on a busy machine
         side_started.wait(timeout=20)
         return encode(self, ref, seed)
 
     monkeypatch.setattr(FrozenBackbone, "stage_maps", stage_maps_noted)
+    monkeypatch.setattr(CVSIRegistrationModel, "query_geometry", geometry_noted)
     monkeypatch.setattr(CVSIRegistrar, "encode_reference", encode_after_the_side_started)
     monkeypatch.setattr(SelectionStage, "prepare", lambda self: (
         threads["prepare"].append(threading.current_thread().name), prepare(self))[1])
@@ -174,22 +186,30 @@ def test_the_side_thread_builds_the_query_backbone_and_the_selection_inputs_and_
     def on_side(kind):
         return [name.startswith("regtool-side") for name in threads[kind]]
 
+    def clear():
+        for kind in threads:
+            threads[kind].clear()
+
     beside = regtool.register(pair.query, pair.ref, seed=0, pool=None)
     assert on_side("backbone") == [True, False] and on_side("prepare") == [True]   # the query's crop, the reference's
+    assert on_side("geometry") == [False]
     cached = regtool.prepare_reference(pair.ref)
     regtool.register(pair.query, cached, seed=0, pool=None)          # fills the reference's encoding
-    threads["backbone"].clear()
-    threads["prepare"].clear()
-    regtool.register(pair.query, cached, seed=0, pool=None)
-    assert on_side("backbone") == [False] and on_side("prepare") == [True]   # no reference to encode beside it
+    clear()
+    cached_call.set()
+    cached_beside = regtool.register(pair.query, cached, seed=0, pool=None)
+    cached_call.clear()
+    # no reference to encode beside it: the query's geometry goes to the side thread instead
+    assert on_side("backbone") == [False] and on_side("prepare") == [True] and on_side("geometry") == [True]
     monkeypatch.setattr(run, "SIDE_WORK", False)
     side_started.set()
-    threads["backbone"].clear()
-    threads["prepare"].clear()
+    clear()
     after = regtool.register(pair.query, pair.ref, seed=0, pool=None)
-    assert on_side("backbone") == [False, False] and not threads["prepare"]
-    np.testing.assert_array_equal(beside.transformation, after.transformation)
-    assert beside.confidence == after.confidence
+    assert on_side("backbone") == [False, False] and not threads["prepare"] and on_side("geometry") == [False]
+    cached_after = regtool.register(pair.query, cached, seed=0, pool=None)
+    for a, b in ((beside, after), (cached_beside, cached_after)):
+        np.testing.assert_array_equal(a.transformation, b.transformation)
+        assert a.confidence == b.confidence
 
 
 def _register_in_child(pair, results):

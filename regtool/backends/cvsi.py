@@ -34,7 +34,7 @@ from regtool.models.crops import cached_crop
 from regtool.models.inputs import collate, view_inputs
 from regtool.models.model import CVSIRegistrationModel, load_checkpoint
 from regtool.observation import Observation
-from regtool.preprocess import prepare_view, view_cache
+from regtool.preprocess import prepare_view, view_cache, view_cached
 from regtool.reference import is_cached_view, reference_cached
 
 POOL_BACKENDS = ("vfm_fpfh", "fpfh_ransac", "fpfh_fgr", "ppf", "support_turns")   # backends allowed in cvsi's pool
@@ -92,6 +92,11 @@ class ReferenceEncoding:
     timings: dict
 
 
+def _check_rgb(view) -> None:
+    if view.rgb is None or view.pixels is None:
+        raise InputError("query/ref.rgb: method 'cvsi' needs RGB-D Observations with rgb")
+
+
 class CVSIRegistrar:
     """Loads a CVSI checkpoint once and turns queries into learned candidates against encoded
     references.
@@ -130,14 +135,40 @@ class CVSIRegistrar:
         tokens (C, h, w) under "tokens" instead of the crop, and the seconds the backbone took
         (0 when its maps were already kept on the view: ``view_stage_maps``, shared with a pool
         member on the same crop)."""
-        if view.rgb is None or view.pixels is None:
-            raise InputError("query/ref.rgb: method 'cvsi' needs RGB-D Observations with rgb")
-        inputs = view_inputs(view, self.config, seed, crop=cached_crop(view, self.config.crop_size),
-                             fine=self.model.fine is not None)
+        _check_rgb(view)
         t0 = perf_counter()
-        inputs["tokens"] = self.model.backbone.fuse_stages(self.stage_maps(view))[0]
+        tokens = self.model.backbone.fuse_stages(self.stage_maps(view))[0]
+        t_backbone = perf_counter() - t0
+        inputs = self.model_inputs(view, seed)      # after the backbone: a side thread may be making them
+        inputs["tokens"] = tokens
         inputs.pop("crop")
-        return inputs, perf_counter() - t0
+        return inputs, t_backbone
+
+    def model_inputs(self, view, seed: int) -> dict:
+        """``view_inputs`` of a PreparedView (its crop, sampled points and their crop pixels), made
+        once per (view, seed) and kept on the view; a new dict of those tensors (read-only) that
+        the caller may add keys to."""
+        _check_rgb(view)
+        fine = self.model.fine is not None
+        key = ("cvsi_inputs", self.config.n_coarse, self.config.n_fine if fine else 0, self.config.crop_size, int(seed))
+        return dict(view_cached(view, key, lambda: view_inputs(view, self.config, seed, fine=fine,
+                                                               crop=cached_crop(view, self.config.crop_size))))
+
+    def query_geometry(self, view, ref_enc: ReferenceEncoding, seed: int) -> dict:
+        """The model's coarse geometric encoding of a query PreparedView's sampled points at the
+        scale of ``ref_enc`` (``CVSIRegistrationModel.query_geometry``, batch 1), made once per
+        (view, model, seed, reference radius) and kept on the view: it needs no image, so a
+        side thread can build it while the backbone runs. Not kept on a Reference's view (the
+        reverse pass's query), which would keep one per query it meets."""
+        radius = ref_enc.encoding["radius"]
+
+        def build():
+            with torch.inference_mode():
+                return self.model.query_geometry(self.model_inputs(view, seed)["pts_c"][None].to(self.device), radius)
+
+        if is_cached_view(view):
+            return build()
+        return view_cached(view, ("cvsi_query_geometry", id(self.model), int(seed), float(radius[0])), build)
 
     def stage_maps(self, view) -> list[torch.Tensor]:
         """The backbone's stage maps of a PreparedView's crop (``view_stage_maps``: computed once
@@ -168,11 +199,16 @@ class CVSIRegistrar:
             batch = collate([{f"{k}_q": v for k, v in d.items() if not k.startswith("idx")} for d in q_inputs])
         batch = {k: v.to(self.device) for k, v in batch.items()}
         t_inputs = perf_counter() - t0 - sum(t_backbone)
+        t_geometry = perf_counter()
+        geo_c_q = self.query_geometry(query_views[0], ref_enc, seed) if len(query_views) == 1 else None
+        t_geometry = perf_counter() - t_geometry
         with torch.inference_mode():
             out = self.model.forward_query(batch, ref_enc.encoding, compute_poses=True, seed=seed,
-                                           n_candidates=1 if self.model.fine is not None else self.verify)
+                                           n_candidates=1 if self.model.fine is not None else self.verify,
+                                           geo_c_q=geo_c_q)
         B = len(query_views)
         stage_t = {k: v / B for k, v in out["timings"].items() if k in ("cvsi", "decoder", "hypotheses", "fine")}
+        stage_t["decoder"] = stage_t.get("decoder", 0.0) + t_geometry / B      # the query's geometry is the decoder's
         stage_t["backbone"] = (sum(t_backbone) + ref_enc.timings.get("backbone_ref", 0.0)) / B
         stage_t["inputs"] = t_inputs / B + ref_enc.timings.get("inputs_ref", 0.0) / B
         stage_t["encode_ref"] = ref_enc.timings.get("encode_ref", 0.0) / B
@@ -300,15 +336,21 @@ class CVSIBackend(Backend):
                 int(seed), self.options.num_threads)
 
     def side_work(self, query, ref, seed: int):
-        """What can run on another thread before ``propose(query, ref, seed)``: the query's
-        backbone maps where the reference is encoded now (``view_stage_maps`` keeps them on the
-        view; ``propose`` waits for them there), on a CPU. -> a () -> None, or None."""
-        if self.registrar.device.type != "cpu" or (is_cached_view(ref) and self._encoding_key(seed) in view_cache(ref).keys()):
+        """What can run on another thread before ``propose(query, ref, seed)``, on a CPU: where
+        the reference is encoded now, the query's backbone maps; where its encoding is kept from
+        an earlier query, the query's geometric encoding, while the calling thread runs the
+        backbone. Both are kept on the query's view, where ``propose`` waits for them.
+        -> a () -> None, or None."""
+        if self.registrar.device.type != "cpu":
             return None
+        encoded = is_cached_view(ref) and self._encoding_key(seed) in view_cache(ref).keys()
 
         def run():
             with torch_threads(self.options.num_threads):
-                self.registrar.stage_maps(query)
+                if encoded:
+                    self.registrar.query_geometry(query, self.reference_encoding(ref, seed)[0], seed)
+                else:
+                    self.registrar.stage_maps(query)
 
         return run
 

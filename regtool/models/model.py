@@ -194,10 +194,18 @@ class CVSIRegistrationModel(nn.Module):
         ref = self.encode_reference(batch)
         return self.forward_query(batch, ref, compute_poses=compute_poses, seed=seed)
 
+    def query_geometry(self, pts_c_q: torch.Tensor, radius: torch.Tensor) -> dict:
+        """pts_c_q (B, N_c, 3) query points (metres, camera frame), radius (B,) the reference's
+        GRF radius -> the coarse stage's ``encode_geometry`` of the points in the query's own GRF
+        at the reference's scale."""
+        c_q, axes_q, _ = global_reference_frame(pts_c_q)
+        return self.coarse.encode_geometry(to_frame(pts_c_q, c_q, axes_q, radius))
+
     def forward_query(self, batch: dict, ref: dict, compute_poses: bool = True, seed: int = 0,
-                      n_candidates: int = 1) -> dict:
+                      n_candidates: int = 1, geo_c_q: dict | None = None) -> dict:
         """The per-query part of ``forward``, against a (possibly expanded) reference encoding.
-        batch needs crop_q (or tokens_q), pts_c_q, uv_c_q, pts_f_q, uv_f_q [, T_fine_init].
+        batch needs crop_q (or tokens_q), pts_c_q, uv_c_q, pts_f_q, uv_f_q [, T_fine_init];
+        ``geo_c_q``: ``query_geometry(pts_c_q, ref["radius"])`` where it was computed already.
         With compute_poses, out["coarse_candidates"] (B, K, 4, 4) holds the ``n_candidates``
         distinct best coarse hypotheses (``matcher.coarse_pose``), out["T_coarse"] the first."""
         cfg = self.config
@@ -228,8 +236,8 @@ class CVSIRegistrationModel(nn.Module):
         lap("cvsi")
 
         pts_c_q = batch["pts_c_q"]
-        c_q, axes_q, _ = global_reference_frame(pts_c_q)
-        geo_c_q = self.coarse.encode_geometry(to_frame(pts_c_q, c_q, axes_q, ref["radius"]))
+        if geo_c_q is None:
+            geo_c_q = self.query_geometry(pts_c_q, ref["radius"])
         sem_c_q = sample_point_features(grid_q, batch["uv_c_q"], crop)
         sem_c_r = sample_point_features(grid_r, ref["uv_c"], crop)
         coarse_out = self.coarse.decode(sem_c_q, sem_c_r, geo_c_q, ref["geo_c"])
