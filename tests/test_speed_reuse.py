@@ -2,7 +2,7 @@
 refinement's level clouds and the fit k-d trees kept on each view, the pool threads kept for the
 process, a reference set's query view shared by its references. Values only; timing is measured
 by examples/profile_register.py, never asserted here. The side thread's work (the query's backbone
-beside a fresh reference's encoding or its geometric encoding beside its backbone with a kept one,
+beside a fresh reference's encoding, its geometric encoding beside its backbone with a kept one,
 the selection's inputs) gives the results of the same work
 on the calling thread; a process forked after the kept threads exist makes its own."""
 from __future__ import annotations
@@ -154,23 +154,26 @@ def test_the_side_thread_builds_the_query_backbone_and_the_selection_inputs_and_
 
     pair = load_pairs("data_samples")[0]
     threads = {"backbone": [], "prepare": [], "geometry": []}
-    side_started, geometry_started, cached_call = threading.Event(), threading.Event(), threading.Event()
+    side_started, geometry_started, waiting_for_side = threading.Event(), threading.Event(), threading.Event()
     stage_maps, prepare, encode = FrozenBackbone.stage_maps, SelectionStage.prepare, CVSIRegistrar.encode_reference
-    geometry = CVSIRegistrationModel.query_geometry
+    geometry, kept_geometry = CVSIRegistrationModel.query_geometry, CVSIRegistrar.query_geometry
 
     def stage_maps_noted(self, x):
         threads["backbone"].append(threading.current_thread().name)
         if threading.current_thread().name.startswith("regtool-side"):
             side_started.set()
-        elif cached_call.is_set():        # so that the side thread is not late on a busy machine
-            geometry_started.wait(timeout=20)
         return stage_maps(self, x)
 
-    def geometry_noted(self, points, radius):
+    def geometry_noted(self, points, radius):         # the build, under the view's key lock
         threads["geometry"].append(threading.current_thread().name)
         if threading.current_thread().name.startswith("regtool-side"):
             geometry_started.set()
         return geometry(self, points, radius)
+
+    def kept_geometry_after_the_side_started(self, view, radius, seed):   # as encode_... below
+        if waiting_for_side.is_set() and not threading.current_thread().name.startswith("regtool-side"):
+            geometry_started.wait(timeout=20)
+        return kept_geometry(self, view, radius, seed)
 
     def encode_after_the_side_started(self, ref, seed=0):   # so that the side thread is not late on a busy machine
         side_started.wait(timeout=20)
@@ -178,6 +181,7 @@ def test_the_side_thread_builds_the_query_backbone_and_the_selection_inputs_and_
 
     monkeypatch.setattr(FrozenBackbone, "stage_maps", stage_maps_noted)
     monkeypatch.setattr(CVSIRegistrationModel, "query_geometry", geometry_noted)
+    monkeypatch.setattr(CVSIRegistrar, "query_geometry", kept_geometry_after_the_side_started)
     monkeypatch.setattr(CVSIRegistrar, "encode_reference", encode_after_the_side_started)
     monkeypatch.setattr(SelectionStage, "prepare", lambda self: (
         threads["prepare"].append(threading.current_thread().name), prepare(self))[1])
@@ -187,6 +191,7 @@ def test_the_side_thread_builds_the_query_backbone_and_the_selection_inputs_and_
         return [name.startswith("regtool-side") for name in threads[kind]]
 
     def clear():
+        geometry_started.clear()
         for kind in threads:
             threads[kind].clear()
 
@@ -196,10 +201,10 @@ def test_the_side_thread_builds_the_query_backbone_and_the_selection_inputs_and_
     cached = regtool.prepare_reference(pair.ref)
     regtool.register(pair.query, cached, seed=0, pool=None)          # fills the reference's encoding
     clear()
-    cached_call.set()
+    waiting_for_side.set()
     cached_beside = regtool.register(pair.query, cached, seed=0, pool=None)
-    cached_call.clear()
-    # no reference to encode beside it: the query's geometry goes to the side thread instead
+    waiting_for_side.clear()
+    # no reference to encode beside it: the query's backbone stays on the calling thread
     assert on_side("backbone") == [False] and on_side("prepare") == [True] and on_side("geometry") == [True]
     monkeypatch.setattr(run, "SIDE_WORK", False)
     side_started.set()

@@ -154,14 +154,12 @@ class CVSIRegistrar:
         return dict(view_cached(view, key, lambda: view_inputs(view, self.config, seed, fine=fine,
                                                                crop=cached_crop(view, self.config.crop_size))))
 
-    def query_geometry(self, view, ref_enc: ReferenceEncoding, seed: int) -> dict:
+    def query_geometry(self, view, radius: torch.Tensor, seed: int) -> dict:
         """The model's coarse geometric encoding of a query PreparedView's sampled points at the
-        scale of ``ref_enc`` (``CVSIRegistrationModel.query_geometry``, batch 1), made once per
-        (view, model, seed, reference radius) and kept on the view: it needs no image, so a
-        side thread can build it while the backbone runs. Not kept on a Reference's view (the
-        reverse pass's query), which would keep one per query it meets."""
-        radius = ref_enc.encoding["radius"]
-
+        reference's GRF radius (1,) (``CVSIRegistrationModel.query_geometry``, batch 1), made once
+        per (view, model, seed, radius) and kept on the view: it needs no image, so a side thread
+        can build it beside the backbone. Not kept on a Reference's view (the reverse pass's
+        query), which would keep one per query it meets."""
         def build():
             with torch.inference_mode():
                 return self.model.query_geometry(self.model_inputs(view, seed)["pts_c"][None].to(self.device), radius)
@@ -200,7 +198,7 @@ class CVSIRegistrar:
         batch = {k: v.to(self.device) for k, v in batch.items()}
         t_inputs = perf_counter() - t0 - sum(t_backbone)
         t_geometry = perf_counter()
-        geo_c_q = self.query_geometry(query_views[0], ref_enc, seed) if len(query_views) == 1 else None
+        geo_c_q = self.query_geometry(query_views[0], ref_enc.encoding["radius"], seed) if len(query_views) == 1 else None
         t_geometry = perf_counter() - t_geometry
         with torch.inference_mode():
             out = self.model.forward_query(batch, ref_enc.encoding, compute_poses=True, seed=seed,
@@ -339,8 +337,9 @@ class CVSIBackend(Backend):
         """What can run on another thread before ``propose(query, ref, seed)``, on a CPU: where
         the reference is encoded now, the query's backbone maps; where its encoding is kept from
         an earlier query, the query's geometric encoding, while the calling thread runs the
-        backbone. Both are kept on the query's view, where ``propose`` waits for them.
-        -> a () -> None, or None."""
+        backbone. Both are kept on the query's view, where ``propose`` waits for them. (The
+        geometry too beside a fresh reference's encoding made the side thread the longer one:
+        the selection's inputs come after it, docs/speed.md.) -> a () -> None, or None."""
         if self.registrar.device.type != "cpu":
             return None
         encoded = is_cached_view(ref) and self._encoding_key(seed) in view_cache(ref).keys()
@@ -348,7 +347,7 @@ class CVSIBackend(Backend):
         def run():
             with torch_threads(self.options.num_threads):
                 if encoded:
-                    self.registrar.query_geometry(query, self.reference_encoding(ref, seed)[0], seed)
+                    self.registrar.query_geometry(query, self.reference_encoding(ref, seed)[0].encoding["radius"], seed)
                 else:
                     self.registrar.stage_maps(query)
 
