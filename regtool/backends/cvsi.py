@@ -29,7 +29,7 @@ from regtool.backends import named_weights
 from regtool.backends.named_weights import NAMED_WEIGHTS, WEIGHTS_DIR, WITHDRAWN_WEIGHTS
 from regtool.backends.registry import Backend, BackendOutput, Candidate, register_backend
 from regtool.errors import InputError
-from regtool.models.backbone import view_stage_maps
+from regtool.models.backbone import stage_maps_key, view_stage_maps
 from regtool.models.crops import cached_crop
 from regtool.models.inputs import collate, view_inputs
 from regtool.models.model import CVSIRegistrationModel, load_checkpoint
@@ -173,6 +173,11 @@ class CVSIRegistrar:
         and kept on the view)."""
         return view_stage_maps(view, self.model.backbone, self.config.backbone_weights, self.config.crop_size,
                                device=self.device)
+
+    def has_stage_maps(self, view) -> bool:
+        """Whether ``stage_maps(view)`` is kept on the view already."""
+        return stage_maps_key(self.model.backbone, self.config.backbone_weights, self.config.crop_size,
+                              device=self.device) in view_cache(view).keys()
 
     # --------------------------------------------------------------- API
     def encode_reference(self, ref, seed: int = 0) -> ReferenceEncoding:
@@ -334,22 +339,26 @@ class CVSIBackend(Backend):
                 int(seed), self.options.num_threads)
 
     def side_work(self, query, ref, seed: int):
-        """What can run on another thread before ``propose(query, ref, seed)``, on a CPU: where
-        the reference is encoded now, the query's backbone maps; where its encoding is kept from
-        an earlier query, the query's geometric encoding, while the calling thread runs the
-        backbone. Both are kept on the query's view, where ``propose`` waits for them. (The
-        geometry too beside a fresh reference's encoding made the side thread the longer one:
-        the selection's inputs come after it, docs/speed.md.) -> a () -> None, or None."""
-        if self.registrar.device.type != "cpu":
+        """What can run on another thread before ``propose(query, ref, seed)``, on a CPU, while
+        the calling thread runs a backbone: where the reference is encoded now, the query's
+        sampled points and backbone maps; where its encoding is kept from an earlier query, the
+        query's geometric encoding. Each is kept on the query's view, where ``propose`` waits for
+        it. None where the query's backbone maps are kept already (a reference set's later
+        references): the calling thread has no backbone to run then. (The geometry too beside a
+        fresh reference's encoding made the side thread the longer one: the selection's inputs
+        come after it, docs/speed.md.) -> a () -> None, or None."""
+        registrar = self.registrar
+        if registrar.device.type != "cpu" or registrar.has_stage_maps(query):
             return None
         encoded = is_cached_view(ref) and self._encoding_key(seed) in view_cache(ref).keys()
 
         def run():
             with torch_threads(self.options.num_threads):
                 if encoded:
-                    self.registrar.query_geometry(query, self.reference_encoding(ref, seed)[0].encoding["radius"], seed)
+                    registrar.query_geometry(query, self.reference_encoding(ref, seed)[0].encoding["radius"], seed)
                 else:
-                    self.registrar.stage_maps(query)
+                    registrar.model_inputs(query, seed)
+                    registrar.stage_maps(query)
 
         return run
 

@@ -391,6 +391,11 @@ def view_stage_maps(view, backbone: FrozenBackbone, weights, size: int = 224, pa
         with torch.inference_mode():
             return backbone.stage_maps(crop.image[None].to(device))
 
-    key = ("backbone_stage_maps", backbone.name, None if weights is None else str(weights), int(size),
-           float(pad_rel), background, str(device))
-    return view_cached(view, key, build)
+    return view_cached(view, stage_maps_key(backbone, weights, size, pad_rel, background, device), build)
+
+
+def stage_maps_key(backbone: FrozenBackbone, weights, size: int = 224, pad_rel: float = 0.1,
+                   background: str = "zero", device="cpu") -> tuple:
+    """The view-cache key of ``view_stage_maps`` with these arguments."""
+    return ("backbone_stage_maps", backbone.name, None if weights is None else str(weights), int(size),
+            float(pad_rel), background, str(device))
