@@ -158,3 +158,27 @@ def test_the_packaged_real_pairs_are_copies_of_data_samples_real():
     pairs = load_pairs(packaged)
     assert [round(p.rotation_deg) for p in pairs] == [48, 48, 146, 180]
     assert sum(f.stat().st_size for f in packaged.rglob("*") if f.is_file()) < 3_300_000
+
+
+def test_the_constraints_pin_every_declared_dependency():
+    """constraints.txt (the versions README's figures were measured with) pins each package that
+    setup.cfg's install and test extra name, so that installing with it fixes all of them."""
+    import configparser
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = configparser.ConfigParser()
+    cfg.read(root / "setup.cfg")
+    declared = cfg["options"]["install_requires"].split() + cfg["options.extras_require"]["test"].split()
+
+    def name(requirement: str) -> str:
+        return re.split(r"[<>=!~\[; ]", requirement, maxsplit=1)[0].lower().replace("_", "-")
+
+    pinned = {}
+    for line in (root / "constraints.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            package, _, version = line.partition("==")
+            pinned[name(package)] = version
+    missing = sorted(name(r) for r in declared if not pinned.get(name(r)))
+    assert not missing, f"constraints.txt pins no version of {missing}"
