@@ -243,3 +243,19 @@ def test_a_forked_child_makes_its_own_kept_threads_instead_of_hanging():
         child.kill()
     assert not hung and child.exitcode == 0
     assert results.get(timeout=5) == float(parent.confidence)
+
+
+def test_a_cached_reference_keeps_no_more_per_query_after_many_queries():
+    """What a Reference's view keeps does not grow with the queries it meets: the swapped pass
+    (the reference as the model's query) builds its geometric encoding without keeping it there."""
+    import regtool
+    from regtool.data.pairs import load_pairs
+
+    pairs = load_pairs("data_samples")[:2]
+    reference = regtool.prepare_reference(pairs[0].ref)
+    counts = []
+    for pair in pairs:           # other queries against the same reference; the pool and the swapped pass run
+        res = regtool.register(pair.query, reference, seed=0, stop_above=None, pool="fpfh_fgr")
+        assert res.info.get("pool_run")
+        counts.append(len(reference.cache_keys()))
+    assert counts[1] == counts[0]
