@@ -259,3 +259,38 @@ def test_a_cached_reference_keeps_no_more_per_query_after_many_queries():
         assert res.info.get("pool_run")
         counts.append(len(reference.cache_keys()))
     assert counts[1] == counts[0]
+
+
+def test_a_set_encodes_the_query_once_for_the_swapped_passes_of_all_its_references(monkeypatch):
+    """The swapped pass encodes the query as the model's reference: one encoding, kept on the
+    query's view, serves every reference of a set (the same poses as with the query prepared
+    per reference, where each reference's swapped pass encodes its own copy)."""
+    import regtool
+    import regtool.api
+    from regtool.backends.cvsi import CVSIRegistrar
+    from regtool.data.pairs import load_pairs
+
+    pair = load_pairs("data_samples")[0]
+    turn = make_transform(random_rotation(np.random.default_rng(3), 30.0, 30.0), np.array([0.0, 0.01, 0.0]))
+    refs = regtool.prepare_reference([pair.ref, pair.ref], poses=[pair.T_ref_m2c, pair.T_ref_m2c @ turn],
+                                     stop_above=None)
+    encoded = []
+    encode = CVSIRegistrar.encode_reference
+    monkeypatch.setattr(CVSIRegistrar, "encode_reference",
+                        lambda self, ref, seed=0: (encoded.append(ref), encode(self, ref, seed))[1])
+
+    def run():
+        res = regtool.register(pair.query, refs, seed=0, stop_above=None, pool="fpfh_fgr")
+        assert res.info["references_run"] == 2
+        return res
+
+    run()                           # both references encoded and cached
+    encoded.clear()
+    shared = run()
+    shared_builds = len(encoded)
+    encoded.clear()
+    monkeypatch.setattr(regtool.api, "SHARE_QUERY_VIEWS", False)
+    apart = run()
+    assert (shared_builds, len(encoded)) == (1, 2)      # the query's encoding for the swapped passes
+    np.testing.assert_array_equal(shared.object_pose, apart.object_pose)
+    assert shared.confidence == apart.confidence

@@ -35,7 +35,7 @@ from regtool.models.inputs import collate, view_inputs
 from regtool.models.model import CVSIRegistrationModel, load_checkpoint
 from regtool.observation import Observation
 from regtool.preprocess import prepare_view, view_cache, view_cached
-from regtool.reference import is_cached_view, reference_cached
+from regtool.reference import is_cached_view
 
 POOL_BACKENDS = ("vfm_fpfh", "fpfh_ransac", "fpfh_fgr", "ppf", "support_turns")   # backends allowed in cvsi's pool
 DEFAULT_POOL = ("vfm_fpfh", "ppf", "support_turns")   # the training-free members whose poses join the learned ones
@@ -325,14 +325,16 @@ class CVSIBackend(Backend):
 
     def reference_encoding(self, ref, seed: int) -> tuple[ReferenceEncoding, bool]:
         """(the model's encoding of the reference PreparedView ``ref``, whether it was computed
-        now). A regtool.Reference's view keeps it for later queries (regtool.reference)."""
+        now), kept on the view: a regtool.Reference's view keeps it for later queries
+        (regtool.reference), and a query's view, encoded as the reference of the swapped pass,
+        for the swapped pass against a set's other references."""
         built = []
 
         def build():
             built.append(True)
             return self.registrar.encode_reference(ref, seed)
 
-        return reference_cached(ref, self._encoding_key(seed), build), bool(built)
+        return view_cached(ref, self._encoding_key(seed), build), bool(built)
 
     def _encoding_key(self, seed: int) -> tuple:
         return ("cvsi_encoding", id(self.registrar.model), str(self.options.weights), str(self.registrar.device),
