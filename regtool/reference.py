@@ -125,7 +125,11 @@ class ReferenceSet:
     (SET_ORDER), None (the references run in set order) or "learned": every reference's learned
     model runs first, and the references then run best first by their learned candidates' highest
     confidence score (with ``stop_above``, the ones surest of a candidate come before the stop;
-    without it, the same result as in set order). set_verifier:
+    without it, the same result as in set order). skip_pools_above: None (each reference that
+    runs decides its own pool, as one reference would) or a probability p: a reference that runs
+    after one whose own learned pick reached p (``info["p_learned"]``, the probability a learned
+    method's early stop reads) runs without its pool.
+    set_verifier:
     "default" (the shipped ``regtool/weights/verifier_set.json``), a JSON path
     (``regtool.verify.set_scoring``) or None: which candidate wins and what the confidence is;
     None is the first release's rule (the highest noisy-or of the per-reference probabilities
@@ -139,7 +143,8 @@ class ReferenceSet:
 
     def __init__(self, references: list, poses: list, stop_above: float | str | None = "default",
                  skip_far_deg: float | None = None, pool_references: int | None = None,
-                 set_verifier: str | None = "default", order: str | None = "default"):
+                 set_verifier: str | None = "default", order: str | None = "default",
+                 skip_pools_above: float | None = None):
         self.set_verifier = _set_verifier(set_verifier)
         if stop_above == "default":
             stop_above = SET_STOP_ABOVE if self.set_verifier is not None else None
@@ -153,10 +158,13 @@ class ReferenceSet:
             raise InputError(f"pool_references: expected None or a number of references >= 1, got {pool_references!r}")
         if order not in SET_ORDERS:
             raise InputError(f"order: expected one of {SET_ORDERS}, got {order!r}")
+        if skip_pools_above is not None and (isinstance(skip_pools_above, bool) or not (
+                isinstance(skip_pools_above, (int, float)) and 0.0 <= skip_pools_above <= 1.0)):
+            raise InputError(f"skip_pools_above: expected None or a probability in [0, 1], got {skip_pools_above!r}")
         if len(references) != len(poses):
             raise InputError(f"poses: expected one pose per reference ({len(references)}), got {len(poses)}")
         self.stop_above, self.skip_far_deg, self.pool_references = stop_above, skip_far_deg, pool_references
-        self.order = order
+        self.order, self.skip_pools_above = order, skip_pools_above
         self.references, self.poses = [], []
         for k, (reference, pose) in enumerate(zip(references, poses)):
             self.add(reference, pose, name=f"poses[{k}]", ref_name=f"ref[{k}]")
@@ -183,7 +191,7 @@ class ReferenceSet:
 
 def prepare_reference(ref, poses=None, stop_above: float | str | None = "default", skip_far_deg: float | None = None,
                       pool_references: int | None = None, set_verifier: str | None = "default",
-                      order: str | None = "default", **unknown):
+                      order: str | None = "default", skip_pools_above: float | None = None, **unknown):
     """A reference Observation (or open3d PointCloud) -> a ``Reference`` that caches, per
     backend, the work that depends on the reference alone. Nothing is computed until a
     ``register`` call needs it; pass it to ``register`` / ``register_many`` as ``ref``.
@@ -198,16 +206,19 @@ def prepare_reference(ref, poses=None, stop_above: float | str | None = "default
     once the set is that sure of its best candidate; None: every reference runs), ``skip_far_deg``
     (skip those the best candidate puts this far round the object from the query),
     ``pool_references`` (the pool runs on that many references, and only when the references'
-    learned candidates leave the set unsure) and ``set_verifier`` (what picks the set's pose and
+    learned candidates leave the set unsure), ``skip_pools_above`` (the references after one
+    this sure of its own learned pick run without their pools) and ``set_verifier`` (what picks the set's pose and
     gives its confidence; ``regtool.pipeline.reference_set``). Any other keyword is an InputError
     (an option of ``register``, such as ``method=``, belongs to that call)."""
     if unknown:
         raise InputError(f"prepare_reference: unknown option(s) {sorted(unknown)}; expected poses, stop_above, "
-                         f"skip_far_deg, pool_references, set_verifier, order (register's options go to register)")
+                         f"skip_far_deg, pool_references, set_verifier, order, skip_pools_above "
+                         f"(register's options go to register)")
     for option, value in (("stop_above", None if stop_above == "default" else stop_above),
                           ("skip_far_deg", skip_far_deg), ("pool_references", pool_references),
                           ("order", None if order == "default" else order),
-                          ("set_verifier", None if set_verifier == "default" else set_verifier)):
+                          ("set_verifier", None if set_verifier == "default" else set_verifier),
+                          ("skip_pools_above", skip_pools_above)):
         if value is not None and poses is None:
             raise InputError(f"{option}: an option of a reference set (give poses=[...])")
     if isinstance(poses, np.ndarray) and poses.ndim == 3:     # np.stack of the poses, (K, 4, 4)
@@ -226,11 +237,13 @@ def prepare_reference(ref, poses=None, stop_above: float | str | None = "default
                              "object frame (poses=[T_obj_to_cam_1, ...])")
         if not isinstance(poses, (list, tuple)):
             raise InputError(f"poses: expected a list of (4, 4) poses or a (K, 4, 4) array, got {type(poses).__name__}")
-        return ReferenceSet(list(ref), list(poses), stop_above, skip_far_deg, pool_references, set_verifier, order)
+        return ReferenceSet(list(ref), list(poses), stop_above, skip_far_deg, pool_references, set_verifier, order,
+                            skip_pools_above)
     if poses is not None:
         if not isinstance(poses, (list, tuple)) or len(poses) != 1:
             raise InputError("poses: one reference takes a list of one pose, poses=[T_obj_to_cam]")
-        return ReferenceSet([ref], list(poses), stop_above, skip_far_deg, pool_references, set_verifier, order)
+        return ReferenceSet([ref], list(poses), stop_above, skip_far_deg, pool_references, set_verifier, order,
+                            skip_pools_above)
     if isinstance(ref, Reference):
         return ref
     return Reference(ref)

@@ -54,11 +54,11 @@ def no_fit(monkeypatch):
     monkeypatch.setattr("regtool.pipeline.reference_set.evaluate_fit", lambda *a: (0.5, 0.001))
 
 
-def _set(poses, stop_above=None, pool_references=None, set_verifier=None, order=None):
+def _set(poses, stop_above=None, pool_references=None, set_verifier=None, order=None, skip_pools_above=None):
     """A stand-in ReferenceSet: reference k is the index k."""
     return type("Set", (), {"poses": poses, "references": list(range(len(poses))), "stop_above": stop_above,
                             "pool_references": pool_references, "set_verifier": set_verifier, "order": order,
-                            "__len__": lambda self: len(poses)})()
+                            "skip_pools_above": skip_pools_above, "__len__": lambda self: len(poses)})()
 
 
 def _fake_runs(results, stages, pooled_results=None):
@@ -416,3 +416,23 @@ def test_with_pool_references_the_pool_runs_only_when_unsure_and_on_the_referenc
         regtool.prepare_reference(_real_pairs()[4].ref, pool_references=1)
     with pytest.raises(InputError, match="pool_references"):
         regtool.prepare_reference([_real_pairs()[4].ref] * 2, poses=poses, pool_references=0)
+
+
+def test_with_skip_pools_above_the_references_after_one_sure_of_its_learned_pick_run_without_their_pool(no_fit):
+    T_obj_q, poses, stages, results = _agreeing_scene([0.3, 0.3, 0.3])
+    for result, p_learned in zip(results, (0.4, 0.8, 0.9)):
+        result.info["p_learned"] = p_learned       # what each reference's own early stop read
+    for skip_pools_above, expected in ((None, [(0, True), (1, True), (2, True)]),
+                                       (0.75, [(0, True), (1, True), (2, False)]),
+                                       (0.3, [(0, True), (1, False), (2, False)]),
+                                       (0.95, [(0, True), (1, True), (2, True)])):
+        stage_for, run_on = _fake_runs(results, stages)
+        res = register_with_set(_set(poses, skip_pools_above=skip_pools_above), stage_for, run_on)
+        assert run_on.calls == expected
+        assert [bool(r.get("pool_skipped")) for r in res.info["per_reference"]] == [not w for _, w in expected]
+        np.testing.assert_allclose(res.object_pose, T_obj_q, atol=1e-9)
+    for bad in (True, 1.5, "0.5"):
+        with pytest.raises(InputError, match="skip_pools_above: expected None or a probability"):
+            regtool.prepare_reference([_real_pairs()[4].ref] * 2, poses=poses[:2], skip_pools_above=bad)
+    with pytest.raises(InputError, match="skip_pools_above: an option of a reference set"):
+        regtool.prepare_reference(_real_pairs()[4].ref, skip_pools_above=0.5)

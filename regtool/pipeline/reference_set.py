@@ -95,6 +95,13 @@ def _named_stage(stage_for, reference, k: int):
         raise InputError(f"ref[{k}] of the reference set: {exc}") from exc
 
 
+def _sure_alone(result, skip_pools_above: float | None) -> bool:
+    """Whether a reference's own learned pick reached ``skip_pools_above`` by the in-set
+    probability its early stop read (``info["p_learned"]``)."""
+    p = result.info.get("p_learned")
+    return skip_pools_above is not None and not result.failed and p is not None and p >= skip_pools_above
+
+
 # With ``pool_references`` the pools run, after every reference's learned candidates, only when the
 # best set score is below this (one reference's early stop when pool_references was measured:
 # docs/capturing_references.md; regtool.backends.cvsi.STOP_ABOVE is lower now).
@@ -125,16 +132,20 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
     reference runs without its pool first; then, only if the best set score is below POOL_BELOW,
     the method runs with its pool on the n references that give the best candidate the highest
     probabilities (their model's candidates kept from the first run), whose candidates replace
-    theirs."""
+    theirs. With ``reference_set.skip_pools_above`` = p, a reference that runs after one whose own
+    learned pick reached p (``info["p_learned"]``, what a learned method's early stop reads) runs
+    without its pool (per_reference: pool_skipped)."""
     poses, K = reference_set.poses, len(reference_set)
     stop_above = getattr(reference_set, "stop_above", None)
     skip_far_deg = getattr(reference_set, "skip_far_deg", None)
     pool_references = getattr(reference_set, "pool_references", None) if K > 1 else None
+    skip_pools_above = getattr(reference_set, "skip_pools_above", None)
     prepared = [_named_stage(stage_for, reference, k) for k, reference in enumerate(reference_set.references)]
     stages = [stage for stage, _ in prepared]
     # the object's centre in its frame (any frame), from the first reference's view
     centre = transform_points(invert_transform(poses[0]), stages[0].ref_view.centre[None])[0] if K > 1 else None
     results, seconds, far = {}, {}, []
+    without_pool = []       # references run without their pool after one sure of its learned pick
     scored = {}     # reference k -> (its candidates (C, 4, 4), their probabilities (C, K), set scores (C,))
     t_select = 0.0
 
@@ -180,7 +191,10 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
             far.append(k)
             continue
         t0 = perf_counter()
-        results[k] = run_on(*prepared[k]) if pool_references is None else run_on(*prepared[k], with_pool=False)
+        with_pool = pool_references is None and not any(_sure_alone(r, skip_pools_above) for r in results.values())
+        results[k] = run_on(*prepared[k], with_pool=with_pool)
+        if pool_references is None and not with_pool:
+            without_pool.append(k)
         seconds[f"reference_{k}"] = perf_counter() - t0
         if K == 1:
             break
@@ -202,7 +216,8 @@ def register_with_set(reference_set, stage_for, run_on, refine: str | None = Non
             t_select += perf_counter() - t0
     per_reference = [{"method": results[k].method, "confidence": float(results[k].confidence),
                       **({"selected": results[k].info["selected"]} if "selected" in results[k].info else {}),
-                      **({"failure": results[k].info["failure"]} if "failure" in results[k].info else {})}
+                      **({"failure": results[k].info["failure"]} if "failure" in results[k].info else {}),
+                      **({"pool_skipped": True} if k in without_pool else {})}
                      if k in results else {"skipped": True, **({"far": True} if k in far else {})} for k in range(K)]
     if K == 1 or all(r.failed for r in results.values()):    # nothing to choose between
         result = results[0]
