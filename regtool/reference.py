@@ -207,9 +207,10 @@ def prepare_reference(ref, poses=None, stop_above: float | str | None = "default
     (skip those the best candidate puts this far round the object from the query),
     ``pool_references`` (the pool runs on that many references, and only when the references'
     learned candidates leave the set unsure), ``skip_pools_above`` (the references after one
-    this sure of its own learned pick run without their pools) and ``set_verifier`` (what picks the set's pose and
-    gives its confidence; ``regtool.pipeline.reference_set``). Any other keyword is an InputError
-    (an option of ``register``, such as ``method=``, belongs to that call)."""
+    this sure of its own learned pick run without their pools) and ``set_verifier`` (what picks
+    the set's pose and gives its confidence; ``regtool.pipeline.reference_set``). Any other
+    keyword is an InputError (an option of ``register``, such as ``method=``, belongs to that
+    call)."""
     if unknown:
         raise InputError(f"prepare_reference: unknown option(s) {sorted(unknown)}; expected poses, stop_above, "
                          f"skip_far_deg, pool_references, set_verifier, order, skip_pools_above "
