@@ -352,7 +352,7 @@ class CVSIBackend(Backend):
         registrar = self.registrar
         if registrar.device.type != "cpu" or registrar.has_stage_maps(query):
             return None
-        encoded = is_cached_view(ref) and self._encoding_key(seed) in view_cache(ref).keys()
+        encoded = self._encoding_key(seed) in view_cache(ref).keys()
 
         def run():
             with torch_threads(self.options.num_threads):
